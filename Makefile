@@ -1,0 +1,39 @@
+# Two commands do everything on a fresh machine with Python >= 3.10:
+#   make demo   -- set up .venv (first time), run the SLAM pipeline on the built-in sample, print where results are
+#   make test   -- set up .venv (first time), run the test suite
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test setup syslibs clean
+
+setup: $(STAMP)
+
+# open3d's wheel links against the system library libusb-1.0.
+syslibs:
+	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	    echo "installing libusb-1.0-0 (needed by open3d)"; \
+	    (apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || \
+	     (apt-get update -qq >/dev/null && apt-get install -y -qq libusb-1.0-0 >/dev/null)) || exit 1; \
+	  else \
+	    echo "open3d needs the system library libusb-1.0; run: sudo apt-get install -y libusb-1.0-0  (then re-run make)"; \
+	    exit 1; \
+	  fi; \
+	fi
+
+$(STAMP): pyproject.toml | syslibs
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -e '.[dev]'
+	@touch $(STAMP)
+
+demo: syslibs $(STAMP)
+	$(BIN)/vslam run sequences/sample -o results/sample
+
+test: syslibs $(STAMP)
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) results

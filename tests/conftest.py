@@ -1,0 +1,25 @@
+"""Shared fixtures: the reference data folder ../shared/data (or $VSLAM_DATA), skipping clearly when absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = Path(os.environ.get("VSLAM_DATA", ROOT.parent / "shared" / "data"))
+
+
+def data_path(*parts: str) -> Path:
+    """Path inside the reference data folder; skips the calling test when it is missing."""
+    p = DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"reference data {p} not found (expected ../shared/data next to the project, or set VSLAM_DATA)")
+    return p
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """The reference data folder; skips when absent."""
+    return data_path()

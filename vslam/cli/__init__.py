@@ -1,0 +1,61 @@
+"""The `vslam` command line: one sub-command module each, errors printed on one line with exit status 2."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from vslam import __version__
+from vslam.errors import VslamError
+
+# name -> module under vslam.cli; each module has `add_parser(subparsers)` and `main(args) -> int`.
+COMMANDS = {
+    "run": "run",
+    "info": "info",
+    "eval": "evaluate",
+    "optimize": "optimize",
+    "calibrate": "calibrate",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full argument parser; `vslam --help` and `vslam CMD --help` are the manual."""
+    parser = argparse.ArgumentParser(
+        prog="vslam",
+        description="Stereo visual graph-SLAM: run on stereo sequences, optimise pose graphs, evaluate trajectories, "
+        "calibrate stereo rigs.",
+    )
+    parser.add_argument("--version", action="version", version=f"vslam {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, module in COMMANDS.items():
+        try:
+            mod = importlib.import_module(f"vslam.cli.{module}")
+        except ModuleNotFoundError as exc:
+            if exc.name != f"vslam.cli.{module}":
+                raise
+            continue
+        p = mod.add_parser(sub)
+        p.set_defaults(_handler=mod.main)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the console script; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_handler", None) is None:
+        parser.print_help()
+        return 1
+    try:
+        return int(args._handler(args) or 0)
+    except VslamError as exc:
+        print(f"vslam: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vslam: interrupted; results written so far are kept", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
