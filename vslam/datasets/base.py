@@ -32,6 +32,8 @@ class Sequence(ABC):
     format: str = "unknown"
     camera: StereoCamera
     ground_truth: Trajectory | None = None
+    # Frame indices (M,) of the ground-truth poses: ground_truth.poses[k] is the left camera at frame [k].
+    ground_truth_frames: np.ndarray | None = None
     path: Path | None = None
 
     @abstractmethod
@@ -113,6 +115,21 @@ def read_grey(path: Path, shape: tuple[int, int] | None = None) -> np.ndarray:
             "all frames of a sequence need the same size"
         )
     return img
+
+
+def read_yaml(path: Path, what: str) -> dict:
+    """A YAML mapping from `path` (an OpenCV '%YAML:1.0' header line is dropped first); VslamError if not one."""
+    import yaml
+
+    path = require_file(path, what)
+    text = "\n".join(line for line in path.read_text().splitlines() if not line.lstrip().startswith("%YAML"))
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise VslamError(f"{path}: not valid YAML ({str(exc).splitlines()[0]}); fix the {what}") from None
+    if not isinstance(data, dict):
+        raise VslamError(f"{path}: expected a YAML mapping of keys to values ({what})")
+    return data
 
 
 def read_times(path: Path, n_frames: int) -> np.ndarray:

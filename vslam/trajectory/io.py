@@ -119,7 +119,8 @@ def write_euroc(path: str | Path, traj: Trajectory) -> None:
         f.write("#timestamp [ns], p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], "
                 "q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []\n")
         for t, p, qq in zip(t_ns, traj.positions, q):
-            f.write(f"{t},{p[0]!r},{p[1]!r},{p[2]!r},{qq[3]!r},{qq[0]!r},{qq[1]!r},{qq[2]!r}\n")
+            vals = [float(v) for v in (p[0], p[1], p[2], qq[3], qq[0], qq[1], qq[2])]
+            f.write(f"{t}," + ",".join(repr(v) for v in vals) + "\n")
 
 
 def read_trajectory(path: str | Path, fmt: str | None = None, timestamps=None) -> Trajectory:

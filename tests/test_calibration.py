@@ -1,0 +1,351 @@
+"""Stereo calibration (`vslam calibrate`): the reference chessboard set, a synthetic ChArUco rig, files and errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from conftest import ROOT, data_path
+from vslam.calibration.boards import Board, detect_board, parse_board_size
+from vslam.calibration.calib_file import (
+    read_calib_yaml,
+    read_kitti_cam_to_cam,
+    read_kitti_calib_txt,
+    write_calib_yaml,
+)
+from vslam.calibration.rig import calibrate_rig, detect_pairs
+from vslam.calibration.stereo import calibrate_stereo, outlier_threshold, rectified_vertical_errors
+from vslam.cli import main as cli_main
+from vslam.errors import VslamError
+
+CHESS = ("stereo_calibration", "chessboard_9x6_640x512")
+SQUARE_M = 0.0239
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    """Rotation angle of a 3x3 rotation matrix in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def _vec_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two 3-vectors in degrees."""
+    a, b = np.ravel(a), np.ravel(b)
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+@pytest.fixture(scope="module")
+def chess_dir() -> Path:
+    return data_path(*CHESS)
+
+
+@pytest.fixture(scope="module")
+def chess_run(chess_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One end-to-end `vslam calibrate` run on the reference set; returns its output folder."""
+    out = tmp_path_factory.mktemp("calib_chess")
+    rc = cli_main(["calibrate", "--left", str(chess_dir / "left*.jpg"), "--right", str(chess_dir / "right*.jpg"),
+                   "--board", "9x6", "--square", str(SQUARE_M), "--quiet", "-o", str(out)])
+    assert rc == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def chess_detections(chess_dir: Path):
+    """Board detections of the reference set (reused by tests that calibrate with other options)."""
+    return detect_pairs(str(chess_dir / "left*.jpg"), str(chess_dir / "right*.jpg"),
+                        Board(9, 6, SQUARE_M), progress=False)
+
+
+@pytest.fixture(scope="module")
+def report(chess_run: Path) -> dict:
+    return json.loads((chess_run / "report.json").read_text())
+
+
+def test_all_pairs_detected_and_rms(report: dict) -> None:
+    assert report["pairs_detected"] == 25 and report["pairs_used"] == 25
+    assert report["rms_px"] <= 0.25
+    assert report["rms_left_px"] <= 0.25 and report["rms_right_px"] <= 0.25
+    assert len(report["per_view_left_px"]) == 25 and len(report["per_pair"]) == 25
+
+
+def test_rectified_vertical_error(report: dict) -> None:
+    assert report["rectified_vertical_error_mean_px"] <= 0.25
+    assert report["rectified_vertical_error_max_px"] < 1.5
+
+
+def test_agrees_with_owner_extrinsics(chess_run: Path, chess_dir: Path) -> None:
+    fs = cv2.FileStorage(str(chess_dir / "extrinsics.yml"), cv2.FILE_STORAGE_READ)
+    R_ref, T_ref = fs.getNode("R").mat(), fs.getNode("T").mat().ravel()
+    fs.release()
+    calib = read_calib_yaml(chess_run / "calib.yaml")
+    assert _angle_deg(calib.R @ R_ref.T) < 0.5
+    assert _vec_angle_deg(calib.T, T_ref) < 1.0
+    # The owner's T is in its own board units; with 23.9 mm squares |T| comes out near the 92 mm it implies.
+    assert abs(calib.baseline_m - np.linalg.norm(T_ref) * SQUARE_M / 23.9) < 0.002
+
+
+def test_baseline_scales_with_square(chess_dir: Path, chess_run: Path, tmp_path: Path) -> None:
+    base = read_calib_yaml(chess_run / "calib.yaml")
+    result, rep = calibrate_rig(str(chess_dir / "left*.jpg"), str(chess_dir / "right*.jpg"), Board(9, 6, 0.05),
+                                tmp_path, progress=False)
+    assert result.calibration.baseline_m / base.baseline_m == pytest.approx(0.05 / SQUARE_M, rel=1e-4)
+    np.testing.assert_allclose(result.calibration.K1, base.K1, rtol=1e-4)
+    assert rep["rms_px"] == pytest.approx(base.rms_px, abs=1e-3)
+
+
+def test_calib_yaml_contract(chess_run: Path) -> None:
+    doc = yaml.safe_load((chess_run / "calib.yaml").read_text())
+    assert doc["image_size"] == [640, 512]
+    for side in ("left", "right"):
+        assert np.array(doc[side]["K"]).shape == (3, 3) and len(doc[side]["D"]) == 5
+    assert np.array(doc["R"]).shape == (3, 3) and len(doc["T"]) == 3
+    shapes = {"R1": (3, 3), "R2": (3, 3), "P1": (3, 4), "P2": (3, 4), "Q": (4, 4)}
+    assert {k: np.array(v).shape for k, v in doc["rectification"].items()} == shapes
+    assert isinstance(doc["rms_px"], float)
+    # The stored rectification is what cv2.stereoRectify gives for the stored K, D, R, T.
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        np.array(doc["left"]["K"]), np.array(doc["left"]["D"]), np.array(doc["right"]["K"]),
+        np.array(doc["right"]["D"]), (640, 512), np.array(doc["R"]), np.array(doc["T"]).reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    np.testing.assert_allclose(np.array(doc["rectification"]["P2"]), P2, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.array(doc["rectification"]["R1"]), R1, atol=1e-12)
+    # calib.txt: rectified P0 / P1, P1[0,3] = -fx * (signed) baseline.
+    P = read_kitti_calib_txt(chess_run / "calib.txt")
+    calib = read_calib_yaml(chess_run / "calib.yaml")
+    np.testing.assert_allclose(P["P0"], calib.P1, rtol=1e-10)
+    assert P["P1"][0, 3] == pytest.approx(-calib.P1[0, 0] * calib.rectified_baseline_m, rel=1e-10)
+    assert abs(calib.rectified_baseline_m) == pytest.approx(calib.baseline_m, rel=1e-9)
+
+
+def test_report_outputs(chess_run: Path, report: dict) -> None:
+    for key in ("pairs_used", "pairs_detected", "rms_px", "rms_left_px", "rms_right_px", "baseline_m",
+                "rectified_vertical_error_mean_px", "rectified_vertical_error_max_px", "outliers", "outlier_rule"):
+        assert key in report
+    # The right camera of this rig sits to the left of the left one (as in the owner's result: T_x > 0).
+    assert report["rectified_baseline_m"] < 0 and any("swap" in w for w in report["warnings"])
+    flagged = {p["pair"] for p in report["per_pair"] if p["outlier"]}
+    assert flagged == set(report["outliers"]["stereo"])
+    errs = np.array([p["stereo_px"] for p in report["per_pair"]])
+    assert all(e > outlier_threshold(errs) - 1e-4 for e in errs[[p["outlier"] for p in report["per_pair"]]])
+    img = cv2.imread(str(chess_run / "rectified_pair.png"))
+    assert img is not None and img.shape == (512, 1280, 3)
+
+
+def test_rectified_vertical_error_is_measured(chess_detections) -> None:
+    """The error check catches a wrong rectification: rotating R by 0.3 deg about the baseline raises it."""
+    det = chess_detections
+    result = calibrate_stereo(Board(9, 6, SQUARE_M), det.left, det.right, det.image_size)
+    calib = result.calibration
+    i = result.used[0]
+    good = np.abs(rectified_vertical_errors(calib, det.left[i].corners, det.right[i].corners)).mean()
+    R2_bad = cv2.Rodrigues(np.array([np.radians(0.3), 0.0, 0.0]))[0] @ calib.R2
+    calib.R2 = R2_bad
+    bad = np.abs(rectified_vertical_errors(calib, det.left[i].corners, det.right[i].corners)).mean()
+    assert good < 0.25 and bad > 2.0
+
+
+def test_drop_worst_and_refine(chess_detections) -> None:
+    det = chess_detections
+    board = Board(9, 6, SQUARE_M)
+    base = calibrate_stereo(board, det.left, det.right, det.image_size)
+    worst = np.argsort(-np.sqrt((base.per_view_stereo_px**2).mean(axis=1)))[:2]
+    dropped = calibrate_stereo(board, det.left, det.right, det.image_size, drop_worst=2)
+    assert dropped.dropped == sorted(base.used[k] for k in worst)
+    assert len(dropped.used) == 23 and dropped.calibration.rms_px < base.calibration.rms_px
+    refined = calibrate_stereo(board, det.left, det.right, det.image_size, refine_intrinsics=True)
+    # More free parameters from the same start can only lower the stereo error.
+    assert refined.calibration.rms_px <= base.calibration.rms_px + 1e-6
+    assert _angle_deg(refined.calibration.R @ base.calibration.R.T) < 0.5
+
+
+def test_folder_loader_reads_calib_yaml(chess_detections, chess_dir: Path, tmp_path: Path) -> None:
+    """End to end: calibrate (cameras swapped so the baseline is positive), load with the folder loader, and the
+    loader's rectified images show the board on the same rows in both images."""
+    folder = pytest.importorskip("vslam.datasets.folder")
+    det = chess_detections
+    result = calibrate_stereo(Board(9, 6, SQUARE_M), det.right, det.left, det.image_size)
+    calib = result.calibration
+    assert calib.rectified_baseline_m > 0
+    seq_dir = tmp_path / "seq"
+    (seq_dir / "left").mkdir(parents=True)
+    (seq_dir / "right").mkdir()
+    for k, (lp, rp) in enumerate(det.pairs[:3]):
+        (seq_dir / "left" / f"{k:06d}.jpg").symlink_to(rp)  # swapped: the right files are the left camera
+        (seq_dir / "right" / f"{k:06d}.jpg").symlink_to(lp)
+    write_calib_yaml(seq_dir / "calib.yaml", calib)
+    seq = folder.StereoFolder(seq_dir)
+    assert len(seq) == 3
+    assert seq.camera.baseline == pytest.approx(calib.baseline_m, rel=1e-9)
+    assert seq.camera.fx == pytest.approx(calib.P1[0, 0], rel=1e-9)
+    frame = seq[0]
+    board = Board(9, 6, SQUARE_M)
+    a, b = detect_board(frame.left, board), detect_board(frame.right, board)
+    assert a is not None and b is not None
+    # Bilinear remap blurs the corners slightly; rows must still agree to well under a pixel.
+    assert np.abs(a.corners[:, 1] - b.corners[:, 1]).mean() < 0.35
+
+
+def _render_view(board_img: np.ndarray, board_to_px: np.ndarray, K: np.ndarray, R_cb: np.ndarray, t_cb: np.ndarray,
+                 size: tuple[int, int]) -> np.ndarray:
+    """Grey image of the flat board seen by a pinhole camera (no distortion) with board pose R_cb, t_cb (metres)."""
+    # Render 4x larger and average down: a plain warp would alias the square edges and jitter the corners.
+    f = 4
+    up = np.array([[f, 0, (f - 1) / 2], [0, f, (f - 1) / 2], [0, 0, 1.0]])  # pixel centres of the big image
+    H = up @ K @ np.column_stack([R_cb[:, 0], R_cb[:, 1], t_cb]) @ np.linalg.inv(board_to_px)
+    big = cv2.warpPerspective(board_img, H, (size[0] * f, size[1] * f), flags=cv2.INTER_LINEAR, borderValue=255)
+    return cv2.resize(big, size, interpolation=cv2.INTER_AREA)
+
+
+def _synthetic_charuco_rig(out: Path, n_views: int = 20, seed: int = 0):
+    """Render a ChArUco board (7x5, 40 mm squares) seen by a known stereo rig into out/left, out/right."""
+    board = Board(7, 5, 0.04, charuco=True, marker_m=0.03, dictionary="DICT_4X4_50")
+    pps, margin = 80, 40  # board image pixels per square, white margin in pixels
+    img = board.charuco_board().generateImage((7 * pps + 2 * margin, 5 * pps + 2 * margin), marginSize=margin)
+    s = pps / board.square_m
+    # Board metres -> board-image pixel centres (OpenCV's pixel centres sit at integer coordinates).
+    board_to_px = np.array([[s, 0, margin - 0.5], [0, s, margin - 0.5], [0, 0, 1.0]])
+    size = (640, 480)
+    K = np.array([[520.0, 0, 322.0], [0, 518.0, 236.0], [0, 0, 1]])
+    R_lr = cv2.Rodrigues(np.radians([0.4, -1.2, 0.3]))[0]
+    T_lr = np.array([-0.12, 0.002, 0.003])
+    rng = np.random.default_rng(seed)
+    (out / "left").mkdir(parents=True)
+    (out / "right").mkdir()
+    centre = np.array([0.14, 0.10, 0.0])
+    for k in range(n_views):
+        tilt = np.radians(rng.uniform(-30, 30, 3) * np.array([1, 1, 0.5]))
+        R_cb = cv2.Rodrigues(tilt)[0]
+        target = np.array([rng.uniform(-0.06, 0.18), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 0.7)])
+        t_cb = target - R_cb @ centre
+        for side, (R, t) in (("left", (R_cb, t_cb)), ("right", (R_lr @ R_cb, R_lr @ t_cb + T_lr))):
+            cv2.imwrite(str(out / side / f"{k:03d}.png"), _render_view(img, board_to_px, K, R, t, size))
+    return board, K, R_lr, T_lr
+
+
+def test_synthetic_charuco_rig(tmp_path: Path) -> None:
+    """Against the known rig: T to 1.5 mm, rotation to 0.2 deg, focal length to 0.5 % (20 views, 0.07 px noise)."""
+    board, K, R_lr, T_lr = _synthetic_charuco_rig(tmp_path / "img")
+    rc = cli_main(["calibrate", "--left", str(tmp_path / "img" / "left"), "--right", str(tmp_path / "img" / "right"),
+                   "--charuco", "--board", "7x5", "--square", "0.04", "--marker", "0.03", "--dictionary",
+                   "DICT_4X4_50", "--quiet", "-o", str(tmp_path / "out")])
+    assert rc == 0
+    calib = read_calib_yaml(tmp_path / "out" / "calib.yaml")
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["pairs_used"] == 20
+    assert np.linalg.norm(calib.T - T_lr) < 1.5e-3
+    assert _angle_deg(calib.R @ R_lr.T) < 0.2
+    assert calib.K1[0, 0] == pytest.approx(K[0, 0], rel=5e-3)
+    assert calib.rectified_baseline_m > 0 and not rep["warnings"]
+    assert rep["rectified_vertical_error_mean_px"] < 0.25
+
+
+# ---------------------------------------------------------------- errors a user can cause
+
+def _run(*argv: str) -> None:
+    """Run `vslam calibrate` through the library path so VslamError propagates."""
+    from vslam.cli.calibrate import add_parser, main
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    add_parser(sub)
+    main(parser.parse_args(["calibrate", *argv]))
+
+
+def test_error_no_images(tmp_path: Path) -> None:
+    with pytest.raises(VslamError, match="no images match"):
+        _run("--left", str(tmp_path / "left*.png"), "--right", str(tmp_path / "right*.png"), "--board", "9x6",
+             "--square", "0.02", "-o", str(tmp_path / "out"))
+
+
+def test_error_counts_differ(tmp_path: Path) -> None:
+    for name in ("left1.png", "left2.png", "right1.png"):
+        cv2.imwrite(str(tmp_path / name), np.full((48, 64), 128, np.uint8))
+    with pytest.raises(VslamError, match="matches 2 images .* matches 1"):
+        _run("--left", str(tmp_path / "left*.png"), "--right", str(tmp_path / "right*.png"), "--board", "9x6",
+             "--square", "0.02", "-o", str(tmp_path / "out"))
+
+
+def test_error_sizes_differ(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "left1.png"), np.full((48, 64), 128, np.uint8))
+    cv2.imwrite(str(tmp_path / "right1.png"), np.full((50, 64), 128, np.uint8))
+    with pytest.raises(VslamError, match=r"right1\.png is 64x50 but .*left1\.png is 64x48"):
+        _run("--left", str(tmp_path / "left*.png"), "--right", str(tmp_path / "right*.png"), "--board", "9x6",
+             "--square", "0.02", "-o", str(tmp_path / "out"))
+
+
+def test_error_too_few_boards_names_images(tmp_path: Path, chess_dir: Path) -> None:
+    # Two real pairs and four pairs without a board: too few, and the message names the failing images.
+    for k in range(6):
+        for side in ("left", "right"):
+            if k < 2:
+                img = cv2.imread(str(chess_dir / f"{side}0{k + 1}.jpg"), cv2.IMREAD_GRAYSCALE)
+            else:
+                img = np.full((512, 640), 90 + 10 * k, np.uint8)
+            cv2.imwrite(str(tmp_path / f"{side}{k}.png"), img)
+    with pytest.raises(VslamError, match=r"only 2 of 6 pairs.*not found in: left2\.png, right2\.png, left3\.png"):
+        _run("--left", str(tmp_path / "left*"), "--right", str(tmp_path / "right*"), "--board", "9x6",
+             "--square", "0.02", "--quiet", "-o", str(tmp_path / "out"))
+
+
+def test_error_wrong_board_size_suggests_detected(chess_dir: Path, tmp_path: Path) -> None:
+    # The user counted squares (10x7) instead of inner corners (9x6).
+    with pytest.raises(VslamError, match=r"use --board 9x6"):
+        _run("--left", str(chess_dir / "left0[1-4].jpg"), "--right", str(chess_dir / "right0[1-4].jpg"),
+             "--board", "10x7", "--square", "0.02", "--quiet", "-o", str(tmp_path / "out"))
+
+
+def test_error_bad_arguments() -> None:
+    with pytest.raises(VslamError, match="COLSxROWS"):
+        parse_board_size("nine by six")
+    with pytest.raises(VslamError, match="marker"):
+        Board(7, 5, 0.04, charuco=True)
+    with pytest.raises(VslamError, match="dictionary"):
+        Board(7, 5, 0.04, charuco=True, marker_m=0.03, dictionary="DICT_9X9_1")
+    with pytest.raises(VslamError, match="positive"):
+        Board(9, 6, 0.0)
+
+
+# ---------------------------------------------------------------- example calibration files in calib/
+
+def test_kitti_example_matches_kitti_rectification() -> None:
+    """calib/kitti_2011_09_26.yaml reproduces KITTI's own rectifying rotations and baseline."""
+    cam_to_cam = data_path("kitti_raw_unrect", "2011_09_26", "calib_cam_to_cam.txt")
+    shipped = read_calib_yaml(ROOT / "calib" / "kitti_2011_09_26.yaml")
+    fresh = read_kitti_cam_to_cam(cam_to_cam)
+    np.testing.assert_allclose(shipped.P2, fresh.P2, rtol=1e-9)
+    kitti = {}
+    for line in cam_to_cam.read_text().splitlines():
+        key, _, rest = line.partition(":")
+        if key.startswith(("R_rect_", "P_rect_")):
+            kitti[key] = np.array(rest.split(), float)
+    # KITTI rectified with the same construction: R1, R2 equal R_rect_00, R_rect_01 to their printed digits.
+    np.testing.assert_allclose(shipped.R1, kitti["R_rect_00"].reshape(3, 3), atol=2e-6)
+    np.testing.assert_allclose(shipped.R2, kitti["R_rect_01"].reshape(3, 3), atol=2e-6)
+    P_rect_01 = kitti["P_rect_01"].reshape(3, 4)
+    assert shipped.rectified_baseline_m == pytest.approx(-P_rect_01[0, 3] / P_rect_01[0, 0], abs=5e-4)
+
+
+def test_kitti_example_rectifies_raw_images() -> None:
+    """Rectifying a raw KITTI pair with the example file puts ORB matches on the same rows (sub-pixel)."""
+    seq = data_path("kitti_raw_unrect", "2011_09_26", "2011_09_26_drive_unknown_extract")
+    calib = read_calib_yaml(ROOT / "calib" / "kitti_2011_09_26.yaml")
+    rect = []
+    for cam, K, D, Rr, P in (("image_00", calib.K1, calib.D1, calib.R1, calib.P1),
+                             ("image_01", calib.K2, calib.D2, calib.R2, calib.P2)):
+        img = cv2.imread(str(sorted((seq / cam / "data").glob("*.png"))[0]), cv2.IMREAD_GRAYSCALE)
+        mx, my = cv2.initUndistortRectifyMap(K, D, Rr, P, calib.image_size, cv2.CV_32FC1)
+        rect.append(cv2.remap(img, mx, my, cv2.INTER_LINEAR))
+    orb = cv2.ORB_create(3000)
+    (ka, da), (kb, db) = (orb.detectAndCompute(r, None) for r in rect)
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(da, db)
+    a = np.array([ka[m.queryIdx].pt for m in matches])
+    b = np.array([kb[m.trainIdx].pt for m in matches])
+    dy = a[:, 1] - b[:, 1]
+    good = (np.abs(dy) < 3) & (a[:, 0] - b[:, 0] > 0)
+    assert good.sum() > 200
+    assert abs(np.median(dy[good])) < 0.3

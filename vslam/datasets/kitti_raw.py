@@ -1,0 +1,124 @@
+"""KITTI raw layout: <date>/<date>_drive_NNNN_{sync|extract}/image_00|image_01/{data/*.png, timestamps.txt}.
+
+The calibration is <date>/calib_cam_to_cam.txt. The rectified camera is P_rect_00 / P_rect_01 (S_rect_00
+pixels). `_sync` images are already rectified; `_extract` images (raw, distorted, S_00 pixels) are rectified
+here with K_0x, D_0x, R_rect_0x, P_rect_0x (maps built once, cv2.remap per frame). The layout is told from
+the image size: S_rect_00 means rectified, S_00 means raw.
+Timestamps: image_00/timestamps.txt (date-time strings) as seconds since the drive's first frame
+(`time_origin` keeps the absolute numpy datetime64 of that frame). Ground truth only from a KITTI pose file
+of cam0 poses given as `gt` (one per frame), or a TUM/EuRoC file on the same relative clock.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vslam.datasets.base import (
+    Sequence,
+    StereoFrame,
+    check_pair_counts,
+    list_images,
+    read_grey,
+    require_dir,
+    require_file,
+)
+from vslam.datasets.ground_truth import ground_truth_for_frames
+from vslam.datasets.kitti_odometry import projection, read_kitti_calib, stereo_camera_from_projections
+from vslam.datasets.rectify import StereoRectification, StereoRectifier
+from vslam.errors import VslamError
+
+
+def read_kitti_raw_timestamps(path: Path, n_frames: int) -> tuple[np.ndarray, np.datetime64]:
+    """(seconds since the first line (N,), absolute datetime64 of the first line) of a KITTI raw timestamps.txt."""
+    require_file(path, "KITTI raw timestamps")
+    lines = [s.strip() for s in path.read_text().splitlines() if s.strip()]
+    try:
+        stamps = np.array([np.datetime64(s.replace(" ", "T"), "ns") for s in lines])
+    except ValueError as exc:
+        raise VslamError(f"{path}: not a KITTI date-time line ({exc}); expected 'YYYY-MM-DD hh:mm:ss.fffffffff'") from None
+    if len(stamps) != n_frames:
+        raise VslamError(
+            f"{path} has {len(stamps)} timestamps but there are {n_frames} frames; "
+            "give one timestamp per frame"
+        )
+    rel_ns = (stamps - stamps[0]).astype(np.int64)
+    return rel_ns.astype(np.float64) * 1e-9, stamps[0]
+
+
+def _calib_vector(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
+    """Row `key` of calib_cam_to_cam.txt with exactly `size` numbers; VslamError naming the file otherwise."""
+    v = calib.get(key)
+    if v is None or v.size != size:
+        found = "missing" if v is None else f"{v.size} numbers"
+        raise VslamError(f"{path}: row '{key}:' is {found}, expected {size} numbers; use the date's calib_cam_to_cam.txt")
+    return v
+
+
+class KittiRaw(Sequence):
+    """A KITTI raw drive folder (`_sync` rectified or `_extract` raw); calib_cam_to_cam.txt in its parent."""
+
+    format = "kitti_raw"
+
+    def __init__(self, path: str | Path, gt: str | Path | None = None) -> None:
+        self.path = require_dir(Path(path), "KITTI raw drive folder")
+        left_dir = require_dir(self.path / "image_00" / "data", "left images of a KITTI raw drive")
+        right_dir = require_dir(self.path / "image_01" / "data", "right images of a KITTI raw drive")
+        self._left = list_images(left_dir)
+        self._right = list_images(right_dir)
+        check_pair_counts(self._left, self._right, left_dir, right_dir)
+
+        calib_path = self.path.parent / "calib_cam_to_cam.txt"
+        if not calib_path.is_file() and (self.path / "calib_cam_to_cam.txt").is_file():
+            calib_path = self.path / "calib_cam_to_cam.txt"
+        if not calib_path.is_file():
+            raise VslamError(
+                f"{calib_path}: file not found; KITTI raw needs the date's calib_cam_to_cam.txt next to the drive folder"
+            )
+        calib = read_kitti_calib(calib_path)
+        P_left = projection(calib, "P_rect_00", calib_path)
+        P_right = projection(calib, "P_rect_01", calib_path)
+        w_rect, h_rect = (int(x) for x in _calib_vector(calib, "S_rect_00", 2, calib_path))
+
+        first = read_grey(self._left[0])
+        h, w = first.shape
+        s00 = calib.get("S_00")
+        raw_size = (int(s00[0]), int(s00[1])) if s00 is not None and s00.size == 2 else None
+        self._rectifier: StereoRectifier | None = None
+        if (w, h) == (w_rect, h_rect) and not self.path.name.endswith("_extract"):
+            self._raw_shape = (h, w)
+        elif raw_size is not None and (w, h) == raw_size:
+            K = [_calib_vector(calib, f"K_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
+            D = [_calib_vector(calib, f"D_0{i}", 5, calib_path) for i in (0, 1)]
+            R = [_calib_vector(calib, f"R_rect_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
+            rect = StereoRectification(R[0], R[1], P_left, P_right)
+            self._rectifier = StereoRectifier(K[0], D[0], K[1], D[1], rect, (w, h), (w_rect, h_rect), str(calib_path))
+            self._raw_shape = (h, w)
+        else:
+            raise VslamError(
+                f"{self._left[0]}: image is {w}x{h}, but {calib_path} gives S_rect_00 {w_rect}x{h_rect} (rectified) "
+                f"and S_00 {raw_size} (raw); use the calibration of this drive's date"
+            )
+        self.rectified_on_load = self._rectifier is not None
+        self.camera = stereo_camera_from_projections(P_left, P_right, w_rect, h_rect, calib_path)
+
+        self._times, self.time_origin = read_kitti_raw_timestamps(self.path / "image_00" / "timestamps.txt", len(self._left))
+        if gt is not None:
+            self.ground_truth, self.ground_truth_frames, _ = ground_truth_for_frames(gt, self._times)
+
+    def __len__(self) -> int:
+        return len(self._left)
+
+    def timestamps(self) -> np.ndarray:
+        """Frame timestamps (N,) in seconds since the drive's first frame."""
+        return self._times.copy()
+
+    def load(self, index: int) -> StereoFrame:
+        """Read frame `index` as uint8 grey, rectified with the date's calibration when the images are raw."""
+        left = read_grey(self._left[index], self._raw_shape)
+        right = read_grey(self._right[index], self._raw_shape)
+        if self._rectifier is not None:
+            left = self._rectifier.remap(left, 0, str(self._left[index]))
+            right = self._rectifier.remap(right, 1, str(self._right[index]))
+        return StereoFrame(index, float(self._times[index]), left, right)

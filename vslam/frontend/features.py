@@ -1,0 +1,112 @@
+"""ORB features spread over the image by grid bucketing, stored as flat numpy arrays; Hamming distances."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vslam.frontend.params import FeatureParams
+
+
+@dataclass
+class Features:
+    """Keypoints of one image: pixel positions (N, 2) at level 0, octave (N,), angle in degrees (N,),
+    FAST response (N,), and 32-byte ORB descriptors (N, 32) uint8."""
+
+    uv: np.ndarray
+    octave: np.ndarray
+    angle: np.ndarray
+    response: np.ndarray
+    desc: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    def subset(self, idx: np.ndarray) -> "Features":
+        """The features selected by an index array or boolean mask."""
+        return Features(self.uv[idx], self.octave[idx], self.angle[idx], self.response[idx], self.desc[idx])
+
+    @staticmethod
+    def empty() -> "Features":
+        """No features."""
+        return Features(np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0), np.zeros(0), np.zeros((0, 32), np.uint8))
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamming distances (...) between broadcastable stacks of 32-byte descriptors (..., 32) uint8."""
+    x = np.bitwise_xor(
+        np.ascontiguousarray(a).view(np.uint64), np.ascontiguousarray(b).view(np.uint64)
+    )
+    return np.bitwise_count(x).sum(axis=-1, dtype=np.int32)
+
+
+def bucket_select(
+    uv: np.ndarray, response: np.ndarray, width: int, height: int, cell: int, n: int, strong: float
+) -> np.ndarray:
+    """Indices of at most n keypoints: the strongest ones of every grid cell up to an equal budget, then the
+    strongest of the rest whose response >= `strong`; so weak corners (below the high FAST threshold) are kept
+    only where a cell has too few strong ones."""
+    if len(uv) <= n:
+        return np.arange(len(uv))
+    n_cols = max(1, int(np.ceil(width / cell)))
+    n_rows = max(1, int(np.ceil(height / cell)))
+    cx = np.clip((uv[:, 0] // cell).astype(np.int64), 0, n_cols - 1)
+    cy = np.clip((uv[:, 1] // cell).astype(np.int64), 0, n_rows - 1)
+    cell_id = cy * n_cols + cx
+    # Sort by cell, then by decreasing response; rank = position inside the cell.
+    order = np.lexsort((-response, cell_id))
+    sorted_cells = cell_id[order]
+    first = np.searchsorted(sorted_cells, sorted_cells, side="left")
+    rank = np.empty(len(uv), np.int64)
+    rank[order] = np.arange(len(uv)) - first
+    n_occupied = len(np.unique(cell_id))
+    budget = max(1, n // n_occupied)
+    chosen = rank < budget
+    n_chosen = int(chosen.sum())
+    if n_chosen < n:
+        rest = np.flatnonzero(~chosen & (response >= strong))
+        extra = rest[np.argsort(-response[rest], kind="stable")[: n - n_chosen]]
+        chosen[extra] = True
+    idx = np.flatnonzero(chosen)
+    if len(idx) > n:
+        idx = idx[np.argsort(-response[idx], kind="stable")[:n]]
+    return np.sort(idx)
+
+
+class OrbExtractor:
+    """ORB (OpenCV) on an image pyramid with FAST-score ranking and grid bucketing."""
+
+    def __init__(self, params: FeatureParams):
+        self.params = params
+        p = params
+        self._orb = cv2.ORB_create(
+            nfeatures=int(p.n_features * p.pool_factor),
+            scaleFactor=p.scale_factor,
+            nlevels=p.n_levels,
+            edgeThreshold=p.edge_threshold,
+            fastThreshold=p.fast_threshold_low,
+            scoreType=cv2.ORB_FAST_SCORE,
+            patchSize=p.patch_size,
+        )
+        self.scales = p.scale_factor ** np.arange(p.n_levels)
+
+    def extract(self, image: np.ndarray) -> Features:
+        """Bucketed ORB features of a uint8 grey image (positions in level-0 pixels)."""
+        kps, desc = self._orb.detectAndCompute(image, None)
+        if not kps or desc is None:
+            return Features.empty()
+        # One pass over cv2.KeyPoint objects is unavoidable (OpenCV returns Python objects).
+        attrs = np.array([(k.pt[0], k.pt[1], k.octave, k.angle, k.response) for k in kps], dtype=np.float64)
+        h, w = image.shape[:2]
+        p = self.params
+        idx = bucket_select(attrs[:, :2], attrs[:, 4], w, h, p.cell_size, p.n_features, p.fast_threshold)
+        a = attrs[idx]
+        return Features(
+            uv=a[:, :2].copy(),
+            octave=a[:, 2].astype(np.int32),
+            angle=a[:, 3].copy(),
+            response=a[:, 4].copy(),
+            desc=np.ascontiguousarray(desc[idx]),
+        )

@@ -1,0 +1,135 @@
+"""Map points (world positions with information matrices, descriptors, visibility counts) and keyframes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vslam.frontend.features import Features
+from vslam.frontend.stereo_matching import StereoDepth
+from vslam.geometry.camera import StereoCamera
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: its id, frame index, pose T_w_c, features, stereo depths and map-point id per feature (-1: none)."""
+
+    id: int
+    frame_index: int
+    pose: np.ndarray
+    features: Features
+    stereo: StereoDepth
+    point_ids: np.ndarray
+    n_tracked: int = 0  # map points tracked when it was made (reference count for the keyframe decision)
+
+
+def stereo_point_covariance(
+    camera: StereoCamera, uv: np.ndarray, disparity: np.ndarray, sigma_px: np.ndarray, sigma_d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) in the left camera frame (m) and their covariances (N, 3, 3) from pixels, disparity and
+    their 1-sigma noise, by first-order propagation through X = b/d (u - cx, (v - cy) fx/fy, fx)."""
+    b, fx, fy = camera.baseline, camera.fx, camera.fy
+    k = b / disparity
+    du, dv = uv[:, 0] - camera.cx, uv[:, 1] - camera.cy
+    X = np.stack([k * du, k * dv * fx / fy, k * fx], axis=1)
+    J = np.zeros((len(uv), 3, 3))
+    J[:, 0, 0] = k
+    J[:, 1, 1] = k * fx / fy
+    J[:, :, 2] = -X / disparity[:, None]
+    S = np.zeros((len(uv), 3, 3))
+    S[:, 0, 0] = S[:, 1, 1] = sigma_px**2
+    S[:, 2, 2] = sigma_d**2
+    return X, J @ S @ np.swapaxes(J, 1, 2)
+
+
+class MapPoints:
+    """Growable arrays of map points: position (world, m), information (3x3, 1/m^2), descriptor, last observed
+    angle/octave/distance (for orientation and scale checks), visibility counters and keyframe bookkeeping."""
+
+    def __init__(self, capacity: int = 8192):
+        self.n = 0
+        self.pos = np.zeros((capacity, 3))
+        self.info = np.zeros((capacity, 3, 3))
+        self.desc = np.zeros((capacity, 32), np.uint8)
+        self.angle = np.zeros(capacity)
+        self.octave = np.zeros(capacity, np.int32)
+        self.ref_distance = np.ones(capacity)  # camera distance at the octave `octave` was seen
+        self.n_visible = np.zeros(capacity, np.int32)
+        self.n_found = np.zeros(capacity, np.int32)
+        self.first_kf = np.zeros(capacity, np.int32)
+        self.last_kf = np.zeros(capacity, np.int32)
+        self.n_obs = np.zeros(capacity, np.int32)
+        self.far = np.zeros(capacity, bool)
+        self.alive = np.zeros(capacity, bool)
+
+    def _grow(self, extra: int) -> None:
+        need = self.n + extra
+        cap = len(self.pos)
+        if need <= cap:
+            return
+        new_cap = max(need, 2 * cap)
+        for name, value in vars(self).items():
+            if isinstance(value, np.ndarray):
+                grown = np.zeros((new_cap,) + value.shape[1:], value.dtype)
+                grown[:cap] = value
+                setattr(self, name, grown)
+
+    def add(
+        self, pos: np.ndarray, cov: np.ndarray, desc: np.ndarray, angle: np.ndarray, octave: np.ndarray,
+        distance: np.ndarray, far: np.ndarray, kf_id: int,
+    ) -> np.ndarray:
+        """Append points (world positions, covariances); returns their ids (M,)."""
+        m = len(pos)
+        self._grow(m)
+        ids = np.arange(self.n, self.n + m)
+        self.pos[ids] = pos
+        self.info[ids] = np.linalg.inv(cov)
+        self.desc[ids] = desc
+        self.angle[ids] = angle
+        self.octave[ids] = octave
+        self.ref_distance[ids] = distance
+        self.n_visible[ids] = 1
+        self.n_found[ids] = 1
+        self.first_kf[ids] = kf_id
+        self.last_kf[ids] = kf_id
+        self.n_obs[ids] = 1
+        self.far[ids] = far
+        self.alive[ids] = True
+        self.n += m
+        return ids
+
+    def fuse(self, ids: np.ndarray, pos: np.ndarray, cov: np.ndarray) -> None:
+        """Fuse new position measurements (world, m) with covariances into points `ids` (information form)."""
+        info_new = np.linalg.inv(cov)
+        info_sum = self.info[ids] + info_new
+        rhs = np.einsum("nij,nj->ni", self.info[ids], self.pos[ids]) + np.einsum("nij,nj->ni", info_new, pos)
+        self.pos[ids] = np.linalg.solve(info_sum, rhs[..., None])[..., 0]
+        self.info[ids] = info_sum
+
+    def covariance(self, ids: np.ndarray) -> np.ndarray:
+        """Position covariances (M, 3, 3) in m^2 of points `ids`."""
+        return np.linalg.inv(self.info[ids])
+
+    def local_ids(self, newest_kf: int, window: int) -> np.ndarray:
+        """Ids of live points observed by one of the last `window` keyframes."""
+        sl = slice(0, self.n)
+        return np.flatnonzero(self.alive[sl] & (self.last_kf[sl] > newest_kf - window))
+
+    def cull(self, newest_kf: int, min_found_ratio: float, after_keyframes: int) -> int:
+        """Kill points found in too few of the frames that should have seen them, or seen by a single keyframe
+        long enough ago; returns how many were culled."""
+        sl = slice(0, self.n)
+        ratio = self.n_found[sl] / np.maximum(self.n_visible[sl], 1)
+        old = newest_kf - self.first_kf[sl] >= after_keyframes
+        bad = self.alive[sl] & old & ((ratio < min_found_ratio) | (self.n_obs[sl] < 2) & (newest_kf - self.first_kf[sl] >= 2 * after_keyframes))
+        self.alive[sl] &= ~bad
+        return int(bad.sum())
+
+
+@dataclass
+class KeyframeLog:
+    """All keyframes made so far (newest last) and the odometry edges joining consecutive ones."""
+
+    keyframes: list[Keyframe] = field(default_factory=list)
+    edges: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (i, j, Z_ij, info 6x6)

@@ -1,0 +1,161 @@
+"""Camera motion from 3-D map points and their stereo observations: PnP RANSAC, then a robust motion-only
+Gauss-Newton refinement of the stereo reprojection error (u_left, v, u_right) with the 6x6 Hessian kept.
+
+Tangent order [rotation, translation]; the pose T_w_c is perturbed on the right, T_w_c Exp(delta), so the
+Hessian is the information of the pose relative to the (fixed) map frame in that tangent.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vslam.frontend.params import MotionParams
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
+from vslam.geometry.so3 import hat
+
+CHI2_STEREO = 7.815  # chi-square 95 % quantile, 3 dof
+CHI2_MONO = 5.991  # 2 dof
+
+
+@dataclass
+class PoseEstimate:
+    """Refined pose T_w_c, Hessian (6x6, whitened, [rot, trans] tangent), inlier mask over the input points,
+    and the mean chi2 of the inliers."""
+
+    pose: np.ndarray
+    hessian: np.ndarray
+    inliers: np.ndarray
+    mean_chi2: float
+
+
+def pnp_ransac(
+    pos_w: np.ndarray, uv: np.ndarray, camera: StereoCamera, T_w_c_guess: np.ndarray, params: MotionParams
+) -> tuple[np.ndarray | None, np.ndarray]:
+    """PnP inside RANSAC (OpenCV) on world points (M, 3) and left pixels (M, 2): pose T_w_c (None on failure) and
+    inlier mask (M,). Seeded through cv2.setRNGSeed by the caller."""
+    inl = np.zeros(len(pos_w), bool)
+    if len(pos_w) < 6:
+        return None, inl
+    T_c_w = se3_inverse(T_w_c_guess)
+    rvec0, _ = cv2.Rodrigues(T_c_w[:3, :3])
+    ok, rvec, tvec, idx = cv2.solvePnPRansac(
+        pos_w.astype(np.float64), uv.astype(np.float64), camera.K, None,
+        rvec=rvec0.copy(), tvec=T_c_w[:3, 3].reshape(3, 1).copy(), useExtrinsicGuess=False,
+        iterationsCount=params.ransac_iterations, reprojectionError=params.ransac_reproj_px,
+        confidence=params.ransac_confidence, flags=cv2.SOLVEPNP_EPNP,
+    )
+    if not ok or idx is None:
+        return None, inl
+    inl[idx.ravel()] = True
+    R, _ = cv2.Rodrigues(rvec)
+    return se3_inverse(make_pose(R, tvec.ravel())), inl
+
+
+def stereo_projection(T_w_c: np.ndarray, pos_w: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, ...]:
+    """Predicted (u_left, v, u_right) px (M, 3) of world points (M, 3) at pose T_w_c, their Jacobians (M, 3, 3)
+    w.r.t. the camera-frame point, and the camera-frame points (M, 3)."""
+    T_c_w = se3_inverse(T_w_c)
+    X = pos_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    x, y, z = X[:, 0], X[:, 1], np.maximum(X[:, 2], 1e-6)
+    iz = 1.0 / z
+    fx, fy, bf = camera.fx, camera.fy, camera.bf
+    pred = np.stack([fx * x * iz + camera.cx, fy * y * iz + camera.cy, fx * x * iz + camera.cx - bf * iz], axis=1)
+    Jp = np.zeros((len(X), 3, 3))
+    Jp[:, 0, 0] = fx * iz
+    Jp[:, 0, 2] = -fx * x * iz * iz
+    Jp[:, 1, 1] = fy * iz
+    Jp[:, 1, 2] = -fy * y * iz * iz
+    Jp[:, 2, 0] = fx * iz
+    Jp[:, 2, 2] = -(fx * x - bf) * iz * iz
+    return pred, Jp, X
+
+
+def stereo_residuals(
+    T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, camera: StereoCamera
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals meas - predicted (M, 3) of (u_left, v, u_right) px (nan measurements give 0), Jacobians (M, 3, 6)
+    of the prediction w.r.t. the right perturbation [rot, trans] of T_w_c, point Jacobians (M, 3, 3) and
+    camera-frame points (M, 3)."""
+    pred, Jp, X = stereo_projection(T_w_c, pos_w, camera)
+    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ]
+    JX = np.concatenate([hat(X), -np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2)
+    return np.nan_to_num(meas - pred), Jp @ JX, Jp, X
+
+
+def whitening(
+    sigma_px: np.ndarray, stereo: np.ndarray, Jp: np.ndarray, point_cov_c: np.ndarray | None
+) -> np.ndarray:
+    """Square-root information matrices W (M, 3, 3), W^T W = S^-1, of the (u_l, v, u_r) residuals: pixel noise
+    sigma_px (M,), plus the map point's camera-frame covariance (M, 3, 3) projected by Jp (M, 3, 3); u_r gets no
+    weight where `stereo` is False (mono or far observation)."""
+    S = np.eye(3)[None] * (sigma_px**2)[:, None, None]
+    if point_cov_c is not None:
+        S = S + Jp @ point_cov_c @ np.swapaxes(Jp, 1, 2)
+    S[~stereo, 2, :] = 0.0
+    S[~stereo, :, 2] = 0.0
+    S[~stereo, 2, 2] = 1.0
+    info = np.linalg.inv(S)
+    info[~stereo, 2, :] = 0.0
+    info[~stereo, :, 2] = 0.0
+    # Cholesky of the information (with a unit placeholder for a dropped u_r row, zeroed again below).
+    info[~stereo, 2, 2] = 1.0
+    W = np.swapaxes(np.linalg.cholesky(info), 1, 2)
+    W[~stereo, 2, :] = 0.0
+    return W
+
+
+def refine_pose(
+    T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, stereo: np.ndarray, sigma_px: np.ndarray,
+    camera: StereoCamera, params: MotionParams, point_cov_w: np.ndarray | None = None,
+    initial_inliers: np.ndarray | None = None,
+) -> PoseEstimate:
+    """Motion-only refinement of T_w_c over points (M, 3) with measurements (M, 3) (u_l, v, u_r): Huber-weighted
+    Gauss-Newton, ORB-SLAM's rounds of chi2 outlier re-classification (the last round without the kernel),
+    stereo residuals where `stereo` (M,) is set and (u_l, v) only elsewhere; map-point covariances (world,
+    M x 3 x 3) widen the residual noise when given."""
+    m = len(pos_w)
+    inl = np.ones(m, bool) if initial_inliers is None else initial_inliers.copy()
+    dims = np.where(stereo, 3, 2)
+    chi2_thr = np.where(stereo, CHI2_STEREO, CHI2_MONO)
+    huber = np.where(stereo, params.huber_stereo, params.huber_mono)
+    T = T_w_c.copy()
+    chi2 = np.zeros(m)
+    W = np.zeros((m, 3, 3))
+    for rnd in range(params.refine_rounds):
+        robust = rnd < params.refine_rounds - 1
+        for it in range(params.refine_iterations):
+            r, J, Jp, X = stereo_residuals(T, pos_w, meas, camera)
+            if it == 0:
+                cov_c = None
+                if point_cov_w is not None:
+                    R_cw = T[:3, :3].T
+                    cov_c = R_cw @ point_cov_w @ R_cw.T
+                W = whitening(sigma_px, stereo, Jp, cov_c)
+            rw = np.einsum("nij,nj->ni", W, r)
+            Jw = W @ J
+            e = np.sqrt(np.sum(rw * rw, axis=1))
+            w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
+            if inl.sum() < 3:
+                break
+            H = np.einsum("n,nki,nkj->ij", w, Jw, Jw)
+            g = np.einsum("n,nki,nk->i", w, Jw, rw)
+            try:
+                delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            T = T @ se3_exp(delta)
+            if np.linalg.norm(delta) < 1e-9:
+                break
+        r, _, _, X = stereo_residuals(T, pos_w, meas, camera)
+        rw = np.einsum("nij,nj->ni", W, r)
+        chi2 = np.sum(rw * rw, axis=1)
+        inl = (chi2 <= chi2_thr) & (X[:, 2] > 0)
+    r, J, _, _ = stereo_residuals(T, pos_w, meas, camera)
+    Jw = W @ J
+    H = np.einsum("nki,nkj->ij", Jw[inl], Jw[inl])
+    mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")
+    return PoseEstimate(T, H, inl, mean_chi2)

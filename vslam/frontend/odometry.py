@@ -1,0 +1,242 @@
+"""The per-frame stereo front-end: features, stereo depth, map-point tracking, PnP RANSAC, refinement, keyframes."""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vslam.frontend.features import Features, OrbExtractor
+from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.frontend.motion import PoseEstimate, pnp_ransac, refine_pose
+from vslam.frontend.params import FrontendParams
+from vslam.frontend.stereo_matching import StereoDepth, match_stereo
+from vslam.frontend.tracking import match_brute_force, match_by_projection, project_points
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse, se3_log
+
+STAGES = ("orb", "stereo", "track", "ransac", "refine", "map")
+
+
+@dataclass
+class FrameResult:
+    """Outcome of one frame: pose T_w_c, status ('init', 'ok' or 'lost'), match counts, keyframe flag, the
+    refinement Hessian (6x6, [rot, trans]) and per-stage times in milliseconds."""
+
+    index: int
+    pose: np.ndarray
+    status: str
+    n_features: int = 0
+    n_stereo: int = 0
+    n_matches: int = 0
+    n_inliers: int = 0
+    search: str = ""
+    is_keyframe: bool = False
+    hessian: np.ndarray | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class _Timer:
+    """Accumulates elapsed milliseconds per stage name."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {s: 0.0 for s in STAGES}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.ms[stage] += (now - self._t) * 1e3
+        self._t = now
+
+
+class StereoOdometry:
+    """Stereo visual odometry against a local map of keyframe points; call `process` once per stereo pair."""
+
+    def __init__(self, camera: StereoCamera, params: FrontendParams | None = None):
+        self.camera = camera
+        self.params = params or FrontendParams()
+        self.extractor = OrbExtractor(self.params.features)
+        self.scales = self.extractor.scales
+        self.points = MapPoints()
+        self.log = KeyframeLog()
+        self.pose = np.eye(4)  # last T_w_c
+        self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
+        self.frames_since_kf = 0
+        self.n_lost = 0
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        cv2.setRNGSeed(int(self.params.seed))
+
+    # ---------------------------------------------------------------- per frame
+    def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images)."""
+        timer = _Timer()
+        # The right image is extracted in a worker thread: OpenCV releases the GIL, so both cores work.
+        fut = self._pool.submit(self.extractor.extract, right)
+        feats = self.extractor.extract(left)
+        feats_r = fut.result()
+        timer.lap("orb")
+        depth = match_stereo(feats, feats_r, left, right, self.camera, self.params.stereo, self.scales)
+        timer.lap("stereo")
+        if not self.log.keyframes:
+            res = FrameResult(index, self.pose.copy(), "init", len(feats), int(depth.valid.sum()))
+            self._make_keyframe(index, self.pose, feats, depth, np.zeros(0, np.int64), np.zeros(0, np.int64), None)
+            res.is_keyframe = True
+            timer.lap("map")
+            res.timings = timer.ms
+            return res
+
+        T_pred = self.pose @ self.velocity
+        ids, feat_idx, search = self._associate(T_pred, feats, timer)
+        res = FrameResult(index, T_pred, "ok", len(feats), int(depth.valid.sum()), len(ids), search=search)
+
+        est = self._estimate_motion(T_pred, ids, feat_idx, feats, depth, timer)
+        mp = self.params.motion
+        if est is None or est.inliers.sum() < mp.min_inliers:
+            res.status = "lost"
+            res.n_inliers = 0 if est is None else int(est.inliers.sum())
+            pose = T_pred
+            inl_ids, inl_feat = np.zeros(0, np.int64), np.zeros(0, np.int64)
+            self.n_lost += 1
+        else:
+            res.n_inliers = int(est.inliers.sum())
+            res.hessian = est.hessian
+            pose = est.pose
+            inl_ids, inl_feat = ids[est.inliers], feat_idx[est.inliers]
+        res.pose = pose
+
+        # Map bookkeeping: found counters, keyframe decision, new points, culling.
+        self.points.n_found[inl_ids] += 1
+        self.frames_since_kf += 1
+        if self._need_keyframe(pose, len(inl_ids), res.status):
+            self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
+            res.is_keyframe = True
+        timer.lap("map")
+
+        self.velocity = se3_inverse(self.pose) @ pose
+        self.pose = pose
+        res.timings = timer.ms
+        return res
+
+    # ---------------------------------------------------------------- association
+    def _associate(self, T_pred: np.ndarray, feats: Features, timer: _Timer) -> tuple[np.ndarray, np.ndarray, str]:
+        """Map-point ids and feature indices matched in the new image, and which search found them."""
+        tp, fp = self.params.tracking, self.params.features
+        pts = self.points
+        local = pts.local_ids(self.log.keyframes[-1].id, self.params.map.local_keyframes)
+        proj = project_points(pts.pos[local], T_pred, self.camera, pts.ref_distance[local], pts.octave[local],
+                              fp.scale_factor, fp.n_levels)
+        vis = local[proj.in_view]
+        pts.n_visible[vis] += 1
+        uv, octv = proj.uv[proj.in_view], proj.octave[proj.in_view]
+        tree = cKDTree(feats.uv) if len(feats) else None
+        rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.search_radius,
+                                       self.scales, tp, tree)
+        search = "narrow"
+        if len(rows) < tp.min_matches_narrow:
+            rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.wide_radius,
+                                           self.scales, tp, tree, k=32)
+            search = "wide"
+            if len(rows) < tp.min_matches_wide:
+                rows, fi = match_brute_force(pts.desc[local], feats, tp)
+                timer.lap("track")
+                return local[rows], fi, "brute"
+        timer.lap("track")
+        return vis[rows], fi, search
+
+    # ---------------------------------------------------------------- motion
+    def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Stereo measurements (M, 3), stereo flags (M,) and pixel sigmas (M,) of features `fi`."""
+        meas = np.column_stack([feats.uv[fi], depth.u_right[fi]])
+        stereo = depth.valid[fi] & ~depth.far[fi]
+        if self.params.motion.far_translation_weight > 0:
+            stereo = depth.valid[fi]
+        sigma = self.params.motion.pixel_sigma * self.scales[feats.octave[fi]]
+        return meas, stereo, sigma
+
+    def _estimate_motion(
+        self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
+        timer: _Timer,
+    ) -> PoseEstimate | None:
+        """PnP RANSAC on the matches, then the robust stereo refinement; None when RANSAC fails."""
+        mp = self.params.motion
+        pos = self.points.pos[ids]
+        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp)
+        timer.lap("ransac")
+        if T0 is None or inl.sum() < mp.min_inliers:
+            timer.lap("refine")
+            return None
+        meas, stereo, sigma = self._measurements(feats, depth, fi)
+        est = refine_pose(T0, pos, meas, stereo, sigma, self.camera, mp, self.points.covariance(ids), inl)
+        timer.lap("refine")
+        return est
+
+    # ---------------------------------------------------------------- keyframes
+    def _need_keyframe(self, pose: np.ndarray, n_tracked: int, status: str) -> bool:
+        """ORB-SLAM-like keyframe rule: few tracked points relative to the reference keyframe, many frames or
+        large motion since it, or a lost frame (to re-seed the map)."""
+        mp = self.params.map
+        ref = self.log.keyframes[-1]
+        rel = se3_inverse(ref.pose) @ pose
+        xi = se3_log(rel)
+        return (
+            status == "lost"
+            or self.frames_since_kf >= mp.keyframe_max_frames
+            or n_tracked < mp.keyframe_tracked_ratio * ref.n_tracked
+            or n_tracked < mp.keyframe_min_tracked
+            or np.linalg.norm(rel[:3, 3]) > mp.keyframe_translation
+            or np.degrees(np.linalg.norm(xi[:3])) > mp.keyframe_rotation_deg
+        )
+
+    def _make_keyframe(
+        self, index: int, pose: np.ndarray, feats: Features, depth: StereoDepth, ids: np.ndarray, fi: np.ndarray,
+        hessian: np.ndarray | None,
+    ) -> None:
+        """Insert a keyframe: update tracked points, fuse their new stereo positions, add new points, cull."""
+        mp, pts = self.params.map, self.points
+        kf_id = len(self.log.keyframes)
+        point_ids = np.full(len(feats), -1, np.int64)
+        point_ids[fi] = ids
+        R, t = pose[:3, :3], pose[:3, 3]
+        sig_px = self.params.motion.pixel_sigma * self.scales[feats.octave]
+        # Tracked points: new observation, descriptor/angle/scale of the newest view.
+        if len(ids):
+            pts.n_obs[ids] += 1
+            pts.last_kf[ids] = kf_id
+            pts.desc[ids] = feats.desc[fi]
+            pts.angle[ids] = feats.angle[fi]
+            pts.octave[ids] = feats.octave[fi]
+            X_c = (pts.pos[ids] - t) @ R
+            pts.ref_distance[ids] = np.linalg.norm(X_c, axis=1)
+            if mp.fuse_observations:
+                s = depth.valid[fi]
+                if s.any():
+                    f = fi[s]
+                    Xc, Cc = stereo_point_covariance(self.camera, feats.uv[f], depth.disparity[f], sig_px[f],
+                                                     np.full(len(f), self.params.stereo.disparity_sigma_px))
+                    pts.fuse(ids[s], Xc @ R.T + t, R @ Cc @ R.T)
+        # New points from stereo features not yet in the map, closest first.
+        new = np.flatnonzero(depth.valid & (point_ids < 0))
+        new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
+        if len(new):
+            Xc, Cc = stereo_point_covariance(self.camera, feats.uv[new], depth.disparity[new], sig_px[new],
+                                             np.full(len(new), self.params.stereo.disparity_sigma_px))
+            new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],
+                              np.linalg.norm(Xc, axis=1), depth.far[new], kf_id)
+            point_ids[new] = new_ids
+        kf = Keyframe(kf_id, index, pose.copy(), feats, depth, point_ids, n_tracked=int((point_ids >= 0).sum()))
+        if self.log.keyframes:
+            prev = self.log.keyframes[-1]
+            Z = se3_inverse(prev.pose) @ pose
+            info = hessian if hessian is not None else np.eye(6) * 1e-6
+            self.log.edges.append((prev.id, kf_id, Z, info))
+        self.log.keyframes.append(kf)
+        pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
+        self.frames_since_kf = 0
+
+    def close(self) -> None:
+        """Stop the worker thread."""
+        self._pool.shutdown(wait=True)

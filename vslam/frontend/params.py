@@ -1,0 +1,96 @@
+"""Typed parameters of the stereo front-end (pixels, metres, degrees as named); defaults tuned on KITTI."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class FeatureParams:
+    """ORB extraction with grid bucketing."""
+
+    n_features: int = 2000  # kept per image after bucketing
+    pool_factor: float = 2.0  # ORB detects pool_factor * n_features candidates before bucketing
+    scale_factor: float = 1.2
+    n_levels: int = 8
+    fast_threshold: int = 20  # strong corners, preferred in every cell
+    fast_threshold_low: int = 7  # accepted only where a cell has too few strong corners
+    cell_size: int = 48  # grid cell edge in pixels (level-0)
+    edge_threshold: int = 19
+    patch_size: int = 31
+
+
+@dataclass
+class StereoParams:
+    """Row-band descriptor matching between the rectified left and right images, sub-pixel disparity."""
+
+    row_tolerance: float = 2.0  # +-rows (times the octave scale) a right candidate may sit from the left row
+    min_depth: float = 0.3  # metres; gives the largest disparity searched
+    max_disparity_px: float = 0.0  # 0 -> fx * b / min_depth
+    min_disparity_px: float = 0.25  # smaller disparities are treated as "no depth"
+    max_hamming: int = 75
+    ratio: float = 0.85  # best / second-best Hamming distance among the row band (uniqueness)
+    max_octave_gap: int = 1
+    subpixel: str = "lk"  # "lk": 2-D Lucas-Kanade (robust to vertical misalignment) or "sad": 1-D SAD + parabola
+    subpixel_half_window: int = 5  # SAD patch is (2w+1)^2 at level 0
+    subpixel_search: int = 4  # +- pixels around the descriptor match
+    far_baselines: float = 40.0  # points beyond far_baselines * b are flagged far (rotation only)
+    disparity_sigma_px: float = 0.35  # 1-sigma disparity noise at level 0 (grows with the octave scale)
+
+
+@dataclass
+class TrackingParams:
+    """Projection-guided matching of map points into a new left image."""
+
+    search_radius: float = 12.0  # pixels at level 0 (times the octave scale) around the predicted projection
+    wide_radius: float = 40.0  # used when the narrow search finds too few matches
+    max_hamming: int = 80
+    ratio: float = 0.85
+    orientation_bins: int = 30
+    orientation_keep: int = 3  # keep matches in the 3 most common rotation bins (ORB-SLAM's check)
+    min_matches_narrow: int = 60  # below this the wide search runs
+    min_matches_wide: int = 30  # below this brute-force matching against the local map runs
+
+
+@dataclass
+class MotionParams:
+    """PnP RANSAC and the robust motion-only refinement of the stereo reprojection error."""
+
+    ransac_reproj_px: float = 2.5
+    ransac_iterations: int = 200
+    ransac_confidence: float = 0.999
+    min_inliers: int = 20  # fewer -> the frame is reported as lost and the motion model is used
+    pixel_sigma: float = 1.0  # 1-sigma keypoint noise at level 0 (grows with the octave scale)
+    huber_stereo: float = 2.796  # sqrt(7.815): chi2(3) 95 %
+    huber_mono: float = 2.448  # sqrt(5.991): chi2(2) 95 %
+    refine_rounds: int = 4  # outlier re-classification rounds (ORB-SLAM's scheme)
+    refine_iterations: int = 10  # Gauss-Newton iterations per round
+    far_translation_weight: float = 0.0  # weight of far points' depth (u_right) residual; 0 = rotation only
+
+
+@dataclass
+class MapParams:
+    """Keyframes, map points and the local map."""
+
+    local_keyframes: int = 10  # local map = points seen by the last N keyframes
+    keyframe_tracked_ratio: float = 0.9  # new keyframe when tracked < ratio * points of the reference keyframe
+    keyframe_max_frames: int = 5  # ... or after this many frames
+    keyframe_min_tracked: int = 150  # ... or when fewer map points are tracked
+    keyframe_translation: float = 1.5  # metres since the last keyframe
+    keyframe_rotation_deg: float = 5.0
+    max_new_points: int = 1500  # new map points per keyframe (closest first)
+    cull_min_found_ratio: float = 0.25  # cull points found in < 25 % of the frames they should have been seen in
+    cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
+    fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
+
+
+@dataclass
+class FrontendParams:
+    """All front-end parameters and the random seed (RANSAC)."""
+
+    features: FeatureParams = field(default_factory=FeatureParams)
+    stereo: StereoParams = field(default_factory=StereoParams)
+    tracking: TrackingParams = field(default_factory=TrackingParams)
+    motion: MotionParams = field(default_factory=MotionParams)
+    map: MapParams = field(default_factory=MapParams)
+    seed: int = 0

@@ -1,0 +1,180 @@
+"""Stereo correspondences on a rectified pair: row-band ORB matching, SAD + parabola sub-pixel disparity, depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from vslam.frontend.features import Features, hamming
+from vslam.frontend.params import StereoParams
+from vslam.geometry.camera import StereoCamera
+
+NO_MATCH_DISTANCE = 1 << 16
+
+
+@dataclass
+class StereoDepth:
+    """Per left feature (N,): right-image column u_right (px, nan without a match), disparity (px), depth z (m,
+    inf without a match), 1-sigma depth (m), `valid` (has a depth) and `far` (beyond far_baselines: rotation only)."""
+
+    u_right: np.ndarray
+    disparity: np.ndarray
+    depth: np.ndarray
+    depth_sigma: np.ndarray
+    valid: np.ndarray
+    far: np.ndarray
+
+
+def band_candidates(v_query: np.ndarray, half_band: np.ndarray, v_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Train indices (N, K) whose row lies within +-half_band of each query row, and their validity mask (N, K)."""
+    order = np.argsort(v_train, kind="stable")
+    v_sorted = v_train[order]
+    lo = np.searchsorted(v_sorted, v_query - half_band, side="left")
+    hi = np.searchsorted(v_sorted, v_query + half_band, side="right")
+    k = int(max(1, (hi - lo).max(initial=1)))
+    slots = lo[:, None] + np.arange(k)[None, :]
+    ok = slots < hi[:, None]
+    return order[np.minimum(slots, len(order) - 1)], ok
+
+
+def best_two(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Column of the smallest entry per row, that entry, and the second smallest (N,)."""
+    j = np.argmin(dist, axis=1)
+    rows = np.arange(len(dist))
+    best = dist[rows, j]
+    masked = dist.copy()
+    masked[rows, j] = NO_MATCH_DISTANCE
+    return j, best, masked.min(axis=1, initial=NO_MATCH_DISTANCE)
+
+
+def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Boolean mask keeping, for every train index used more than once, only its smallest-distance pair."""
+    order = np.lexsort((dist, train_idx))
+    keep_sorted = np.ones(len(order), bool)
+    keep_sorted[1:] = train_idx[order][1:] != train_idx[order][:-1]
+    keep = np.zeros(len(order), bool)
+    keep[order] = keep_sorted
+    return keep
+
+
+def subpixel_right_column(
+    left_img: np.ndarray, right_img: np.ndarray, u_left: np.ndarray, v: np.ndarray, u_right: np.ndarray,
+    half_window: int, search: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Refined right columns (N,) px by zero-mean SAD over a (2w+1)^2 level-0 patch and a parabola through the
+    best three offsets; also the left columns the patch was centred on (N,) and a success mask (N,)."""
+    h, w_img = left_img.shape
+    w, L = half_window, search
+    ul0 = np.rint(u_left).astype(np.int64)
+    v0 = np.rint(v).astype(np.int64)
+    ur0 = np.rint(u_right).astype(np.int64)
+    inside = (
+        (v0 - w >= 0) & (v0 + w < h) & (ul0 - w >= 0) & (ul0 + w < w_img) & (ur0 - w - L >= 0) & (ur0 + w + L < w_img)
+    )
+    refined = np.full(len(u_left), np.nan)
+    ok = np.zeros(len(u_left), bool)
+    idx = np.flatnonzero(inside)
+    if len(idx) == 0:
+        return refined, ul0.astype(np.float64), ok
+    dy = np.arange(-w, w + 1)
+    rows = (v0[idx, None] + dy)[:, :, None]
+    left = left_img[rows, (ul0[idx, None] + dy)[:, None, :]].astype(np.float32)
+    strip = right_img[rows, (ur0[idx, None] + np.arange(-w - L, w + L + 1))[:, None, :]].astype(np.float32)
+    left -= left.mean(axis=(1, 2), keepdims=True)
+    n_off = 2 * L + 1
+    sad = np.empty((len(idx), n_off), np.float32)
+    size = 2 * w + 1
+    for o in range(n_off):  # loop over offsets (9), not over features
+        patch = strip[:, :, o : o + size]
+        sad[:, o] = np.abs(left - (patch - patch.mean(axis=(1, 2), keepdims=True))).sum(axis=(1, 2))
+    j = np.argmin(sad, axis=1)
+    interior = (j > 0) & (j < n_off - 1)
+    jc = np.clip(j, 1, n_off - 2)
+    r = np.arange(len(idx))
+    s_m, s_0, s_p = sad[r, jc - 1], sad[r, jc], sad[r, jc + 1]
+    denom = 2.0 * (s_m + s_p - 2.0 * s_0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(denom > 0, (s_m - s_p) / denom, 0.0)
+    good = interior & (np.abs(delta) <= 1.0)
+    # Matches whose best SAD is far above the typical one are patch-level mismatches.
+    if good.any():
+        good &= s_0 <= 2.1 * np.median(s_0[good])
+    refined[idx] = ur0[idx] + (jc - L) + delta
+    ok[idx] = good
+    return refined, ul0.astype(np.float64), ok
+
+
+def lk_right_position(
+    left_img: np.ndarray, right_img: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, half_window: int,
+    max_shift: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel right-image positions (N, 2) by Lucas-Kanade (OpenCV) from the descriptor match, free in both u
+    and v so that a residual vertical rectification error does not bias the disparity on slanted edges; also a
+    success mask (N,) (converged, moved at most max_shift px from the start)."""
+    if len(uv_left) == 0:
+        return uv_right.copy(), np.zeros(0, bool)
+    p0 = uv_left.astype(np.float32).reshape(-1, 1, 2)
+    p1 = uv_right.astype(np.float32).reshape(-1, 1, 2).copy()
+    size = 2 * half_window + 1
+    p1, status, _ = cv2.calcOpticalFlowPyrLK(
+        left_img, right_img, p0, p1, winSize=(size, size), maxLevel=1,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    p1 = p1.reshape(-1, 2).astype(np.float64)
+    ok = (status.ravel() == 1) & (np.linalg.norm(p1 - uv_right, axis=1) <= max_shift)
+    return p1, ok
+
+
+def match_stereo(
+    left: Features, right: Features, left_img: np.ndarray, right_img: np.ndarray,
+    camera: StereoCamera, params: StereoParams, scales: np.ndarray,
+) -> StereoDepth:
+    """Depth of each left feature from its right-image match along the (rectified) row band."""
+    n = len(left)
+    u_right = np.full(n, np.nan)
+    disparity = np.full(n, np.nan)
+    if n == 0 or len(right) == 0:
+        return _depth_from(u_right, disparity, camera, params)
+    max_d = params.max_disparity_px or camera.bf / params.min_depth
+    cand, ok = band_candidates(left.uv[:, 1], params.row_tolerance * scales[left.octave], right.uv[:, 1])
+    d = left.uv[:, 0:1] - right.uv[cand, 0]
+    ok &= (d >= 0.0) & (d <= max_d)
+    ok &= np.abs(right.octave[cand] - left.octave[:, None]) <= params.max_octave_gap
+    dist = np.where(ok, hamming(left.desc[:, None, :], right.desc[cand]), NO_MATCH_DISTANCE)
+    j, best, second = best_two(dist)
+    q = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
+    t = cand[q, j[q]]
+    keep = unique_train(q, t, best[q])
+    q, t = q[keep], t[keep]
+    if params.subpixel == "lk":
+        # Start LK at the left row: the right keypoint's own row is quantised at its octave.
+        start = np.column_stack([right.uv[t, 0], left.uv[q, 1]])
+        pr, good = lk_right_position(left_img, right_img, left.uv[q], start, params.subpixel_half_window,
+                                     params.subpixel_search)
+        disp = left.uv[q, 0] - pr[:, 0]
+        good &= np.abs(pr[:, 1] - left.uv[q, 1]) <= params.row_tolerance
+    else:
+        ur, ul0, good = subpixel_right_column(
+            left_img, right_img, left.uv[q, 0], left.uv[q, 1], right.uv[t, 0],
+            params.subpixel_half_window, params.subpixel_search,
+        )
+        disp = ul0 - ur
+    good &= (disp >= params.min_disparity_px) & (disp <= max_d)
+    q = q[good]
+    disparity[q] = disp[good]
+    # The measurement keeps the disparity; the right column is expressed at the keypoint's own left column.
+    u_right[q] = left.uv[q, 0] - disp[good]
+    return _depth_from(u_right, disparity, camera, params)
+
+
+def _depth_from(u_right: np.ndarray, disparity: np.ndarray, camera: StereoCamera, params: StereoParams) -> StereoDepth:
+    valid = np.isfinite(disparity)
+    depth = np.full(len(disparity), np.inf)
+    depth[valid] = camera.bf / disparity[valid]
+    sigma = np.full(len(disparity), np.inf)
+    # First-order propagation of disparity noise: dz = z^2 / (f b) dd.
+    sigma[valid] = depth[valid] ** 2 / camera.bf * params.disparity_sigma_px
+    far = valid & (depth > params.far_baselines * camera.baseline)
+    return StereoDepth(u_right, disparity, depth, sigma, valid, far)

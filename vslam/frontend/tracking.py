@@ -1,0 +1,104 @@
+"""Data association of map points with the features of a new left image: projection-guided or brute force."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vslam.frontend.features import Features, hamming
+from vslam.frontend.params import TrackingParams
+from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, best_two, unique_train
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse
+
+
+@dataclass
+class Projection:
+    """Map points seen from a pose: which of the given ids are in view (mask), their pixels (M, 2), camera-frame
+    depths (M,) and predicted pyramid octave (M,)."""
+
+    in_view: np.ndarray
+    uv: np.ndarray
+    depth: np.ndarray
+    octave: np.ndarray
+
+
+def project_points(
+    pos_w: np.ndarray, T_w_c: np.ndarray, camera: StereoCamera, ref_distance: np.ndarray, ref_octave: np.ndarray,
+    scale_factor: float, n_levels: int, margin: float = 0.0,
+) -> Projection:
+    """Project world points (M, 3) into the left image at pose T_w_c; in_view requires z > 0.1 m and the pixel
+    inside the image; the octave is predicted from the distance ratio to the reference observation."""
+    T_c_w = se3_inverse(T_w_c)
+    X = pos_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    z = X[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = camera.project(X)
+    in_view = (
+        (z > 0.1) & (uv[:, 0] >= -margin) & (uv[:, 0] < camera.width + margin)
+        & (uv[:, 1] >= -margin) & (uv[:, 1] < camera.height + margin)
+    )
+    dist = np.linalg.norm(X, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        octave = ref_octave + np.log(np.maximum(ref_distance, 1e-6) / np.maximum(dist, 1e-6)) / np.log(scale_factor)
+    octave = np.clip(np.rint(np.nan_to_num(octave)), 0, n_levels - 1).astype(np.int32)
+    return Projection(in_view, uv, z, octave)
+
+
+def orientation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int, keep: int) -> np.ndarray:
+    """Mask of matches whose keypoint-angle change (degrees) falls in one of the `keep` most common histogram bins."""
+    if len(angle_a) == 0:
+        return np.zeros(0, bool)
+    rot = np.mod(angle_b - angle_a, 360.0)
+    b = np.minimum((rot * bins / 360.0).astype(np.int64), bins - 1)
+    counts = np.bincount(b, minlength=bins)
+    top = np.argsort(-counts, kind="stable")[:keep]
+    # As in ORB-SLAM: a secondary bin must hold at least a tenth of the main bin to count.
+    top = top[counts[top] >= 0.1 * counts[top[0]]]
+    return np.isin(b, top)
+
+
+def match_by_projection(
+    uv_pred: np.ndarray, octave_pred: np.ndarray, desc: np.ndarray, angle: np.ndarray, features: Features,
+    radius: float, scales: np.ndarray, params: TrackingParams, tree: cKDTree | None = None, k: int = 12,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (point row (P,), feature index (P,)): for each predicted pixel, the feature within radius * scale of
+    the predicted octave with the closest descriptor, passing the Hamming threshold, the ratio test, octave
+    consistency (+-1), one point per feature, and orientation consistency."""
+    if len(uv_pred) == 0 or len(features) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    tree = tree or cKDTree(features.uv)
+    r = radius * scales[octave_pred]
+    k = min(k, len(features))
+    dist_px, cand = tree.query(uv_pred, k=k, distance_upper_bound=float(r.max()), p=np.inf)
+    cand = np.asarray(cand).reshape(len(uv_pred), k)
+    dist_px = np.asarray(dist_px).reshape(len(uv_pred), k)
+    ok = dist_px <= r[:, None]
+    cand = np.where(ok, cand, 0)
+    ok &= np.abs(features.octave[cand] - octave_pred[:, None]) <= 1
+    dist = np.where(ok, hamming(desc[:, None, :], features.desc[cand]), NO_MATCH_DISTANCE)
+    j, best, second = best_two(dist)
+    rows = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
+    feat = cand[rows, j[rows]]
+    keep = unique_train(rows, feat, best[rows])
+    rows, feat = rows[keep], feat[keep]
+    keep = orientation_consistent(angle[rows], features.angle[feat], params.orientation_bins, params.orientation_keep)
+    return rows[keep], feat[keep]
+
+
+def match_brute_force(desc: np.ndarray, features: Features, params: TrackingParams) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (point row, feature index) by descriptor alone (OpenCV brute force, k=2, ratio test, one-to-one)."""
+    if len(desc) < 2 or len(features) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    knn = matcher.knnMatch(desc, features.desc, k=2)
+    arr = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance) for m in knn if len(m) == 2])
+    if len(arr) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    good = (arr[:, 2] <= params.max_hamming) & (arr[:, 2] < params.ratio * arr[:, 3])
+    rows, feat, d = arr[good, 0].astype(np.int64), arr[good, 1].astype(np.int64), arr[good, 2]
+    keep = unique_train(rows, feat, d)
+    return rows[keep], feat[keep]
