@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
 import time
 from pathlib import Path
 
@@ -84,12 +85,14 @@ def main() -> None:
         ("RPE translation, 1 frame", lambda: best_time(ours_rpe(1, "frames"), args.repeats),
          lambda: best_time(evo_rpe(1, Unit.frames), args.repeats)),
     ]
-    print(f"KITTI 00, ORB-SLAM2 vs ground truth ({len(gt)} poses), best of {args.repeats}")
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"KITTI 00, ORB-SLAM2 vs ground truth ({len(gt)} poses), best of {args.repeats}; load average {load}")
     print(f"{'metric':28s} {'ours (ms)':>10s} {'evo (ms)':>10s} {'ours/evo':>9s}  rmse ours / evo")
     for name, ours, theirs in cases:
         t_ours, v_ours = ours()
         t_evo, v_evo = theirs()
-        print(f"{name:28s} {1e3 * t_ours:10.2f} {1e3 * t_evo:10.2f} {t_ours / t_evo:9.3f}  {v_ours:.12g} / {v_evo:.12g}")
+        ratio = t_ours / t_evo
+        print(f"{name:28s} {1e3 * t_ours:10.2f} {1e3 * t_evo:10.2f} {ratio:9.3f}  {v_ours:.12g} / {v_evo:.12g}")
     t_full, _ = best_time(lambda: evaluate(gt, est, delta=10, delta_unit="m", kitti=True), args.repeats)
     print(f"full evaluate() (APE trans+rot, RPE 10 m trans+rot, KITTI metric): {1e3 * t_full:.2f} ms")
 

@@ -52,7 +52,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--width", type=int, default=640, help="image width in pixels")
     p.add_argument("--height", type=int, default=200, help="image height in pixels")
     p.add_argument("--seed", type=int, default=0, help="seed of the world's textures and of the image noise")
-    p.add_argument("--noise", type=float, default=1.0, help="Gaussian image noise, grey levels (std)")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="Gaussian image noise, grey levels (std); 0 keeps the PNGs small enough to commit")
     p.add_argument("--overlap", type=float, default=12.0, help="metres driven past the start to close the loop")
     p.add_argument("--supersample", type=int, default=1, help="rays per pixel along each axis (anti-aliasing)")
     p.add_argument("--sequence", default="00", help="sequence name under OUT/sequences/")

@@ -11,14 +11,14 @@ import pytest
 import yaml
 
 from conftest import ROOT, data_path
-from vslam.calibration.boards import Board, detect_board, parse_board_size
+from vslam.calibration.boards import Board, Detection, detect_board, parse_board_size
 from vslam.calibration.calib_file import (
     read_calib_yaml,
     read_kitti_cam_to_cam,
     read_kitti_calib_txt,
     write_calib_yaml,
 )
-from vslam.calibration.rig import calibrate_rig, detect_pairs
+from vslam.calibration.rig import detect_pairs
 from vslam.calibration.stereo import calibrate_stereo, outlier_threshold, rectified_vertical_errors
 from vslam.cli import main as cli_main
 from vslam.errors import VslamError
@@ -84,17 +84,24 @@ def test_agrees_with_owner_extrinsics(chess_run: Path, chess_dir: Path) -> None:
     calib = read_calib_yaml(chess_run / "calib.yaml")
     assert _angle_deg(calib.R @ R_ref.T) < 0.5
     assert _vec_angle_deg(calib.T, T_ref) < 1.0
+    # Intrinsics agree with the owner's too (they used another distortion model and one shared focal length).
+    fs = cv2.FileStorage(str(chess_dir / "intrinsics.yml"), cv2.FILE_STORAGE_READ)
+    for K, key in ((calib.K1, "M1"), (calib.K2, "M2")):
+        K_ref = fs.getNode(key).mat()
+        assert K[0, 0] == pytest.approx(K_ref[0, 0], rel=0.01) and K[1, 1] == pytest.approx(K_ref[1, 1], rel=0.01)
+        assert np.abs(K[:2, 2] - K_ref[:2, 2]).max() < 3.0
+    fs.release()
     # The owner's T is in its own board units; with 23.9 mm squares |T| comes out near the 92 mm it implies.
     assert abs(calib.baseline_m - np.linalg.norm(T_ref) * SQUARE_M / 23.9) < 0.002
 
 
-def test_baseline_scales_with_square(chess_dir: Path, chess_run: Path, tmp_path: Path) -> None:
+def test_baseline_scales_with_square(chess_detections, chess_run: Path) -> None:
     base = read_calib_yaml(chess_run / "calib.yaml")
-    result, rep = calibrate_rig(str(chess_dir / "left*.jpg"), str(chess_dir / "right*.jpg"), Board(9, 6, 0.05),
-                                tmp_path, progress=False)
+    det = chess_detections
+    result = calibrate_stereo(Board(9, 6, 0.05), det.left, det.right, det.image_size)
     assert result.calibration.baseline_m / base.baseline_m == pytest.approx(0.05 / SQUARE_M, rel=1e-4)
     np.testing.assert_allclose(result.calibration.K1, base.K1, rtol=1e-4)
-    assert rep["rms_px"] == pytest.approx(base.rms_px, abs=1e-3)
+    assert result.calibration.rms_px == pytest.approx(base.rms_px, abs=1e-3)
 
 
 def test_calib_yaml_contract(chess_run: Path) -> None:
@@ -160,6 +167,17 @@ def test_drop_worst_and_refine(chess_detections) -> None:
     # More free parameters from the same start can only lower the stereo error.
     assert refined.calibration.rms_px <= base.calibration.rms_px + 1e-6
     assert _angle_deg(refined.calibration.R @ base.calibration.R.T) < 0.5
+
+
+def test_corner_order_flip_is_undone(chess_detections) -> None:
+    """A right detection listed in the opposite corner order (a 180-degree ambiguity) gives the same calibration."""
+    det = chess_detections
+    board = Board(9, 6, SQUARE_M)
+    base = calibrate_stereo(board, det.left, det.right, det.image_size)
+    flipped = [Detection(d.corners[::-1].copy(), d.ids) if k % 3 == 0 else d for k, d in enumerate(det.right)]
+    again = calibrate_stereo(board, det.left, flipped, det.image_size)
+    np.testing.assert_allclose(again.calibration.T, base.calibration.T, atol=1e-6)
+    assert again.calibration.rms_px == pytest.approx(base.calibration.rms_px, rel=1e-5)
 
 
 def test_folder_loader_reads_calib_yaml(chess_detections, chess_dir: Path, tmp_path: Path) -> None:
@@ -265,8 +283,10 @@ def test_error_no_images(tmp_path: Path) -> None:
 def test_error_counts_differ(tmp_path: Path) -> None:
     for name in ("left1.png", "left2.png", "right1.png"):
         cv2.imwrite(str(tmp_path / name), np.full((48, 64), 128, np.uint8))
-    with pytest.raises(VslamError, match="matches 2 images .* matches 1"):
-        _run("--left", str(tmp_path / "left*.png"), "--right", str(tmp_path / "right*.png"), "--board", "9x6",
+    # --left as the file list an unquoted glob expands to, --right as a quoted glob.
+    with pytest.raises(VslamError, match="--left matches 2 images .* --right matches 1"):
+        _run("--left", str(tmp_path / "left1.png"), str(tmp_path / "left2.png"), "--right",
+             str(tmp_path / "right*.png"), "--board", "9x6",
              "--square", "0.02", "-o", str(tmp_path / "out"))
 
 
@@ -295,7 +315,7 @@ def test_error_too_few_boards_names_images(tmp_path: Path, chess_dir: Path) -> N
 def test_error_wrong_board_size_suggests_detected(chess_dir: Path, tmp_path: Path) -> None:
     # The user counted squares (10x7) instead of inner corners (9x6).
     with pytest.raises(VslamError, match=r"use --board 9x6"):
-        _run("--left", str(chess_dir / "left0[1-4].jpg"), "--right", str(chess_dir / "right0[1-4].jpg"),
+        _run("--left", str(chess_dir / "left0[2-4].jpg"), "--right", str(chess_dir / "right0[2-4].jpg"),
              "--board", "10x7", "--square", "0.02", "--quiet", "-o", str(tmp_path / "out"))
 
 
@@ -349,3 +369,24 @@ def test_kitti_example_rectifies_raw_images() -> None:
     good = (np.abs(dy) < 3) & (a[:, 0] - b[:, 0] > 0)
     assert good.sum() > 200
     assert abs(np.median(dy[good])) < 0.3
+
+
+def test_make_board_images_are_detected(tmp_path: Path) -> None:
+    """calib/make_board.py boards are found by the detector at the size they were made for."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_board", ROOT / "calib" / "make_board.py")
+    mb = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mb)
+    assert mb.main(["chessboard", "--board", "8x5", "--square", "0.02", "--dpi", "50", "-o",
+                    str(tmp_path / "c.png")]) == 0
+    chess = Board(8, 5, 0.02)
+    img = cv2.imread(str(tmp_path / "c.png"), cv2.IMREAD_GRAYSCALE)
+    det = detect_board(img, chess)
+    assert det is not None and len(det) == 40
+    # Inner corners sit on the square grid of the image: one square = round(0.02 m at 50 dpi) = 39 px.
+    assert np.diff(np.sort(np.unique(np.round(det.corners[:, 0]))))[0] == pytest.approx(39, abs=1)
+    charuco = Board(5, 7, 0.03, charuco=True, marker_m=0.022, dictionary="DICT_5X5_50")
+    img = mb.board_image(charuco, 60)
+    det = detect_board(img, charuco)
+    assert det is not None and len(det) == 24

@@ -104,6 +104,18 @@ def test_kitti_metric_matches_devkit(kitti00):
     assert weighted == pytest.approx(k["t_err_percent"], rel=1e-5)
 
 
+@pytest.mark.parametrize(
+    "name,t_err,r_err",
+    [("KITTI_00_ORB.txt", 0.0069973371, 4.421829e-05), ("KITTI_00_SPTAM.txt", 0.0148696555, 9.73420028e-05)],
+)
+def test_kitti_metric_matches_compiled_devkit_code(kitti00, name, t_err, r_err):
+    # Means printed with %.9g by the devkit's calcSequenceErrors + saveStats (C float types kept), re-typed in C++
+    # and compiled with g++ -O2 for this check: the per-segment errors agreed bit for bit.
+    summary, _ = kitti_metric(kitti00["KITTI_00_gt.txt"].poses, kitti00[name].poses)
+    assert summary["t_err"] == pytest.approx(t_err, rel=1e-7)
+    assert summary["r_err_rad_per_m"] == pytest.approx(r_err, rel=1e-6)
+
+
 def test_kitti_metric_segments_follow_devkit_rules(kitti00):
     gt = kitti00["KITTI_00_gt.txt"]
     _, seg = kitti_metric(gt.poses, kitti00["KITTI_00_ORB.txt"].poses)
@@ -138,6 +150,23 @@ def test_kitti_metric_too_short_ground_truth_is_a_clear_error(kitti00):
     with pytest.raises(VslamError, match="KITTI metric needs more than 100 m"):
         evaluate(gt, gt, kitti=True)
     assert "kitti" not in evaluate(gt, gt)  # automatic: omitted on short paths
+
+
+PEER_APE = [  # README "Peers on the real clips": evo_ape kitti GT EST -a [-s], translation RMSE to 3 decimals
+    ("kitti_raw/ground_truth/2011_09_26_drive_0001_sync.txt", "libviso2_kitti_raw_0001.kitti.txt", "se3", 0.281),
+    ("kitti_raw/ground_truth/2011_09_26_drive_0001_sync.txt", "orbslam3_kitti_raw_0001.kitti.txt", "se3", 0.049),
+    ("kitti_odometry/poses/S2.txt", "libviso2_kitti_S2.kitti.txt", "se3", 1.118),
+    ("kitti_odometry/poses/S2.txt", "orbslam3_kitti_S2.kitti.txt", "se3", 0.897),
+    ("kitti_odometry/poses/S2.txt", "libviso2_kitti_S2.kitti.txt", "sim3", 0.246),
+    ("kitti_odometry/poses/S2.txt", "orbslam3_kitti_S2.kitti.txt", "sim3", 0.067),
+]
+
+
+@pytest.mark.parametrize("gt_rel,est_name,align,rmse", PEER_APE)
+def test_ape_of_peers_on_real_clips_matches_readme(gt_rel, est_name, align, rmse):
+    gt = read_trajectory(data_path(*gt_rel.split("/")), "kitti")
+    est = read_trajectory(data_path("peers", est_name), "kitti")
+    assert evaluate(gt, est, align=align)["ape"]["rmse"] == pytest.approx(rmse, abs=5e-4)
 
 
 # ---------------------------------------------------------------- against evo's Python API

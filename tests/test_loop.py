@@ -9,7 +9,8 @@ from vslam.errors import VslamError
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.hamming import hamming_distance, pairwise_hamming
-from vslam.loop.verification import KeyframeFeatures, reprojection_terms, verify_relative_pose
+from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
+from vslam.loop.verification import KeyframeFeatures, verify_relative_pose
 
 CAM = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.53716, width=1241, height=376)
 
@@ -102,35 +103,60 @@ def test_database_scores_equal_dbow2_l1_formula():
 # ---------------------------------------------------------------- verification Jacobians
 
 
-def test_reprojection_jacobian_matches_numeric():
+def test_two_view_jacobians_match_numeric():
     rng = np.random.default_rng(3)
     T = se3_exp(np.r_[rng.normal(scale=0.1, size=3), rng.normal(scale=1.0, size=3)])
-    P_i = np.c_[rng.uniform(-5, 5, (20, 2)), rng.uniform(8, 30, 20)]
-    P_j = np.c_[rng.uniform(-5, 5, (15, 2)), rng.uniform(8, 30, 15)]
-    uv_j, uv_i = rng.uniform(0, 500, (20, 2)), rng.uniform(0, 500, (15, 2))
-    r0, J, _ = reprojection_terms(T, P_i, uv_j, P_j, uv_i, CAM.K)
-    num = np.zeros_like(J)
+    Y = np.c_[rng.uniform(-5, 5, (20, 2)), rng.uniform(8, 30, 20)]
+    m_i, m_j = rng.uniform(0, 500, (20, 3)), rng.uniform(0, 500, (20, 3))
+    has_i, has_j = rng.random(20) < 0.7, rng.random(20) < 0.7
+    args = (m_i, has_i, m_j, has_j, CAM.K, CAM.baseline)
+    r_i, r_j, Ji_Y, Jj_d, Jj_Y, _ = residuals_and_jacobians(T, Y, *args)
     h = 1e-6
     for k in range(6):
         d = np.zeros(6)
         d[k] = h
-        rp, _, _ = reprojection_terms(T @ se3_exp(d), P_i, uv_j, P_j, uv_i, CAM.K)
-        rm, _, _ = reprojection_terms(T @ se3_exp(-d), P_i, uv_j, P_j, uv_i, CAM.K)
-        num[:, :, k] = (rp - rm) / (2 * h)
-    np.testing.assert_allclose(J, num, rtol=1e-5, atol=1e-4)
+        rp = residuals_and_jacobians(T @ se3_exp(d), Y, *args)[1]
+        rm = residuals_and_jacobians(T @ se3_exp(-d), Y, *args)[1]
+        np.testing.assert_allclose(Jj_d[:, :, k], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-4)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        pp, pm = residuals_and_jacobians(T, Y + d, *args), residuals_and_jacobians(T, Y - d, *args)
+        np.testing.assert_allclose(Ji_Y[:, :, k], (pp[0] - pm[0]) / (2 * h), rtol=1e-5, atol=1e-4)
+        np.testing.assert_allclose(Jj_Y[:, :, k], (pp[1] - pm[1]) / (2 * h), rtol=1e-5, atol=1e-4)
+    assert np.all(r_i[~has_i, 2] == 0) and np.all(r_j[~has_j, 2] == 0)  # no depth: no u_right residual
+
+
+def test_two_view_bundle_adjustment_recovers_exact_pose():
+    rng = np.random.default_rng(5)
+    T_true = se3_exp(np.r_[0.05, -0.1, 0.02, 0.8, -0.2, 3.0])
+    Y_true = np.c_[rng.uniform(-10, 10, (150, 2)), rng.uniform(5, 60, 150)]
+    m_i = CAM.project_stereo(Y_true)
+    m_j = CAM.project_stereo((Y_true - T_true[:3, 3]) @ T_true[:3, :3])
+    has_i, has_j = rng.random(150) < 0.6, rng.random(150) < 0.6
+    has_i |= ~has_j
+    start = T_true @ se3_exp(np.r_[0.01, 0.01, -0.01, 0.2, 0.1, -0.3])
+    Y0 = Y_true * rng.uniform(0.9, 1.1, (150, 1))
+    T, Y, info = two_view_bundle_adjustment(start, Y0, m_i, has_i, m_j, has_j, CAM.K, CAM.baseline, iterations=20)
+    dt, dr = pose_error(T, T_true)
+    assert dt < 1e-6 and dr < 1e-5  # degrees; arccos-based angle resolves ~1e-6 deg near zero
+    np.testing.assert_allclose(Y, Y_true, atol=1e-5)
+    assert np.linalg.eigvalsh(info).min() > 0
 
 
 # ---------------------------------------------------------------- detector on synthetic keyframes
 
 
-def _observe(rng, points_w, desc, T_w_c, px_noise=0.3, disp_noise=0.2, bit_flips=3, no_depth=0.2):
-    """Keyframe arrays (uv, descriptors, points_c) of world points seen from T_w_c with stereo noise."""
+def _observe(rng, points_w, desc, T_w_c, px_noise=0.3, right_px_noise=0.3, bit_flips=3, no_depth=0.2):
+    """Keyframe arrays (uv, descriptors, points_c) of world points seen from T_w_c: independent Gaussian pixel noise
+    on u, v (left) and u_right, triangulated by disparity; `no_depth` of the points lose their depth."""
     p_c = (se3_inverse(T_w_c) @ np.c_[points_w, np.ones(len(points_w))].T).T[:, :3]
     uv = CAM.project(p_c)
     vis = (p_c[:, 2] > 1) & (uv[:, 0] > 0) & (uv[:, 0] < CAM.width) & (uv[:, 1] > 0) & (uv[:, 1] < CAM.height)
     n = int(vis.sum())
-    uv = uv[vis] + rng.normal(scale=px_noise, size=(n, 2))
-    disparity = CAM.bf / p_c[vis, 2] + rng.normal(scale=disp_noise, size=n)
+    noise = rng.normal(scale=px_noise, size=(n, 2))
+    uv = uv[vis] + noise
+    disparity = CAM.bf / p_c[vis, 2] + noise[:, 0] - rng.normal(scale=right_px_noise, size=n)
     pts = CAM.backproject(uv, CAM.bf / disparity)
     pts[rng.random(n) < no_depth] = np.nan
     bits = np.unpackbits(desc[vis], axis=1)
@@ -163,6 +189,7 @@ def test_synthetic_revisit_recovers_relative_pose():
     loops, T_gt = _synthetic_run(revisit=True)
     assert [(c.i, c.j) for c in loops] == [(0, 7)]
     dt, dr = pose_error(loops[0].T_ij, T_gt)
+    print(f"synthetic loop: {dt * 100:.3f} cm, {dr:.4f} deg, {loops[0].inliers} inliers, score {loops[0].score:.2f}")
     assert dt < 0.01 and dr < 0.1, (dt, dr)
     assert loops[0].inliers >= 100
     info = loops[0].information
@@ -182,14 +209,15 @@ def test_information_matches_monte_carlo_spread():
     errs, infos = [], []
     for trial in range(16):
         r = np.random.default_rng(100 + trial)
-        # Exact 3-D points in the candidate, 1 px noise in the query image: the noise model the information assumes.
-        cand = KeyframeFeatures(0, *_observe(r, points_w, desc, np.eye(4), 0.0, 0.0, 0, 0.0))
-        query = KeyframeFeatures(1, *_observe(r, points_w, desc, Xq, 1.0, 0.0, 0, 1.0))
-        rel = verify_relative_pose(query, cand, CAM.K, min_inliers=40, reprojection_px=4.0, pixel_sigma=1.0)
+        # 1 px noise on u, v and u_right in both keyframes: the noise model the information assumes.
+        cand = KeyframeFeatures(0, *_observe(r, points_w, desc, np.eye(4), 1.0, 1.0, 0, 0.3))
+        query = KeyframeFeatures(1, *_observe(r, points_w, desc, Xq, 1.0, 1.0, 0, 0.3))
+        rel = verify_relative_pose(query, cand, CAM, reprojection_px=5.0, pixel_sigma=1.0)
         assert rel is not None
         errs.append(se3_log(se3_inverse(Xq) @ rel.T_ij))
         infos.append(rel.information)
     ratio = np.mean(np.square(errs), axis=0) / np.diag(np.linalg.inv(np.mean(infos, axis=0)))
+    print("variance ratio measured / predicted per axis:", np.round(ratio, 2))
     assert np.all((ratio > 0.3) & (ratio < 3.0)), ratio  # 16 draws: a variance estimate is good to about ±50 %
 
 

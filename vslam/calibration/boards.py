@@ -129,9 +129,10 @@ def find_chessboard(grey: np.ndarray, size: tuple[int, int], fast: bool = False)
 
 def find_charuco(grey: np.ndarray, board: Board) -> Detection | None:
     """ChArUco corners and ids found in a uint8 grey image (refined by OpenCV), or None when too few are seen."""
-    detector = cv2.aruco.CharucoDetector(board.charuco_board())
-    corners, ids, _, _ = detector.detectBoard(grey)
-    if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
+    cb = board.charuco_board()
+    corners, ids, _, _ = cv2.aruco.CharucoDetector(cb).detectBoard(grey)
+    # Corners along one line give no homography: calibrateCamera would fail on such a view.
+    if ids is None or len(ids) < MIN_CHARUCO_CORNERS or cb.checkCharucoCornersCollinear(ids):
         return None
     return Detection(np.asarray(corners, np.float32).reshape(-1, 2), np.asarray(ids, np.int32).ravel())
 

@@ -10,7 +10,6 @@ import numpy as np
 import yaml
 
 from vslam.errors import VslamError
-from vslam.geometry.camera import StereoCamera
 
 _HEADER = """\
 # Stereo calibration written by vslam.
@@ -61,14 +60,6 @@ def rectify(
         flags=cv2.CALIB_ZERO_DISPARITY, alpha=0,
     )
     return {"R1": R1, "R2": R2, "P1": P1, "P2": P2, "Q": Q}
-
-
-def rectified_camera(calib: StereoCalibration) -> StereoCamera:
-    """The rectified StereoCamera (left-camera intrinsics of P1, baseline in metres) of a calibration."""
-    w, h = calib.image_size
-    P1 = calib.P1
-    return StereoCamera(float(P1[0, 0]), float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]),
-                        calib.rectified_baseline_m, int(w), int(h))
 
 
 def _rows(a: np.ndarray) -> list:

@@ -10,32 +10,39 @@ import numpy as np
 
 from vslam.errors import VslamError
 
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
 
-def expand_glob(pattern: str, side: str) -> list[Path]:
-    """Files matching a shell glob (a folder means all images in it), sorted by name; VslamError when none."""
-    p = Path(pattern).expanduser()
-    if p.is_dir():
-        files = sorted(f for f in p.iterdir() if f.suffix.lower() in {".png", ".jpg", ".jpeg", ".bmp", ".tif",
-                                                                      ".tiff", ".pgm", ".ppm"})
-    else:
-        files = sorted(Path(f) for f in glob.glob(str(p)) if Path(f).is_file())
+
+def expand_glob(patterns: str | list[str], side: str) -> list[Path]:
+    """Files matching shell globs, file names or folders (all images in it), sorted by name; VslamError when none.
+
+    A list is accepted so that an unquoted glob the shell already expanded works as well as a quoted one.
+    """
+    patterns = [patterns] if isinstance(patterns, (str, Path)) else list(patterns)
+    files: set[Path] = set()
+    for pattern in patterns:
+        p = Path(pattern).expanduser()
+        if p.is_dir():
+            files.update(f for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+        else:
+            files.update(Path(f) for f in glob.glob(str(p)) if Path(f).is_file())
     if not files:
+        shown = " ".join(map(str, patterns))
         raise VslamError(
-            f"--{side} {pattern!r}: no images match; quote the pattern so the shell does not expand it, e.g. "
-            f"--{side} 'calib/{side}*.png'"
+            f"--{side} {shown!r}: no images match; check the path, e.g. --{side} 'calib/{side}*.png' or a folder"
         )
-    return files
+    return sorted(files)
 
 
-def pair_images(left_pattern: str, right_pattern: str) -> list[tuple[Path, Path]]:
+def pair_images(left_pattern: str | list[str], right_pattern: str | list[str]) -> list[tuple[Path, Path]]:
     """(left, right) image paths paired by sorted order of the two globs; VslamError if the counts differ."""
     left = expand_glob(left_pattern, "left")
     right = expand_glob(right_pattern, "right")
     if len(left) != len(right):
         raise VslamError(
-            f"--left {left_pattern!r} matches {len(left)} images but --right {right_pattern!r} matches "
-            f"{len(right)}; pairs are made by sorted order, so both globs must match the same number of images "
-            f"(first left {left[0].name}, first right {right[0].name})"
+            f"--left matches {len(left)} images ({left[0].parent}/{left[0].name} ...) but --right matches "
+            f"{len(right)} ({right[0].parent}/{right[0].name} ...); pairs are made by sorted order, so both must "
+            f"match the same number of images: remove the images without a partner"
         )
     overlap = set(left) & set(right)
     if overlap:

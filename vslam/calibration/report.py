@@ -1,4 +1,4 @@
-"""Calibration report: report.json (errors per view, flagged outliers, rectification check) and a rectified-pair image."""
+"""Calibration report: report.json (per-view errors, flagged outliers, rectification check), rectified-pair image."""
 
 from __future__ import annotations
 
@@ -110,7 +110,9 @@ def write_report_json(path: Path, report: dict) -> Path:
     return path
 
 
-def rectified_pair_image(calib: StereoCalibration, left: np.ndarray, right: np.ndarray, step_px: int = 32) -> np.ndarray:
+def rectified_pair_image(
+    calib: StereoCalibration, left: np.ndarray, right: np.ndarray, step_px: int = 32
+) -> np.ndarray:
     """Side-by-side BGR image of a rectified grey pair with horizontal lines every `step_px` rows (epipolar check)."""
     size = tuple(int(v) for v in calib.image_size)
     rect = []

@@ -16,8 +16,9 @@ from vslam.calibration.report import build_report, write_report_json, write_rect
 from vslam.calibration.stereo import MIN_PAIRS, StereoResult, calibrate_stereo
 from vslam.errors import VslamError
 
-# After this many leading pairs without a single board, check at once whether another board size is found.
-_PROBE_AFTER = 3
+# When the first pair shows no board, check at once whether a nearby board size is found (a wrong --board makes
+# every detection fail slowly, so telling the user early saves minutes on a large set).
+_PROBE_AFTER = 1
 _MAX_NAMES = 40
 
 
@@ -50,7 +51,9 @@ def _names(paths: list[Path]) -> str:
     return ", ".join(names[:_MAX_NAMES]) + more
 
 
-def detect_pairs(left_glob: str, right_glob: str, board: Board, progress: bool = True) -> PairDetections:
+def detect_pairs(
+    left_glob: str | list[str], right_glob: str | list[str], board: Board, progress: bool = True
+) -> PairDetections:
     """Find the board in every image pair of the two globs (paired by sorted order), checking the image sizes."""
     pairs = pair_images(left_glob, right_glob)
     left: list[Detection | None] = []
@@ -69,7 +72,7 @@ def detect_pairs(left_glob: str, right_glob: str, board: Board, progress: bool =
         if k + 1 == _PROBE_AFTER and all(d is None for d in left + right):
             hint = _size_hint(board, gl, lp) or _size_hint(board, gr, rp)
             if hint:
-                raise VslamError(f"{board.describe()}: not found in the first {_PROBE_AFTER} pairs" + hint)
+                raise VslamError(f"{board.describe()}: not found in {lp.name} nor {rp.name}" + hint)
     return PairDetections(pairs, left, right, size)
 
 
@@ -78,12 +81,13 @@ def check_enough(det: PairDetections, board: Board, min_pairs: int) -> None:
     both = sum(a is not None and b is not None for a, b in zip(det.left, det.right))
     if both >= min_pairs:
         return
+    if both == len(det.pairs):
+        raise VslamError(
+            f"only {len(det.pairs)} image pairs given (first {det.pairs[0][0]}); need at least {min_pairs}: take "
+            f"more pictures of the board (15-30 pairs, all over the image, tilted) or lower --min-pairs"
+        )
     failed = [p for (lp, rp), a, b in zip(det.pairs, det.left, det.right) for p, d in ((lp, a), (rp, b)) if d is None]
-    hint = ""
-    for (lp, rp), a, b in zip(det.pairs, det.left, det.right):
-        if a is None:
-            hint = _size_hint(board, read_grey(lp), lp)
-            break
+    hint = _size_hint(board, read_grey(failed[0]), failed[0])
     raise VslamError(
         f"{board.describe()}: found in both images of only {both} of {len(det.pairs)} pairs (need at least "
         f"{min_pairs}); not found in: {_names(failed)}{hint}. Check --board (inner corners for a chessboard), "
@@ -92,10 +96,10 @@ def check_enough(det: PairDetections, board: Board, min_pairs: int) -> None:
 
 
 def calibrate_rig(
-    left_glob: str, right_glob: str, board: Board, out_dir: Path, drop_worst: int = 0,
+    left_glob: str | list[str], right_glob: str | list[str], board: Board, out_dir: Path, drop_worst: int = 0,
     refine_intrinsics: bool = False, min_pairs: int = MIN_PAIRS, progress: bool = True,
 ) -> tuple[StereoResult, dict]:
-    """Calibrate and write OUT/calib.yaml, OUT/calib.txt, OUT/report.json, OUT/rectified_pair.png; returns the result and report."""
+    """Calibrate; write OUT/calib.yaml, calib.txt, report.json, rectified_pair.png; return the result and report."""
     det = detect_pairs(left_glob, right_glob, board, progress=progress)
     check_enough(det, board, min_pairs)
     result = calibrate_stereo(board, det.left, det.right, det.image_size, refine_intrinsics=refine_intrinsics,

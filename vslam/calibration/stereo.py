@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -38,18 +38,23 @@ class StereoResult:
     right_views: list[int]
     per_view_stereo_px: np.ndarray  # (len(used), 2): left/right RMS in the stereo solution
     rectified_vertical_error_px: np.ndarray  # (len(used),) mean |y_left - y_right| after rectification
-    rectified_errors_all_px: np.ndarray = field(default_factory=lambda: np.zeros(0))  # every corner, signed
+    rectified_errors_all_px: np.ndarray  # every common corner of the used pairs, signed, px
 
 
 def calibrate_camera(obj: list[np.ndarray], img: list[np.ndarray], image_size: tuple[int, int]) -> MonoResult:
     """Intrinsics of one camera from board views: object points (N_i, 3) metres and pixels (N_i, 2) per view."""
-    flags = 0
     if any(len(o) < 4 for o in obj):
         raise VslamError("a board view has fewer than 4 corners; cannot calibrate")
-    rms, K, D, _, _, _, _, per_view = cv2.calibrateCameraExtended(
-        [o.reshape(-1, 1, 3) for o in obj], [p.reshape(-1, 1, 2) for p in img], tuple(image_size), None, None,
-        flags=flags, criteria=_CRITERIA,
-    )
+    try:
+        rms, K, D, _, _, _, _, per_view = cv2.calibrateCameraExtended(
+            [o.reshape(-1, 1, 3) for o in obj], [p.reshape(-1, 1, 2) for p in img], tuple(image_size), None, None,
+            flags=0, criteria=_CRITERIA,
+        )
+    except cv2.error as exc:
+        raise VslamError(
+            f"camera calibration failed on {len(obj)} board views ({str(exc).strip().splitlines()[-1]}); "
+            "take more views with the board tilted in different directions"
+        ) from None
     return MonoResult(K, np.ravel(D)[:5].copy(), float(rms), np.ravel(per_view).astype(np.float64))
 
 
@@ -89,10 +94,16 @@ def _solve(
         pl.append(a.reshape(-1, 1, 2))
         pr.append(b.reshape(-1, 1, 2))
     flags = cv2.CALIB_USE_INTRINSIC_GUESS if refine_intrinsics else cv2.CALIB_FIX_INTRINSIC
-    out = cv2.stereoCalibrateExtended(
-        obj, pl, pr, mono_l.K.copy(), mono_l.D.copy(), mono_r.K.copy(), mono_r.D.copy(), tuple(image_size),
-        None, None, flags=flags, criteria=_CRITERIA,
-    )
+    try:
+        out = cv2.stereoCalibrateExtended(
+            obj, pl, pr, mono_l.K.copy(), mono_l.D.copy(), mono_r.K.copy(), mono_r.D.copy(), tuple(image_size),
+            None, None, flags=flags, criteria=_CRITERIA,
+        )
+    except cv2.error as exc:
+        raise VslamError(
+            f"stereo calibration failed on {len(obj)} pairs ({str(exc).strip().splitlines()[-1]}); check that the "
+            "left and right images of each pair were taken at the same instant"
+        ) from None
     rms, K1, D1, K2, D2, R, T = out[:7]
     per_view = np.asarray(out[-1], np.float64).reshape(-1, 2)
     D1, D2 = np.ravel(D1)[:5], np.ravel(D2)[:5]

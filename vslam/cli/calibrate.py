@@ -33,8 +33,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--left", required=True, metavar="GLOB", help="left-camera images, a quoted glob or a folder")
-    p.add_argument("--right", required=True, metavar="GLOB", help="right-camera images, a quoted glob or a folder")
+    p.add_argument("--left", required=True, nargs="+", metavar="GLOB",
+                   help="left-camera images: a quoted glob, a folder, or files (paired with --right by sorted name)")
+    p.add_argument("--right", required=True, nargs="+", metavar="GLOB",
+                   help="right-camera images: a quoted glob, a folder, or files")
     p.add_argument("--board", required=True, metavar="COLSxROWS",
                    help="chessboard: inner corners, e.g. 9x6; ChArUco: squares, e.g. 7x5")
     p.add_argument("--square", required=True, type=float, metavar="SIZE_M",
@@ -75,8 +77,8 @@ def main(args: argparse.Namespace) -> int:
         f"pairs used {rep['pairs_used']} (board in both images: {rep['pairs_detected']} of {rep['pairs_total']})\n"
         f"RMS reprojection error: left {rep['rms_left_px']:.3f} px, right {rep['rms_right_px']:.3f} px, "
         f"stereo {rep['rms_px']:.3f} px\n"
-        f"baseline {rep['baseline_m']:.5f} m; rectified vertical error mean {rep['rectified_vertical_error_mean_px']:.3f}"
-        f" px, max {rep['rectified_vertical_error_max_px']:.3f} px"
+        f"baseline {rep['baseline_m']:.5f} m; rectified vertical error mean "
+        f"{rep['rectified_vertical_error_mean_px']:.3f} px, max {rep['rectified_vertical_error_max_px']:.3f} px"
     )
     flagged = rep["outliers"]["stereo"]
     if flagged:

@@ -43,8 +43,9 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple
     mean_dst = dst.mean(axis=0)
     src_c = src - mean_src
     dst_c = dst - mean_dst
-    sigma_src = np.linalg.norm(src_c) ** 2 / n
-    cov = dst_c.T @ src_c / n
+    # einsum, not BLAS (dot/matmul): on a busy machine OpenBLAS threads can stall these small products for ms.
+    sigma_src = np.einsum("ni,ni->", src_c, src_c) / n
+    cov = np.einsum("ni,nj->ij", dst_c, src_c) / n
     u, d, vt = np.linalg.svd(cov)
     if np.count_nonzero(d > np.finfo(d.dtype).eps) < m - 1:
         raise VslamError(

@@ -71,7 +71,8 @@ def plot_ape_over_time(ev, plt):
     fig, ax = plt.subplots(figsize=(8, 3.6))
     ax.plot(x, ev.ape, color="tab:blue", lw=1.0, label="APE")
     rmse = float(np.sqrt(np.mean(ev.ape**2)))
-    for value, name, style in ((rmse, "rmse", "-"), (np.mean(ev.ape), "mean", "--"), (np.median(ev.ape), "median", ":")):
+    lines = ((rmse, "rmse", "-"), (np.mean(ev.ape), "mean", "--"), (np.median(ev.ape), "median", ":"))
+    for value, name, style in lines:
         ax.axhline(value, color="tab:red", ls=style, lw=1.0, label=f"{name} {value:.3f} m")
     ax.set_xlabel(label)
     ax.set_ylabel("APE (m)")
@@ -196,7 +197,8 @@ def _markdown(metrics: dict, images: dict[str, str], title: str) -> str:
     """report.md text; images maps plot name to its file name."""
     out = [f"# {title}", ""]
     out += [f"- {line}" for line in _context_lines(metrics)]
-    out += ["", "## Statistics", "", "| metric | " + " | ".join(STAT_NAMES) + " |", "|---" * (len(STAT_NAMES) + 1) + "|"]
+    out += ["", "## Statistics", "", "| metric | " + " | ".join(STAT_NAMES) + " |"]
+    out.append("|---" * (len(STAT_NAMES) + 1) + "|")
     for label, st in _stats_rows(metrics):
         out.append(f"| {label} | " + " | ".join(f"{st[k]:.6g}" for k in STAT_NAMES) + " |")
     if "kitti" in metrics:

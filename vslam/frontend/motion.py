@@ -141,14 +141,16 @@ def refine_pose(
             w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
             if inl.sum() < 3:
                 break
-            H = np.einsum("n,nki,nkj->ij", w, Jw, Jw)
-            g = np.einsum("n,nki,nk->i", w, Jw, rw)
+            Jf = Jw.reshape(-1, 6)
+            wf = np.repeat(w, 3)
+            H = Jf.T @ (wf[:, None] * Jf)
+            g = Jf.T @ (wf * rw.reshape(-1))
             try:
                 delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:
                 break
             T = T @ se3_exp(delta)
-            if np.linalg.norm(delta) < 1e-9:
+            if np.linalg.norm(delta) < 1e-7:  # 0.1 urad / 0.1 um: converged
                 break
         r, _, _, X = stereo_residuals(T, pos_w, meas, camera)
         rw = np.einsum("nij,nj->ni", W, r)
@@ -156,6 +158,7 @@ def refine_pose(
         inl = (chi2 <= chi2_thr) & (X[:, 2] > 0)
     r, J, _, _ = stereo_residuals(T, pos_w, meas, camera)
     Jw = W @ J
-    H = np.einsum("nki,nkj->ij", Jw[inl], Jw[inl])
+    Jf = Jw[inl].reshape(-1, 6)
+    H = Jf.T @ Jf
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")
     return PoseEstimate(T, H, inl, mean_chi2)

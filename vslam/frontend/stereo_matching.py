@@ -142,7 +142,10 @@ def match_stereo(
     d = left.uv[:, 0:1] - right.uv[cand, 0]
     ok &= (d >= 0.0) & (d <= max_d)
     ok &= np.abs(right.octave[cand] - left.octave[:, None]) <= params.max_octave_gap
-    dist = np.where(ok, hamming(left.desc[:, None, :], right.desc[cand]), NO_MATCH_DISTANCE)
+    # Hamming only on the admissible pairs (a fraction of the band), scattered back into the (N, K) table.
+    dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
+    qi, ki = np.nonzero(ok)
+    dist[qi, ki] = hamming(left.desc[qi], right.desc[cand[qi, ki]])
     j, best, second = best_two(dist)
     q = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
     t = cand[q, j[q]]

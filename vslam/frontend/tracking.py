@@ -79,7 +79,9 @@ def match_by_projection(
     ok = dist_px <= r[:, None]
     cand = np.where(ok, cand, 0)
     ok &= np.abs(features.octave[cand] - octave_pred[:, None]) <= 1
-    dist = np.where(ok, hamming(desc[:, None, :], features.desc[cand]), NO_MATCH_DISTANCE)
+    dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
+    qi, ki = np.nonzero(ok)
+    dist[qi, ki] = hamming(desc[qi], features.desc[cand[qi, ki]])
     j, best, second = best_two(dist)
     rows = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
     feat = cand[rows, j[rows]]

@@ -29,12 +29,11 @@ class LoopConfig:
     candidate_gap: int = 3
     ratio: float = 0.8  # Lowe's ratio test for descriptor matches
     max_hamming: int = 64  # bits; matches farther apart are rejected
-    min_inliers: int = 40  # PnP inliers (candidate 3-D points re-projecting in the query) to accept a loop
+    min_inliers: int = 40  # PnP inliers, and matches consistent after refinement, needed to accept a loop
     ransac_reprojection_px: float = 2.0
     ransac_iterations: int = 300
-    pixel_sigma: float = 1.0  # assumed keypoint noise, px: information = J^T W J / sigma^2
+    pixel_sigma: float = 1.0  # assumed noise of u, v and u_right in px: information = marginal Hessian / sigma^2
     max_translation: float = 10.0  # metres; a verified loop farther than this is implausible and rejected
-    two_way: bool = True  # also re-project query points into the candidate image in the refinement
     seed: int = 0
 
     @classmethod
@@ -55,7 +54,7 @@ class LoopConfig:
 @dataclass(frozen=True)
 class LoopConstraint:
     """A verified loop: i the older keyframe id, j the query, T_ij ≈ X_i^-1 X_j (4x4), information (6, 6) in
-    tangent order [rotation, translation], PnP inlier count and the normalised BoW score."""
+    tangent order [rotation, translation], matches consistent with it, and the normalised BoW score."""
 
     i: int
     j: int
@@ -65,26 +64,14 @@ class LoopConstraint:
     score: float
 
 
-def _intrinsics_from_points(uv: np.ndarray, points_c: np.ndarray) -> np.ndarray:
-    """3x3 K fitted by least squares to pixels (N, 2) and their camera points (N, 3): u = fx x/z + cx, v likewise."""
-    ok = np.isfinite(points_c).all(axis=1) & (points_c[:, 2] > 0)
-    if ok.sum() < 3:
-        raise VslamError("LoopDetector needs the camera (LoopDetector(config, camera)) or keyframes with depth")
-    x = points_c[ok, :2] / points_c[ok, 2:3]
-    K = np.eye(3)
-    for axis in (0, 1):
-        A = np.c_[x[:, axis], np.ones(ok.sum())]
-        (f, c), *_ = np.linalg.lstsq(A, uv[ok, axis], rcond=None)
-        K[axis, axis], K[axis, 2] = f, c
-    return K
-
-
 class LoopDetector:
     """Keyframe database that returns verified loop constraints for each new keyframe (see add_keyframe)."""
 
-    def __init__(self, config: LoopConfig | None = None, camera: StereoCamera | None = None) -> None:
-        self.config = config or LoopConfig()
-        self.K = None if camera is None else camera.K
+    def __init__(self, config: LoopConfig, camera: StereoCamera) -> None:
+        if not isinstance(camera, StereoCamera):
+            raise VslamError("LoopDetector needs the rectified StereoCamera (intrinsics and baseline) of the sequence")
+        self.config = config
+        self.camera = camera
         self.vocabulary = None if self.config.vocabulary_path is None else BinaryVocabulary.load(self.config.vocabulary_path)
         self._keyframes: list[KeyframeFeatures] = []
         self._db: BowDatabase | None = None if self.vocabulary is None else BowDatabase(self.vocabulary.size)
@@ -105,8 +92,6 @@ class LoopDetector:
         kf = self._validated(kf_id, keypoints_uv, descriptors, points_c)
         self._keyframes.append(kf)
         self._ids.add(kf.kf_id)
-        if self.K is None:
-            self.K = _intrinsics_from_points(kf.keypoints_uv, kf.points_c)
         if self.vocabulary is None:
             if len(self._keyframes) < self.config.vocabulary_train_keyframes:
                 return []
@@ -167,10 +152,10 @@ class LoopDetector:
             chosen.append(int(c))
             cand = self._keyframes[c]
             rel = verify_relative_pose(
-                query, cand, self.K,
+                query, cand, self.camera,
                 ratio=cfg.ratio, max_hamming=cfg.max_hamming, min_inliers=cfg.min_inliers,
                 reprojection_px=cfg.ransac_reprojection_px, pixel_sigma=cfg.pixel_sigma,
-                max_translation=cfg.max_translation, ransac_iterations=cfg.ransac_iterations, two_way=cfg.two_way,
+                max_translation=cfg.max_translation, ransac_iterations=cfg.ransac_iterations,
             )
             if rel is not None:
                 loops.append(LoopConstraint(cand.kf_id, query.kf_id, rel.T_ij, rel.information, rel.inliers, float(eta[c])))

@@ -71,4 +71,6 @@ def drive_loop(
 
 def relative_to_first(poses: np.ndarray) -> np.ndarray:
     """Poses (N, 4, 4) re-expressed in the frame of the first one (KITTI ground truth: first pose identity)."""
-    return se3_inverse(poses[0])[None] @ poses
+    rel = se3_inverse(poses[0])[None] @ poses
+    rel[0] = np.eye(4)  # exactly, not up to round-off
+    return rel

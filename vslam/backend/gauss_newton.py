@@ -1,0 +1,223 @@
+"""Gauss-Newton on pose graphs with IRLS robust kernels and Levenberg-Marquardt damping as the fallback.
+
+Cost (GTSAM's convention): F(X) = Σ_ij w_ij loss(e_ij^T Ω_ij e_ij), loss(s) = s/2 without a kernel, with
+e_ij = Log(Z_ij^-1 X_i^-1 X_j). Each iteration linearises all edges at once (analytic Jacobians, `residuals`),
+assembles the sparse normal equations (`linear_system`), solves them, and updates on the manifold X ⊞ d = X Exp(d).
+A step that raises the cost switches the solver to Levenberg-Marquardt: the step is recomputed with damping
+λ diag(H), λ grows x10 per rejection and shrinks /10 per accepted step.
+Stops when the relative cost decrease < relative_tolerance, or the absolute decrease < absolute_tolerance
+(both as GTSAM's NonlinearOptimizerParams), or the step norm < step_tolerance, or after max_iterations.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vslam.backend.graph import PoseGraph
+from vslam.backend.kernels import KernelSpec, RobustKernel, edge_losses_and_weights, resolve_kernels
+from vslam.backend.linear_system import NormalEquations
+from vslam.backend.residuals import Group, between_errors_and_jacobians
+
+
+@dataclass(frozen=True)
+class IterationLog:
+    """One optimiser iteration: cost after it, step norm (tangent units), LM damping (0 for GN), wall time (s)."""
+
+    iteration: int
+    cost: float
+    step_norm: float
+    damping: float
+    seconds: float
+    rejected_steps: int = 0
+
+
+@dataclass
+class OptimizationResult:
+    """Optimised poses (N, d, d) in node order with costs (GTSAM convention), iteration log and timing."""
+
+    poses: np.ndarray
+    node_ids: list[int]
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    converged: bool
+    stop_reason: str
+    solve_seconds: float
+    solver: str
+    log: list[IterationLog] = field(default_factory=list)
+
+    def to_graph(self, graph: PoseGraph) -> PoseGraph:
+        """A copy of `graph` carrying the optimised poses."""
+        return graph.with_poses(self.poses)
+
+    def summary(self) -> dict:
+        """JSON-ready summary: initial_cost, final_cost, iterations, solve_seconds, converged, stop_reason."""
+        return {
+            "initial_cost": float(self.initial_cost),
+            "final_cost": float(self.final_cost),
+            "iterations": int(self.iterations),
+            "solve_seconds": float(self.solve_seconds),
+            "converged": bool(self.converged),
+            "stop_reason": self.stop_reason,
+            "solver": self.solver,
+        }
+
+
+class PoseGraphProblem:
+    """Everything fixed during an optimisation: group, inverse measurements, information, kernels, sparse pattern."""
+
+    def __init__(self, graph: PoseGraph, kernel: KernelSpec = None) -> None:
+        e = graph.edges()
+        self.graph = graph
+        self.group = Group(graph.dim)
+        self.k = graph.tangent_dim
+        self.i, self.j = e.i, e.j
+        self.Z_inv = self.group.inverse(e.measurements)
+        self.information = e.information
+        self.is_loop = e.is_loop
+        self.fixed = graph.fixed_mask
+        self.kernels = resolve_kernels(kernel)
+        self.robust = any(k is not None for k in self.kernels.values())
+        self.system = NormalEquations(graph.num_nodes, self.k, self.i, self.j, self.fixed)
+
+    def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
+        e = self.group.log(self.Z_inv @ (self.group.inverse(poses[self.i]) @ poses[self.j]))
+        s = np.einsum("ea,eab,eb->e", e, self.information, e)
+        return e, s
+
+    def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Per-edge robust losses and IRLS weights (E,), times fixed edge weights (GNC) when given."""
+        if self.robust:
+            loss, w = edge_losses_and_weights(s, self.is_loop, self.kernels)
+        else:
+            loss, w = 0.5 * s, None
+        if edge_weights is not None:
+            loss = loss * edge_weights
+            w = edge_weights if w is None else w * edge_weights
+        return loss, w
+
+    def cost(self, poses: np.ndarray, edge_weights: np.ndarray | None = None) -> float:
+        """Total cost F(X) at poses (N, d, d)."""
+        _, s = self.squared_errors(poses)
+        return float(np.sum(self.losses_and_weights(s, edge_weights)[0]))
+
+    def linearize(
+        self, poses: np.ndarray, edge_weights: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
+        e, Ji, Jj = between_errors_and_jacobians(self.group, poses, self.i, self.j, self.Z_inv)
+        omega = self.information
+        if self.robust or edge_weights is not None:
+            s = np.einsum("ea,eab,eb->e", e, omega, e)
+            _, w = self.losses_and_weights(s, edge_weights)
+            omega = omega * w[:, None, None]
+        J = np.concatenate([Ji, Jj], axis=2)  # (E, k, 2k)
+        OJ = omega @ J
+        H_blocks = np.swapaxes(J, 1, 2) @ OJ  # (E, 2k, 2k)
+        g_blocks = np.einsum("eka,ek->ea", OJ, e)  # (E, 2k)
+        return self.system.assemble(H_blocks, g_blocks)
+
+    def retract(self, poses: np.ndarray, step: np.ndarray) -> np.ndarray:
+        """Poses with free nodes moved by step (free, k) on the manifold, X ⊞ d = X Exp(d)."""
+        out = poses.copy()
+        free = self.system.free_nodes
+        out[free] = self.group.retract(poses[free], step)
+        return out
+
+
+def graph_cost(graph: PoseGraph, kernel: KernelSpec = None) -> float:
+    """Cost of a graph at its current poses, GTSAM's convention (0.5 Σ e^T Ω e without a kernel)."""
+    return PoseGraphProblem(graph, kernel).cost(graph.poses)
+
+
+def optimize(
+    graph: PoseGraph,
+    solver: str = "gn",
+    kernel: KernelSpec = None,
+    max_iterations: int = 100,
+    relative_tolerance: float = 1e-5,
+    absolute_tolerance: float = 1e-5,
+    step_tolerance: float = 1e-10,
+    initial_damping: float = 1e-5,
+    edge_weights: np.ndarray | None = None,
+    problem: PoseGraphProblem | None = None,
+    initial_poses: np.ndarray | None = None,
+    verbose: bool = False,
+) -> OptimizationResult:
+    """Optimise the poses of `graph` (left unchanged) by Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').
+
+    edge_weights (E,) scale each edge's cost (GNC); problem reuses a prebuilt PoseGraphProblem of this graph;
+    initial_poses (N, d, d) replaces the graph's poses as the starting point.
+    """
+    if solver not in ("gn", "lm"):
+        raise ValueError(f"solver must be 'gn' or 'lm', got {solver!r}")
+    start = time.perf_counter()
+    problem = problem if problem is not None else PoseGraphProblem(graph, kernel)
+    poses = (graph.poses if initial_poses is None else np.asarray(initial_poses, dtype=np.float64)).copy()
+    cost = problem.cost(poses, edge_weights)
+    initial_cost = cost
+    damping = initial_damping if solver == "lm" else 0.0
+    log: list[IterationLog] = []
+    converged, reason = False, "max_iterations"
+    if verbose:
+        print(f"{'iter':>4} {'cost':>16} {'step':>10} {'lambda':>8} {'time_s':>8}")
+        print(f"{0:>4} {cost:>16.9g} {'':>10} {'':>8} {0.0:>8.3f}")
+    iteration = 0
+    if problem.system.n == 0 or len(problem.i) == 0:
+        converged, reason = True, "nothing to optimise"
+    while not converged and iteration < max_iterations:
+        iteration += 1
+        data, grad = problem.linearize(poses, edge_weights)
+        rejected = 0
+        while True:
+            try:
+                step = problem.system.solve(data, grad, damping)
+                new_poses = problem.retract(poses, step)
+                new_cost = problem.cost(new_poses, edge_weights)
+            except np.linalg.LinAlgError:
+                new_cost = np.inf
+            if np.isfinite(new_cost) and new_cost <= cost:
+                break
+            # The step raised the cost: fall back to (more) Levenberg-Marquardt damping.
+            rejected += 1
+            damping = initial_damping if damping == 0.0 else damping * 10.0
+            if damping > 1e10:
+                break
+        if damping > 1e10:
+            converged, reason = True, "no cost decrease even with strong damping (local minimum)"
+            iteration -= 1
+            break
+        step_norm = float(np.linalg.norm(step))
+        decrease = cost - new_cost
+        poses, old_cost, cost = new_poses, cost, new_cost
+        log.append(IterationLog(iteration, cost, step_norm, damping, time.perf_counter() - start, rejected))
+        if verbose:
+            print(f"{iteration:>4} {cost:>16.9g} {step_norm:>10.3e} {damping:>8.1e} {log[-1].seconds:>8.3f}")
+        if damping > 0.0:
+            damping = max(damping / 10.0, 1e-12)
+        if decrease <= relative_tolerance * old_cost:
+            converged, reason = True, "relative cost decrease below tolerance"
+        elif decrease <= absolute_tolerance:
+            converged, reason = True, "absolute cost decrease below tolerance"
+        elif step_norm <= step_tolerance:
+            converged, reason = True, "step norm below tolerance"
+    solver_used = solver if not any(entry.damping > 0 for entry in log) or solver == "lm" else "gn+lm"
+    return OptimizationResult(
+        poses=poses,
+        node_ids=graph.node_ids,
+        initial_cost=initial_cost,
+        final_cost=cost,
+        iterations=iteration,
+        converged=converged,
+        stop_reason=reason,
+        solve_seconds=time.perf_counter() - start,
+        solver=solver_used,
+        log=log,
+    )
+
+
+__all__ = ["IterationLog", "OptimizationResult", "PoseGraphProblem", "RobustKernel", "graph_cost", "optimize"]

@@ -1,0 +1,69 @@
+"""`vslam run SEQUENCE -o OUT`: stereo visual odometry over a sequence, trajectories and keyframe graph on disk."""
+
+from __future__ import annotations
+
+import argparse
+
+FORMAT_CHOICES = ("kitti_odometry", "kitti_raw", "euroc", "folder")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register `vslam run`."""
+    p = subparsers.add_parser(
+        "run",
+        help="run the stereo SLAM front-end on a sequence",
+        description="Run the stereo front-end (ORB features, stereo matching, map-point tracking, PnP RANSAC, "
+        "robust stereo refinement, keyframes) over SEQUENCE and write into OUT: trajectory.kitti.txt and "
+        "trajectory.tum (one pose T_w_c per frame, written as it goes), keyframes.g2o (keyframe poses and odometry "
+        "edges with information from the refinement Hessian), timing.json (median/mean ms per frame and per stage), "
+        "config.yaml (the full configuration used), summary.json (frames, keyframes, frames reported lost), and, "
+        "when ground truth exists, metrics.json, metrics_sim3.json and a report from the evaluator.",
+    )
+    p.add_argument("sequence", metavar="SEQUENCE", help="sequence folder (KITTI odometry/raw drive, EuRoC, or a "
+                   "folder with left/, right/ and calib.yaml)")
+    p.add_argument("-o", "--output", metavar="OUT", required=True, help="output folder (created if missing)")
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="YAML file overriding the defaults (same layout as the config.yaml a run writes)")
+    p.add_argument("--format", choices=FORMAT_CHOICES, default=None, help="force the format instead of detecting it")
+    p.add_argument("--gt", metavar="FILE", default=None, help="ground-truth pose file (KITTI, TUM or EuRoC csv)")
+    p.add_argument("--max-frames", metavar="N", type=int, default=None, help="process only the first N frames")
+    p.add_argument("--no-loop", action="store_true", help="disable loop closure (recorded in config.yaml)")
+    p.add_argument("--seed", type=int, default=None, help="random seed for RANSAC (default from the config: 0)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the pipeline and print where the results are."""
+    from vslam.config import load_config
+    from vslam.datasets import open_sequence
+    from vslam.errors import VslamError
+    from vslam.pipeline import run_pipeline
+
+    overrides: dict = {"run": {}, "frontend": {}}
+    if args.max_frames is not None:
+        if args.max_frames < 1:
+            raise VslamError(f"--max-frames {args.max_frames}: give a positive number of frames")
+        overrides["run"]["max_frames"] = args.max_frames
+    if args.no_loop:
+        overrides["run"]["loop_closure"] = False
+    if args.no_progress:
+        overrides["run"]["progress"] = False
+    if args.seed is not None:
+        overrides["frontend"]["seed"] = args.seed
+    cfg = load_config(args.config, overrides)
+    seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
+    s = run_pipeline(seq, args.output, cfg)
+    print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
+          f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
+    if s.lost_frames:
+        print(f"lost frames (constant-velocity pose used): {s.lost_frames}")
+    if s.metrics is not None:
+        from vslam.pipeline import ape_rmse
+
+        print(f"APE translation RMSE: {ape_rmse(s.metrics):.4f} m (SE(3) aligned), "
+              f"{ape_rmse(s.metrics_sim3):.4f} m (Sim(3) aligned)")
+    print(f"results in {s.out_dir}/:")
+    for name in sorted(s.paths):
+        print(f"  {s.paths[name]}")
+    return 0

@@ -1,0 +1,195 @@
+"""The SLAM pipeline: one front-end call per frame over a sequence, per-stage timing, results written as it goes."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from vslam.config import Config, dump_config
+from vslam.datasets.base import Sequence
+from vslam.frontend.map import KeyframeLog
+from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
+from vslam.geometry.so3 import rotmat_to_quat
+from vslam.trajectory.core import Trajectory
+
+TIMED_STAGES = ("load",) + STAGES
+
+
+@dataclass
+class RunSummary:
+    """What a run produced: frame and keyframe counts, frames reported lost, speed, output paths, metrics."""
+
+    out_dir: Path
+    n_frames: int
+    n_keyframes: int
+    lost_frames: list[int]
+    median_ms: float
+    fps: float
+    paths: dict[str, Path] = field(default_factory=dict)
+    metrics: dict | None = None
+    metrics_sim3: dict | None = None
+    trajectory: Trajectory | None = None
+
+
+class TrajectoryWriter:
+    """Appends one pose a line to trajectory.kitti.txt and trajectory.tum, flushed, so an interruption loses nothing."""
+
+    def __init__(self, out_dir: Path):
+        self.kitti_path = out_dir / "trajectory.kitti.txt"
+        self.tum_path = out_dir / "trajectory.tum"
+        self._kitti = open(self.kitti_path, "w")
+        self._tum = open(self.tum_path, "w")
+
+    def append(self, timestamp: float, T_w_c: np.ndarray) -> None:
+        """Write pose T_w_c (4x4) at `timestamp` seconds in both formats."""
+        self._kitti.write(" ".join(f"{v:.17g}" for v in T_w_c[:3, :].ravel()) + "\n")
+        q = rotmat_to_quat(T_w_c[:3, :3])
+        row = np.concatenate([[timestamp], T_w_c[:3, 3], q])
+        self._tum.write(" ".join(f"{v:.17g}" for v in row) + "\n")
+        self._kitti.flush()
+        self._tum.flush()
+
+    def close(self) -> None:
+        self._kitti.close()
+        self._tum.close()
+
+
+def keyframe_graph(log: KeyframeLog):
+    """PoseGraph of the keyframes (first one fixed) and their odometry edges (information in [rot, trans] order)."""
+    from vslam.backend.graph import PoseGraph
+
+    graph = PoseGraph()
+    for kf in log.keyframes:
+        graph.add_node(kf.id, kf.pose, fixed=kf.id == 0)
+    for i, j, Z, info in log.edges:
+        graph.add_edge(i, j, Z, 0.5 * (info + info.T), kind="odometry")
+    return graph
+
+
+def timing_summary(stage_ms: dict[str, list[float]], frame_ms: list[float]) -> dict:
+    """timing.json content: median and mean milliseconds per frame and per stage."""
+
+    def stats(values: list[float]) -> dict:
+        a = np.asarray(values, dtype=np.float64)
+        if len(a) == 0:
+            return {"median_ms": 0.0, "mean_ms": 0.0}
+        return {"median_ms": float(np.median(a)), "mean_ms": float(np.mean(a))}
+
+    return {
+        "frame": stats(frame_ms),
+        "stages": {s: stats(stage_ms[s]) for s in TIMED_STAGES},
+        "frames": len(frame_ms),
+    }
+
+
+def _warn(bar, message: str) -> None:
+    if bar is not None:
+        bar.write(message, file=sys.stderr)
+    else:
+        print(message, file=sys.stderr)
+
+
+def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) -> RunSummary:
+    """Run the stereo front-end over `seq`, writing trajectories, keyframe graph, timing, config and metrics."""
+    cfg = cfg or Config()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out / "config.yaml")
+    n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
+    odometry = StereoOdometry(seq.camera, cfg.frontend)
+    writer = TrajectoryWriter(out)
+    stage_ms: dict[str, list[float]] = {s: [] for s in TIMED_STAGES}
+    frame_ms: list[float] = []
+    timestamps, poses, lost = [], [], []
+    bar = None
+    if cfg.run.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="frame", desc="vslam run", file=sys.stderr, dynamic_ncols=True)
+    t_start = time.perf_counter()
+    try:
+        for i in range(n):
+            t0 = time.perf_counter()
+            frame = seq[i]
+            t_load = (time.perf_counter() - t0) * 1e3
+            res: FrameResult = odometry.process(i, frame.left, frame.right)
+            frame_ms.append((time.perf_counter() - t0) * 1e3)
+            stage_ms["load"].append(t_load)
+            for s in STAGES:
+                stage_ms[s].append(res.timings.get(s, 0.0))
+            writer.append(frame.timestamp, res.pose)
+            timestamps.append(frame.timestamp)
+            poses.append(res.pose)
+            if res.status == "lost":
+                lost.append(i)
+                _warn(bar, f"vslam: frame {i}: only {res.n_inliers} inliers of {res.n_matches} matches "
+                           f"({res.search} search); pose from the constant-velocity model")
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(kf=len(odometry.log.keyframes), inl=res.n_inliers, lost=len(lost), refresh=False)
+    finally:
+        writer.close()
+        odometry.close()
+        if bar is not None:
+            bar.close()
+    elapsed = time.perf_counter() - t_start
+
+    paths = {"kitti": writer.kitti_path, "tum": writer.tum_path, "config": out / "config.yaml"}
+    from vslam.backend.g2o_io import write_g2o
+
+    paths["g2o"] = out / "keyframes.g2o"
+    write_g2o(paths["g2o"], keyframe_graph(odometry.log))
+    timing = timing_summary(stage_ms, frame_ms)
+    paths["timing"] = out / "timing.json"
+    paths["timing"].write_text(json.dumps(timing, indent=2) + "\n")
+    traj = Trajectory(np.array(timestamps), np.array(poses).reshape(-1, 4, 4))
+    summary = RunSummary(
+        out, n, len(odometry.log.keyframes), lost, timing["frame"]["median_ms"], n / max(elapsed, 1e-9), paths,
+        trajectory=traj,
+    )
+    paths["summary"] = out / "summary.json"
+    if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
+        _evaluate(seq.ground_truth, traj, out, summary)
+    paths["summary"].write_text(json.dumps(_summary_json(summary, odometry.n_lost), indent=2) + "\n")
+    return summary
+
+
+def _evaluate(gt: Trajectory, traj: Trajectory, out: Path, summary: RunSummary) -> None:
+    """metrics.json + report (SE(3) alignment) and metrics_sim3.json, against the first len(traj) gt poses."""
+    from vslam.evaluation import evaluate, write_results
+
+    if len(gt) != len(traj) and len(traj) < len(gt) and np.allclose(gt.timestamps[: len(traj)], traj.timestamps):
+        gt = gt.subset(np.arange(len(traj)))
+    summary.metrics = evaluate(gt, traj, align="se3")
+    summary.paths.update(write_results(out, gt, traj, summary.metrics, title="vslam run"))
+    summary.metrics_sim3 = evaluate(gt, traj, align="sim3")
+    summary.paths["metrics_sim3"] = out / "metrics_sim3.json"
+    summary.paths["metrics_sim3"].write_text(json.dumps(summary.metrics_sim3, indent=2) + "\n")
+
+
+def _summary_json(summary: RunSummary, n_lost: int) -> dict:
+    d = {
+        "frames": summary.n_frames,
+        "keyframes": summary.n_keyframes,
+        "lost_frames": summary.lost_frames,
+        "n_lost": n_lost,
+        "median_ms": summary.median_ms,
+        "fps": summary.fps,
+    }
+    for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
+        if m is not None:
+            d[key] = ape_rmse(m)
+    return d
+
+
+def ape_rmse(metrics: dict) -> float | None:
+    """APE translation RMSE (m) from an evaluator metrics dict."""
+    try:
+        return float(metrics["ape"]["rmse"])
+    except (KeyError, TypeError):
+        return None
