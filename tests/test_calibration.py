@@ -244,10 +244,17 @@ def _synthetic_charuco_rig(out: Path, n_views: int = 20, seed: int = 0):
     return board, K, R_lr, T_lr
 
 
-def test_synthetic_charuco_rig(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def charuco_rig(tmp_path_factory: pytest.TempPathFactory):
+    """Rendered ChArUco views of a known rig: (image folder, board, K, R, T)."""
+    img = tmp_path_factory.mktemp("charuco") / "img"
+    return (img, *_synthetic_charuco_rig(img))
+
+
+def test_synthetic_charuco_rig(charuco_rig, tmp_path: Path) -> None:
     """Against the known rig: T to 1.5 mm, rotation to 0.2 deg, focal length to 0.5 % (20 views, 0.07 px noise)."""
-    board, K, R_lr, T_lr = _synthetic_charuco_rig(tmp_path / "img")
-    rc = cli_main(["calibrate", "--left", str(tmp_path / "img" / "left"), "--right", str(tmp_path / "img" / "right"),
+    img, board, K, R_lr, T_lr = charuco_rig
+    rc = cli_main(["calibrate", "--left", str(img / "left"), "--right", str(img / "right"),
                    "--charuco", "--board", "7x5", "--square", "0.04", "--marker", "0.03", "--dictionary",
                    "DICT_4X4_50", "--quiet", "-o", str(tmp_path / "out")])
     assert rc == 0
@@ -317,6 +324,16 @@ def test_error_wrong_board_size_suggests_detected(chess_dir: Path, tmp_path: Pat
     with pytest.raises(VslamError, match=r"use --board 9x6"):
         _run("--left", str(chess_dir / "left0[2-4].jpg"), "--right", str(chess_dir / "right0[2-4].jpg"),
              "--board", "10x7", "--square", "0.02", "--quiet", "-o", str(tmp_path / "out"))
+
+
+def test_error_charuco_suggests_size_and_dictionary(charuco_rig, tmp_path: Path) -> None:
+    img = charuco_rig[0]
+    common = ["--left", str(img / "left"), "--right", str(img / "right"), "--charuco", "--square", "0.04",
+              "--marker", "0.03", "--quiet", "-o", str(tmp_path / "out")]
+    with pytest.raises(VslamError, match=r"use --board 7x5"):
+        _run(*common, "--board", "5x7")
+    with pytest.raises(VslamError, match=r"use --dictionary DICT_4X4_50"):
+        _run(*common, "--board", "7x5", "--dictionary", "DICT_5X5_50")
 
 
 def test_error_bad_arguments() -> None:

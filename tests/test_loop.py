@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from conftest import data_path
 from vslam.errors import VslamError
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
@@ -225,3 +226,131 @@ def test_config_from_dict_rejects_unknown_keys():
     assert LoopConfig.from_dict({"min_inliers": 25}).min_inliers == 25
     with pytest.raises(VslamError):
         LoopConfig.from_dict({"min_inlier": 25})
+
+
+# ---------------------------------------------------------------- real images (KITTI), stereo points made here
+
+
+def stereo_features(left: np.ndarray, right: np.ndarray, cam: StereoCamera, n_features: int = 2000):
+    """ORB keypoints (N, 2), descriptors (N, 32) and left-camera points (N, 3) (NaN without depth) of a rectified
+    pair: row-constrained Hamming matching, then sub-pixel disparity from a zero-mean SAD parabola fit (11x11)."""
+    import cv2
+
+    orb = cv2.ORB_create(nfeatures=n_features, fastThreshold=10)
+    kl, dl = orb.detectAndCompute(left, None)
+    kr, dr = orb.detectAndCompute(right, None)
+    ul = np.array([k.pt for k in kl])
+    ur = np.array([k.pt for k in kr])
+    octave = np.array([k.octave for k in kl])
+    D = pairwise_hamming(dl, dr).astype(np.float64)
+    disp = ul[:, None, 0] - ur[None, :, 0]
+    rows_ok = np.abs(ul[:, None, 1] - ur[None, :, 1]) <= 2.0 * 1.2 ** octave[:, None]
+    D[~(rows_ok & (disp > 0.5) & (disp < 150))] = np.inf
+    best = np.argmin(D, axis=1)
+    d1 = D[np.arange(len(D)), best]
+    D[np.arange(len(D)), best] = np.inf
+    good = (d1 <= 50) & (d1 < 0.9 * D.min(axis=1))
+
+    half, search = 5, 2
+    h, w = left.shape
+    u0, v0 = np.round(ul[:, 0]).astype(int), np.round(ul[:, 1]).astype(int)
+    d0 = np.round(ul[:, 0] - ur[best, 0]).astype(int)
+    good &= (v0 - half >= 0) & (v0 + half < h) & (u0 + half < w) & (u0 - d0 - half - search >= 0)
+    idx = np.flatnonzero(good)
+    off = np.arange(-half, half + 1)
+    rows = v0[idx, None, None] + off[None, :, None]
+    cols = u0[idx, None, None] + off[None, None, :]
+    patch_l = left[rows, cols].astype(np.float32)
+    patch_l -= patch_l.mean(axis=(1, 2), keepdims=True)
+    sad = []
+    for s in range(-search, search + 1):
+        patch_r = right[rows, cols - (d0[idx, None, None] + s)].astype(np.float32)
+        sad.append(np.abs(patch_l - (patch_r - patch_r.mean(axis=(1, 2), keepdims=True))).sum(axis=(1, 2)))
+    sad = np.stack(sad, axis=1)
+    k = np.argmin(sad, axis=1)
+    kk = np.clip(k, 1, 2 * search - 1)
+    a, b, c = (sad[np.arange(len(idx)), kk + o] for o in (-1, 0, 1))
+    denom = a - 2 * b + c
+    frac = np.where(denom > 0, 0.5 * (a - c) / np.where(denom > 0, denom, 1.0), 0.0)
+    disparity = d0[idx] + (kk - search) + frac
+    ok = (k > 0) & (k < 2 * search) & (np.abs(frac) <= 1) & (disparity > 0.5)
+    pts = np.full((len(kl), 3), np.nan)
+    pts[idx[ok]] = cam.backproject(ul[idx[ok]], cam.bf / disparity[ok])
+    return ul, dl, pts
+
+
+def _kitti_clip(name: str):
+    """(camera, T_w_c ground truth (N, 4, 4), loader frame -> (left, right)) of a KITTI clip in ../shared/data."""
+    import cv2
+
+    from vslam.geometry import make_pose
+
+    if name == "S2":
+        seq = data_path("kitti_odometry", "sequences", "S2")
+        P = np.loadtxt(data_path("kitti_odometry", "poses", "S2.txt")).reshape(-1, 3, 4)
+        calib = {l.split(":")[0]: np.array(l.split()[1:], float).reshape(3, 4) for l in open(seq / "calib.txt")}
+        P0, P1 = calib["P0"], calib["P1"]
+        paths = lambda i: (seq / "image_0" / f"{i:06d}.png", seq / "image_1" / f"{i:06d}.png")  # noqa: E731
+        size = (1241, 376)
+    else:
+        day = data_path("kitti_raw", "2011_09_26")
+        drive = day / "2011_09_26_drive_0001_sync"
+        P = np.loadtxt(data_path("kitti_raw", "ground_truth", "2011_09_26_drive_0001_sync.txt")).reshape(-1, 3, 4)
+        rows = {l.split(":")[0]: l.split()[1:] for l in open(day / "calib_cam_to_cam.txt") if ":" in l}
+        P0, P1 = (np.array(rows[k], float).reshape(3, 4) for k in ("P_rect_00", "P_rect_01"))
+        paths = lambda i: (drive / "image_00" / "data" / f"{i:010d}.png", drive / "image_01" / "data" / f"{i:010d}.png")  # noqa: E731
+        size = (1242, 375)
+    cam = StereoCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], -P1[0, 3] / P1[0, 0], *size)
+    T = make_pose(P[:, :, :3], P[:, :, 3])
+    load = lambda i: tuple(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths(i))  # noqa: E731
+    return cam, T, load
+
+
+_FEATURES: dict = {}
+
+
+def _keyframe(clip: str, i: int) -> KeyframeFeatures:
+    """Stereo features of frame i of a clip (cached across tests of this module)."""
+    if (clip, i) not in _FEATURES:
+        cam, _, load = _kitti_clip(clip)
+        _FEATURES[(clip, i)] = KeyframeFeatures(i, *stereo_features(*load(i), cam))
+    return _FEATURES[(clip, i)]
+
+
+def _pair_errors(clip: str, pairs):
+    cam, T, _ = _kitti_clip(clip)
+    out = []
+    for a, b in pairs:
+        rel = verify_relative_pose(_keyframe(clip, b), _keyframe(clip, a), cam)
+        assert rel is not None, f"{clip}: frames {a} and {b} were not verified"
+        gt = se3_inverse(T[a]) @ T[b]
+        dt, dr = pose_error(rel.T_ij, gt)
+        t, t_gt = rel.T_ij[:3, 3], gt[:3, 3]
+        direction = np.degrees(np.arccos(np.clip(t @ t_gt / np.linalg.norm(t) / np.linalg.norm(t_gt), -1, 1)))
+        out.append((a, b, dt, dr, direction, np.linalg.norm(t) / np.linalg.norm(t_gt), rel.inliers))
+        print(f"{clip} {a:3d}->{b:3d}: |t_gt| {np.linalg.norm(t_gt):.2f} m, error {dt * 100:.1f} cm, {dr:.3f} deg, "
+              f"direction {direction:.2f} deg, scale {out[-1][5]:.3f}, {rel.inliers} inliers")
+    return np.array(out)
+
+
+def test_kitti_raw_revisit_pose_matches_ground_truth():
+    """Urban drive 0001 (well-calibrated, near structure): pairs 3 frames (about 3 m) apart agree with the
+    OXTS ground truth, whose own per-frame noise is a few cm."""
+    e = _pair_errors("raw", [(0, 3), (20, 23), (40, 43), (60, 63), (80, 83), (100, 103)])
+    assert e[:, 2].max() < 0.10 and np.median(e[:, 2]) < 0.06, e[:, 2]
+    assert e[:, 3].max() < 0.1, e[:, 3]
+
+
+@pytest.mark.slow
+def test_kitti_s2_revisit_pose_matches_ground_truth():
+    """Highway S2 (distant structure): rotation to < 0.5 deg and the translation direction to a few degrees.
+
+    The translation length is not held to cm here: on this clip every stereo method measures the motion longer
+    than the ground truth (LIBVISO2 and ORB-SLAM3 by 6-7 %, README of the data), and a GT-free self-calibration
+    of a disparity offset in the two-view adjustment gives +0.47 px here against -0.02 px on drive 0001; with
+    distant points that inflates metric translation by 10-30 %, which the bound below allows and documents.
+    """
+    e = _pair_errors("S2", [(0, 3), (8, 11), (16, 19), (24, 27), (32, 35), (40, 43), (47, 50)])
+    assert e[:, 3].max() < 0.5, e[:, 3]
+    assert e[:, 4].max() < 3.0, e[:, 4]
+    assert np.all((e[:, 5] > 0.95) & (e[:, 5] < 1.35)), e[:, 5]

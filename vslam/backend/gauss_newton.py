@@ -69,15 +69,17 @@ class OptimizationResult:
 class PoseGraphProblem:
     """Everything fixed during an optimisation: group, inverse measurements, information, kernels, sparse pattern."""
 
-    def __init__(self, graph: PoseGraph, kernel: KernelSpec = None) -> None:
+    def __init__(self, graph: PoseGraph, kernel: KernelSpec = None, edge_mask: np.ndarray | None = None) -> None:
+        """Problem of all edges of `graph`, or only of those where edge_mask (E,) is True."""
         e = graph.edges()
+        sel = slice(None) if edge_mask is None else np.asarray(edge_mask, dtype=bool)
         self.graph = graph
         self.group = Group(graph.dim)
         self.k = graph.tangent_dim
-        self.i, self.j = e.i, e.j
-        self.Z_inv = self.group.inverse(e.measurements)
-        self.information = e.information
-        self.is_loop = e.is_loop
+        self.i, self.j = e.i[sel], e.j[sel]
+        self.Z_inv = self.group.inverse(e.measurements[sel])
+        self.information = e.information[sel]
+        self.is_loop = e.is_loop[sel]
         self.fixed = graph.fixed_mask
         self.kernels = resolve_kernels(kernel)
         self.robust = any(k is not None for k in self.kernels.values())

@@ -80,6 +80,8 @@ def gnc_optimize(
     else:
         mu = 2.0 * s_max / c2
     outer = 0
+    active_problem: PoseGraphProblem | None = None
+    active_mask = np.ones(E, dtype=bool)
     converged = mu is None
     reason = "all residuals below the inlier threshold" if converged else "max_outer_iterations"
     while not converged and outer < max_outer_iterations:
@@ -87,8 +89,14 @@ def gnc_optimize(
         w = tls_weights(s, mu, c2) if loss == "tls" else gm_weights(s, mu, c2)
         w[known] = 1.0
         weights = w
+        # Edges at weight 0 leave the sparse pattern: random false loops otherwise ruin the fill-reducing ordering.
+        active = weights > 0.0
+        if active_problem is None or not np.array_equal(active, active_mask):
+            active_mask = active
+            active_problem = PoseGraphProblem(graph, edge_mask=active)
         res = optimize(
-            graph, problem=problem, edge_weights=weights, max_iterations=inner_max_iterations, initial_poses=poses
+            graph, problem=active_problem, edge_weights=weights[active], max_iterations=inner_max_iterations,
+            initial_poses=poses,
         )
         poses = res.poses
         inner_total += res.iterations
@@ -108,7 +116,7 @@ def gnc_optimize(
             mu = max(mu / mu_step, 1.0)
     inliers = weights > 0.5
     # Final polish on the inlier set with binary weights, so the result is an exact least-squares optimum.
-    final = optimize(graph, problem=problem, edge_weights=inliers.astype(float), initial_poses=poses,
+    final = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=inliers), initial_poses=poses,
                      max_iterations=inner_max_iterations)
     inner_total += final.iterations
     return GncResult(

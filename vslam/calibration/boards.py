@@ -150,7 +150,8 @@ def detect_board(grey: np.ndarray, board: Board) -> Detection | None:
 def candidate_sizes(board: Board) -> list[tuple[int, int]]:
     """Nearby board sizes a user may have meant (off by one in either count, or counted squares), nearest first."""
     c, r = board.cols, board.rows
-    out: list[tuple[int, int]] = []
+    # A chessboard is found whichever way round its size is given; a ChArUco board only the right way round.
+    out: list[tuple[int, int]] = [(r, c)] if board.charuco and r != c else []
     for dc, dr in [(-1, -1), (1, 1), (-1, 0), (0, -1), (1, 0), (0, 1), (-1, 1), (1, -1), (-2, -2), (2, 2)]:
         cand = (c + dc, r + dr)
         if min(cand) >= 2 and cand not in out and cand != (c, r):
@@ -172,6 +173,24 @@ def probe_board_size(grey: np.ndarray, board: Board) -> tuple[int, int] | None:
     for cols, rows in candidates:
         if find_chessboard(grey, (cols, rows), fast=True) is not None:
             return cols, rows
+    return None
+
+
+# Dictionaries tried when a ChArUco board is not found: the smallest of each family (the larger ones of a family
+# contain the same first markers), the original ArUco set and the common AprilTag family.
+_PROBE_DICTIONARIES = ("DICT_4X4_50", "DICT_5X5_50", "DICT_6X6_50", "DICT_7X7_50", "DICT_ARUCO_ORIGINAL",
+                       "DICT_APRILTAG_36h11")
+
+
+def probe_dictionary(grey: np.ndarray, board: Board, min_markers: int = 4) -> str | None:
+    """Another ArUco dictionary whose markers (at least `min_markers`) are found in the grey image, or None."""
+    for name in _PROBE_DICTIONARIES:
+        if name == board.dictionary:
+            continue
+        detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)))
+        _, ids, _ = detector.detectMarkers(grey)
+        if ids is not None and len(ids) >= min_markers:
+            return name
     return None
 
 

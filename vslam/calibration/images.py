@@ -71,3 +71,13 @@ def check_size(img: np.ndarray, path: Path, expected: tuple[int, int] | None, fi
             f"of both cameras must have the same size (the size the rig records at)"
         )
     return size
+
+
+def display_names(pairs: list[tuple[Path, Path]]) -> tuple[list[str], list[str]]:
+    """Short names of the left and right images for messages: file names, or folder/file when names repeat."""
+    left = [p[0].name for p in pairs]
+    right = [p[1].name for p in pairs]
+    if len(set(left) | set(right)) < 2 * len(pairs):
+        left = [f"{p[0].parent.name}/{p[0].name}" for p in pairs]
+        right = [f"{p[1].parent.name}/{p[1].name}" for p in pairs]
+    return left, right

@@ -10,6 +10,7 @@ import numpy as np
 
 from vslam.calibration.boards import Board
 from vslam.calibration.calib_file import StereoCalibration
+from vslam.calibration.images import display_names
 from vslam.calibration.stereo import OUTLIER_RULE, StereoResult, outlier_threshold
 
 
@@ -32,8 +33,7 @@ def build_report(
 ) -> dict:
     """The report.json content: counts, RMS (px), baseline (m), rectified epipolar errors (px), per-view errors."""
     calib = result.calibration
-    lnames = [p[0].name for p in pairs]
-    rnames = [p[1].name for p in pairs]
+    lnames, rnames = display_names(pairs)
     per_l, flag_l, thr_l = _per_camera(lnames, result.left_views, result.left.per_view_px)
     per_r, flag_r, thr_r = _per_camera(rnames, result.right_views, result.right.per_view_px)
     stereo_rms = np.sqrt(np.mean(result.per_view_stereo_px**2, axis=1))

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vslam.calibration.boards import Board, Detection, detect_board, probe_board_size
+from vslam.calibration.boards import Board, Detection, detect_board, probe_board_size, probe_dictionary
 from vslam.calibration.calib_file import write_calib_yaml, write_kitti_calib_txt
-from vslam.calibration.images import check_size, pair_images, read_grey
+from vslam.calibration.images import check_size, display_names, pair_images, read_grey
 from vslam.calibration.report import build_report, write_report_json, write_rectified_pair
 from vslam.calibration.stereo import MIN_PAIRS, StereoResult, calibrate_stereo
 from vslam.errors import VslamError
@@ -32,21 +32,23 @@ class PairDetections:
     image_size: tuple[int, int]
 
 
-def _size_hint(board: Board, grey, path: Path) -> str:
-    """' (... found at 8x5 in FILE: use --board 8x5)' when a nearby board size is detected, else ''."""
+def _size_hint(board: Board, grey: np.ndarray, name: str) -> str:
+    """'; ... use --board 8x5' when a nearby board size (ChArUco: or another dictionary) is detected, else ''."""
     found = probe_board_size(grey, board)
+    if found is None and board.charuco:
+        other = probe_dictionary(grey, board)
+        return f"; {other} markers ARE found in {name}: use --dictionary {other}" if other else ""
     if found is None:
         return ""
     unit = "squares" if board.charuco else "inner corners"
     return (
-        f"; a {found[0]}x{found[1]} board IS found in {path.name}: use --board {found[0]}x{found[1]} "
+        f"; a {found[0]}x{found[1]} board IS found in {name}: use --board {found[0]}x{found[1]} "
         f"(--board counts {unit})"
     )
 
 
-def _names(paths: list[Path]) -> str:
+def _names(names: list[str]) -> str:
     """Comma-separated file names, shortened after _MAX_NAMES."""
-    names = [p.name for p in paths]
     more = f" and {len(names) - _MAX_NAMES} more" if len(names) > _MAX_NAMES else ""
     return ", ".join(names[:_MAX_NAMES]) + more
 
@@ -70,9 +72,9 @@ def detect_pairs(
         left.append(detect_board(gl, board))
         right.append(detect_board(gr, board))
         if k + 1 == _PROBE_AFTER and all(d is None for d in left + right):
-            hint = _size_hint(board, gl, lp) or _size_hint(board, gr, rp)
+            hint = _size_hint(board, gl, lp.name) or _size_hint(board, gr, rp.name)
             if hint:
-                raise VslamError(f"{board.describe()}: not found in {lp.name} nor {rp.name}" + hint)
+                raise VslamError(f"{board.describe()}: not found in {lp} nor {rp}" + hint)
     return PairDetections(pairs, left, right, size)
 
 
@@ -86,11 +88,13 @@ def check_enough(det: PairDetections, board: Board, min_pairs: int) -> None:
             f"only {len(det.pairs)} image pairs given (first {det.pairs[0][0]}); need at least {min_pairs}: take "
             f"more pictures of the board (15-30 pairs, all over the image, tilted) or lower --min-pairs"
         )
-    failed = [p for (lp, rp), a, b in zip(det.pairs, det.left, det.right) for p, d in ((lp, a), (rp, b)) if d is None]
-    hint = _size_hint(board, read_grey(failed[0]), failed[0])
+    lnames, rnames = display_names(det.pairs)
+    failed = [(path, name) for k, (lp, rp) in enumerate(det.pairs)
+              for path, name, d in ((lp, lnames[k], det.left[k]), (rp, rnames[k], det.right[k])) if d is None]
+    hint = _size_hint(board, read_grey(failed[0][0]), failed[0][1])
     raise VslamError(
         f"{board.describe()}: found in both images of only {both} of {len(det.pairs)} pairs (need at least "
-        f"{min_pairs}); not found in: {_names(failed)}{hint}. Check --board (inner corners for a chessboard), "
+        f"{min_pairs}); not found in: {_names([n for _, n in failed])}{hint}. Check --board (inner corners for a chessboard), "
         f"lighting and focus, and that the whole board is in view of both cameras"
     )
 
@@ -123,6 +127,6 @@ def calibrate_rig(
     stereo_err = (result.per_view_stereo_px**2).mean(axis=1)
     lp, rp = det.pairs[result.used[int(np.argsort(stereo_err, kind="stable")[len(stereo_err) // 2])]]
     write_rectified_pair(out_dir / "rectified_pair.png", calib, read_grey(lp), read_grey(rp))
-    report["rectified_pair_image"] = {"file": "rectified_pair.png", "left": lp.name, "right": rp.name}
+    report["rectified_pair_image"] = {"file": "rectified_pair.png", "left": str(lp), "right": str(rp)}
     write_report_json(out_dir / "report.json", report)
     return result, report

@@ -31,7 +31,6 @@ class StereoParams:
     max_hamming: int = 75
     ratio: float = 0.85  # best / second-best Hamming distance among the row band (uniqueness)
     max_octave_gap: int = 1
-    subpixel: str = "lk"  # "lk": 2-D Lucas-Kanade (robust to vertical misalignment) or "sad": 1-D SAD + parabola
     subpixel_half_window: int = 5  # SAD patch is (2w+1)^2 at level 0
     subpixel_search: int = 4  # +- pixels around the descriptor match
     far_baselines: float = 40.0  # points beyond far_baselines * b are flagged far (rotation only)

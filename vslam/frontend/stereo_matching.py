@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from vslam.frontend.features import Features, hamming
@@ -106,27 +105,6 @@ def subpixel_right_column(
     return refined, ul0.astype(np.float64), ok
 
 
-def lk_right_position(
-    left_img: np.ndarray, right_img: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray, half_window: int,
-    max_shift: float,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel right-image positions (N, 2) by Lucas-Kanade (OpenCV) from the descriptor match, free in both u
-    and v so that a residual vertical rectification error does not bias the disparity on slanted edges; also a
-    success mask (N,) (converged, moved at most max_shift px from the start)."""
-    if len(uv_left) == 0:
-        return uv_right.copy(), np.zeros(0, bool)
-    p0 = uv_left.astype(np.float32).reshape(-1, 1, 2)
-    p1 = uv_right.astype(np.float32).reshape(-1, 1, 2).copy()
-    size = 2 * half_window + 1
-    p1, status, _ = cv2.calcOpticalFlowPyrLK(
-        left_img, right_img, p0, p1, winSize=(size, size), maxLevel=1,
-        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01), flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-    )
-    p1 = p1.reshape(-1, 2).astype(np.float64)
-    ok = (status.ravel() == 1) & (np.linalg.norm(p1 - uv_right, axis=1) <= max_shift)
-    return p1, ok
-
-
 def match_stereo(
     left: Features, right: Features, left_img: np.ndarray, right_img: np.ndarray,
     camera: StereoCamera, params: StereoParams, scales: np.ndarray,
@@ -151,19 +129,11 @@ def match_stereo(
     t = cand[q, j[q]]
     keep = unique_train(q, t, best[q])
     q, t = q[keep], t[keep]
-    if params.subpixel == "lk":
-        # Start LK at the left row: the right keypoint's own row is quantised at its octave.
-        start = np.column_stack([right.uv[t, 0], left.uv[q, 1]])
-        pr, good = lk_right_position(left_img, right_img, left.uv[q], start, params.subpixel_half_window,
-                                     params.subpixel_search)
-        disp = left.uv[q, 0] - pr[:, 0]
-        good &= np.abs(pr[:, 1] - left.uv[q, 1]) <= params.row_tolerance
-    else:
-        ur, ul0, good = subpixel_right_column(
-            left_img, right_img, left.uv[q, 0], left.uv[q, 1], right.uv[t, 0],
-            params.subpixel_half_window, params.subpixel_search,
-        )
-        disp = ul0 - ur
+    ur, ul0, good = subpixel_right_column(
+        left_img, right_img, left.uv[q, 0], left.uv[q, 1], right.uv[t, 0],
+        params.subpixel_half_window, params.subpixel_search,
+    )
+    disp = ul0 - ur
     good &= (disp >= params.min_disparity_px) & (disp <= max_d)
     q = q[good]
     disparity[q] = disp[good]
