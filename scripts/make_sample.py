@@ -46,6 +46,7 @@ def write_calib(path: Path, cam: StereoCamera) -> None:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """Command-line options (see --help)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("-o", "--output", required=True, type=Path, help="root of the KITTI odometry layout to write")
     p.add_argument("--frames", type=int, default=200, help="number of stereo frames (one loop + overlap)")
@@ -61,6 +62,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Render the sample and write it in the KITTI odometry layout; returns the exit status."""
     args = parse_args(argv)
     if args.frames < 2 or args.width < 16 or args.height < 16:
         print("error: need --frames >= 2 and images of at least 16x16 pixels", file=sys.stderr)

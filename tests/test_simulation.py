@@ -48,15 +48,13 @@ def _stereo_orb(left: np.ndarray, right: np.ndarray, n: int = 2000) -> tuple[np.
     kr, dr = orb.detectAndCompute(right, None)
     pl = np.array([k.pt for k in kl])
     pr = np.array([k.pt for k in kr])
-    dist = np.unpackbits(dl[:, None, :] ^ dr[None, :, :], axis=2).sum(axis=2)
     disp = pl[:, None, 0] - pr[None, :, 0]
     allowed = (np.abs(pl[:, None, 1] - pr[None, :, 1]) <= 1.5) & (disp > 0.5) & (disp < 200)
-    dist = np.where(allowed, dist, 999)
-    j = dist.argmin(axis=1)
-    best = dist[np.arange(len(j)), j]
-    second = np.sort(dist, axis=1)[:, 1]
-    ok = (best < 50) & (best < 0.8 * second)
-    return pl[ok], pr[j[ok]]
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(dl, dr, k=2, mask=allowed.astype(np.uint8))
+    keep = [(m[0].queryIdx, m[0].trainIdx) for m in pairs
+            if m and m[0].distance < 50 and (len(m) == 1 or m[0].distance < 0.8 * m[1].distance)]
+    i, j = np.array(keep).T
+    return pl[i], pr[j]
 
 
 def test_fronto_parallel_plane_disparity_equals_fx_b_over_z():

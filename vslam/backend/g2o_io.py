@@ -158,21 +158,25 @@ def _complete_by_composition(
     if not missing:
         return poses
     poses = dict(poses)
-    adjacency: dict[int, list[tuple[int, int, bool]]] = defaultdict(list)
-    for k, (a, b) in enumerate(zip(ei.tolist(), ej.tolist())):
-        adjacency[a].append((b, k, True))
-        adjacency[b].append((a, k, False))
     if not poses:
         # No vertex at all: the smallest id is the origin, like gtsam.readG2o.
         poses[min(referenced)] = np.eye(dim + 1)
-    queue = deque(sorted(poses))
-    while queue:
-        a = queue.popleft()
-        for b, k, forward in adjacency[a]:
-            if b in poses:
-                continue
-            poses[b] = poses[a] @ (Z[k] if forward else np.linalg.inv(Z[k]))
-            queue.append(b)
+    # Odometry edges (consecutive ids) first, as gtsam.readG2o composes them; then any edge for the rest.
+    odometry = np.abs(ei - ej) == 1
+    for allowed in (odometry, np.ones_like(odometry)):
+        adjacency: dict[int, list[tuple[int, int, bool]]] = defaultdict(list)
+        for k in np.flatnonzero(allowed).tolist():
+            a, b = int(ei[k]), int(ej[k])
+            adjacency[a].append((b, k, True))
+            adjacency[b].append((a, k, False))
+        queue = deque(sorted(poses))
+        while queue:
+            a = queue.popleft()
+            for b, k, forward in adjacency[a]:
+                if b in poses:
+                    continue
+                poses[b] = poses[a] @ (Z[k] if forward else np.linalg.inv(Z[k]))
+                queue.append(b)
     unreached = referenced - set(poses)
     if unreached:
         raise VslamError(

@@ -47,7 +47,8 @@ def gnc_optimize(
     mu_step: float = 1.4,
     max_outer_iterations: int = 200,
     weights_tolerance: float = 1e-4,
-    inner_max_iterations: int = 100,
+    inner_max_iterations: int = 30,
+    inner_relative_tolerance: float = 1e-5,
     verbose: bool = False,
 ) -> GncResult:
     """Optimise `graph` by GNC; known_inliers is 'odometry', None or a boolean mask (E,) of edges kept at weight 1."""
@@ -66,7 +67,8 @@ def gnc_optimize(
         known = np.asarray(known_inliers, dtype=bool)
     c2 = float(chi2.ppf(probability, df=problem.k))
     weights = np.ones(E)
-    res = optimize(graph, problem=problem, max_iterations=inner_max_iterations)
+    res = optimize(graph, problem=problem, max_iterations=inner_max_iterations,
+                   relative_tolerance=inner_relative_tolerance)
     initial_cost, poses = res.initial_cost, res.poses
     log: list[IterationLog] = []
     inner_total = res.iterations
@@ -96,7 +98,7 @@ def gnc_optimize(
             active_problem = PoseGraphProblem(graph, edge_mask=active)
         res = optimize(
             graph, problem=active_problem, edge_weights=weights[active], max_iterations=inner_max_iterations,
-            initial_poses=poses,
+            relative_tolerance=inner_relative_tolerance, initial_poses=poses,
         )
         poses = res.poses
         inner_total += res.iterations
@@ -116,8 +118,7 @@ def gnc_optimize(
             mu = max(mu / mu_step, 1.0)
     inliers = weights > 0.5
     # Final polish on the inlier set with binary weights, so the result is an exact least-squares optimum.
-    final = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=inliers), initial_poses=poses,
-                     max_iterations=inner_max_iterations)
+    final = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=inliers), initial_poses=poses)
     inner_total += final.iterations
     return GncResult(
         poses=final.poses,

@@ -86,13 +86,25 @@ def stereo_residuals(
     return np.nan_to_num(meas - pred), Jp @ JX, Jp, X
 
 
+def measurement_covariance(sigma_px: np.ndarray, sigma_d: np.ndarray | float, stereo: np.ndarray) -> np.ndarray:
+    """Covariances (M, 3, 3) in px^2 of (u_left, v, u_right): u_right = u_left - d shares u_left's keypoint noise
+    sigma_px (M,) and adds the (sub-pixel refined, smaller) disparity noise sigma_d; no u_right where not stereo."""
+    s2 = np.asarray(sigma_px, dtype=np.float64) ** 2
+    d2 = np.broadcast_to(np.asarray(sigma_d, dtype=np.float64) ** 2, s2.shape)
+    S = np.zeros((len(s2), 3, 3))
+    S[:, 0, 0] = S[:, 1, 1] = s2
+    S[:, 0, 2] = S[:, 2, 0] = np.where(stereo, s2, 0.0)
+    S[:, 2, 2] = np.where(stereo, s2 + d2, 1.0)
+    return S
+
+
 def whitening(
-    sigma_px: np.ndarray, stereo: np.ndarray, Jp: np.ndarray, point_cov_c: np.ndarray | None
+    S: np.ndarray, stereo: np.ndarray, Jp: np.ndarray | None = None, point_cov_c: np.ndarray | None = None
 ) -> np.ndarray:
-    """Square-root information matrices W (M, 3, 3), W^T W = S^-1, of the (u_l, v, u_r) residuals: pixel noise
-    sigma_px (M,), plus the map point's camera-frame covariance (M, 3, 3) projected by Jp (M, 3, 3); u_r gets no
-    weight where `stereo` is False (mono or far observation)."""
-    S = np.eye(3)[None] * (sigma_px**2)[:, None, None]
+    """Square-root information matrices W (M, 3, 3), W^T W = S^-1, of the (u_l, v, u_r) residuals with measurement
+    covariance S (M, 3, 3), widened by the map point's camera-frame covariance (M, 3, 3) projected by Jp (M, 3, 3)
+    when given; u_r gets no weight where `stereo` is False (mono or far observation)."""
+    S = S.copy()
     if point_cov_c is not None:
         S = S + Jp @ point_cov_c @ np.swapaxes(Jp, 1, 2)
     S[~stereo, 2, :] = 0.0
@@ -110,18 +122,19 @@ def whitening(
 
 def refine_pose(
     T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, stereo: np.ndarray, sigma_px: np.ndarray,
-    camera: StereoCamera, params: MotionParams, point_cov_w: np.ndarray | None = None,
+    sigma_d: float, camera: StereoCamera, params: MotionParams, point_cov_w: np.ndarray | None = None,
     initial_inliers: np.ndarray | None = None,
 ) -> PoseEstimate:
     """Motion-only refinement of T_w_c over points (M, 3) with measurements (M, 3) (u_l, v, u_r): Huber-weighted
     Gauss-Newton, ORB-SLAM's rounds of chi2 outlier re-classification (the last round without the kernel),
-    stereo residuals where `stereo` (M,) is set and (u_l, v) only elsewhere; map-point covariances (world,
-    M x 3 x 3) widen the residual noise when given."""
+    stereo residuals where `stereo` (M,) is set and (u_l, v) only elsewhere, keypoint noise sigma_px (M,) and
+    disparity noise sigma_d (px); map-point covariances (world, M x 3 x 3) widen the residual noise when given."""
     m = len(pos_w)
     inl = np.ones(m, bool) if initial_inliers is None else initial_inliers.copy()
     dims = np.where(stereo, 3, 2)
     chi2_thr = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     huber = np.where(stereo, params.huber_stereo, params.huber_mono)
+    S_meas = measurement_covariance(sigma_px, sigma_d, stereo)
     T = T_w_c.copy()
     chi2 = np.zeros(m)
     W = np.zeros((m, 3, 3))
@@ -134,7 +147,7 @@ def refine_pose(
                 if point_cov_w is not None:
                     R_cw = T[:3, :3].T
                     cov_c = R_cw @ point_cov_w @ R_cw.T
-                W = whitening(sigma_px, stereo, Jp, cov_c)
+                W = whitening(S_meas, stereo, Jp, cov_c)
             rw = np.einsum("nij,nj->ni", W, r)
             Jw = W @ J
             e = np.sqrt(np.sum(rw * rw, axis=1))

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vslam.frontend.features import Features, OrbExtractor
+from vslam.frontend.local_ba import BundleProblem, solve_bundle
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.frontend.motion import PoseEstimate, pnp_ransac, refine_pose
 from vslam.frontend.params import FrontendParams
@@ -94,6 +95,8 @@ class StereoOdometry:
         res = FrameResult(index, T_pred, "ok", len(feats), int(depth.valid.sum()), len(ids), search=search)
 
         est = self._estimate_motion(T_pred, ids, feat_idx, feats, depth, timer)
+        if est is not None and self.params.tracking.second_pass_radius > 0:
+            est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, timer)
         mp = self.params.motion
         if est is None or est.inliers.sum() < mp.min_inliers:
             res.status = "lost"
@@ -114,6 +117,9 @@ class StereoOdometry:
         if self._need_keyframe(pose, len(inl_ids), res.status):
             self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
             res.is_keyframe = True
+            if self.params.map.ba_keyframes >= 2 and res.status == "ok":
+                pose = self._local_bundle_adjustment()
+                res.pose = pose
         timer.lap("map")
 
         self.velocity = se3_inverse(self.pose) @ pose
@@ -170,9 +176,35 @@ class StereoOdometry:
             timer.lap("refine")
             return None
         meas, stereo, sigma = self._measurements(feats, depth, fi)
-        est = refine_pose(T0, pos, meas, stereo, sigma, self.camera, mp, self.points.covariance(ids), inl)
+        est = refine_pose(T0, pos, meas, stereo, sigma, self.params.stereo.disparity_sigma_px, self.camera, mp,
+                          self.points.covariance(ids), inl)
         timer.lap("refine")
         return est
+
+    def _second_pass(
+        self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth, timer: _Timer
+    ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
+        """ORB-SLAM's "track local map": with the refined pose, search the local map again in a narrow window
+        (more, and more exact, associations), then refine once more from that pose."""
+        tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
+        pts = self.points
+        local = pts.local_ids(self.log.keyframes[-1].id, self.params.map.local_keyframes)
+        proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
+                              fp.scale_factor, fp.n_levels)
+        vis = local[proj.in_view]
+        rows, f2 = match_by_projection(proj.uv[proj.in_view], proj.octave[proj.in_view], pts.desc[vis],
+                                       pts.angle[vis], feats, tp.second_pass_radius, self.scales, tp)
+        timer.lap("track")
+        if len(rows) < mp.min_inliers:
+            return est, ids, fi
+        ids2, fi2 = vis[rows], f2
+        meas, stereo, sigma = self._measurements(feats, depth, fi2)
+        est2 = refine_pose(est.pose, pts.pos[ids2], meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
+                           self.camera, mp, pts.covariance(ids2))
+        timer.lap("refine")
+        if est2.inliers.sum() < est.inliers.sum():
+            return est, ids, fi
+        return est2, ids2, fi2
 
     # ---------------------------------------------------------------- keyframes
     def _need_keyframe(self, pose: np.ndarray, n_tracked: int, status: str) -> bool:
@@ -236,6 +268,52 @@ class StereoOdometry:
         self.log.keyframes.append(kf)
         pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
         self.frames_since_kf = 0
+
+    def _local_bundle_adjustment(self) -> np.ndarray:
+        """Bundle-adjust the newest keyframes with the points seen by at least two of them (oldest fixed); updates
+        poses, points (position and information) and drops outlier observations; returns the newest pose."""
+        mp, pts = self.params.map, self.points
+        window = self.log.keyframes[-mp.ba_keyframes:]
+        kf_slot, pid, feat, kf_list = [], [], [], []
+        for slot, kf in enumerate(window):  # a handful of keyframes; each gathered vectorised
+            f = np.flatnonzero(kf.point_ids >= 0)
+            f = f[pts.alive[kf.point_ids[f]]]
+            kf_slot.append(np.full(len(f), slot))
+            pid.append(kf.point_ids[f])
+            feat.append(f)
+        kf_slot, pid = np.concatenate(kf_slot), np.concatenate(pid)
+        counts = np.bincount(pid, minlength=pts.n)
+        keep = counts[pid] >= 2
+        if keep.sum() < 20:
+            return window[-1].pose
+        kf_slot, pid = kf_slot[keep], pid[keep]
+        feat = np.concatenate(feat)[keep]
+        uniq, pt_slot = np.unique(pid, return_inverse=True)
+        meas = np.zeros((len(pid), 3))
+        stereo = np.zeros(len(pid), bool)
+        sigma = np.zeros(len(pid))
+        for slot, kf in enumerate(window):
+            sel = np.flatnonzero(kf_slot == slot)
+            f = feat[sel]
+            meas[sel] = np.column_stack([kf.features.uv[f], kf.stereo.u_right[f]])
+            stereo[sel] = kf.stereo.valid[f] & ~kf.stereo.far[f]
+            sigma[sel] = self.params.motion.pixel_sigma * self.scales[kf.features.octave[f]]
+        fixed = np.zeros(len(window), bool)
+        fixed[0] = True
+        prob = BundleProblem(kf_slot, pt_slot, meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
+                             np.array([kf.pose for kf in window]),
+                             pts.pos[uniq].copy(), fixed)
+        res = solve_bundle(prob, self.camera, iterations=mp.ba_iterations)
+        if not res.cost_after < res.cost_before:
+            return window[-1].pose
+        for slot, kf in enumerate(window):
+            kf.pose = res.poses[slot]
+            bad = (kf_slot == slot) & ~res.inliers
+            kf.point_ids[feat[bad]] = -1
+        pts.pos[uniq] = res.points
+        well = np.linalg.cond(res.point_info) < 1e12
+        pts.info[uniq[well]] = res.point_info[well]
+        return window[-1].pose.copy()
 
     def close(self) -> None:
         """Stop the worker thread."""

@@ -49,6 +49,7 @@ class TrackingParams:
     orientation_keep: int = 3  # keep matches in the 3 most common rotation bins (ORB-SLAM's check)
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
+    second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
 
 
 @dataclass
@@ -81,6 +82,8 @@ class MapParams:
     cull_min_found_ratio: float = 0.25  # cull points found in < 25 % of the frames they should have been seen in
     cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
+    ba_keyframes: int = 0  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
+    ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
 
 
 @dataclass

@@ -27,6 +27,7 @@ class LoopConfig:
     recent_keyframes: int = 1  # the reference is the best score among this many keyframes just before the query
     max_candidates: int = 3  # candidates verified per query, best first, at least candidate_gap keyframes apart
     candidate_gap: int = 3
+    max_loops: int = 1  # loops returned per query: the best-scoring candidates that pass verification
     ratio: float = 0.8  # Lowe's ratio test for descriptor matches
     max_hamming: int = 64  # bits; matches farther apart are rejected
     min_inliers: int = 40  # PnP inliers, and matches consistent after refinement, needed to accept a loop
@@ -34,6 +35,7 @@ class LoopConfig:
     ransac_iterations: int = 300
     pixel_sigma: float = 1.0  # assumed noise of u, v and u_right in px: information = marginal Hessian / sigma^2
     max_translation: float = 10.0  # metres; a verified loop farther than this is implausible and rejected
+    max_translation_std: float = 0.15  # metres; reject loops whose information leaves translation this uncertain
     seed: int = 0
 
     @classmethod
@@ -145,7 +147,7 @@ class LoopDetector:
         loops: list[LoopConstraint] = []
         chosen: list[int] = []
         for c in np.argsort(-eta, kind="stable"):
-            if eta[c] < cfg.min_score or len(chosen) >= cfg.max_candidates:
+            if eta[c] < cfg.min_score or len(chosen) >= cfg.max_candidates or len(loops) >= cfg.max_loops:
                 break
             if any(abs(int(c) - o) < cfg.candidate_gap for o in chosen):
                 continue
@@ -155,7 +157,8 @@ class LoopDetector:
                 query, cand, self.camera,
                 ratio=cfg.ratio, max_hamming=cfg.max_hamming, min_inliers=cfg.min_inliers,
                 reprojection_px=cfg.ransac_reprojection_px, pixel_sigma=cfg.pixel_sigma,
-                max_translation=cfg.max_translation, ransac_iterations=cfg.ransac_iterations,
+                max_translation=cfg.max_translation, max_translation_std=cfg.max_translation_std,
+                ransac_iterations=cfg.ransac_iterations,
             )
             if rel is not None:
                 loops.append(LoopConstraint(cand.kf_id, query.kf_id, rel.T_ij, rel.information, rel.inliers, float(eta[c])))

@@ -69,6 +69,15 @@ def match_descriptors(
     return q[keep], t[keep]
 
 
+def translation_std(information: np.ndarray) -> float:
+    """Largest standard deviation (m) of the translation part of a 6x6 [rotation, translation] information."""
+    try:
+        cov = np.linalg.inv(information)[3:, 3:]
+    except np.linalg.LinAlgError:
+        return float("inf")
+    return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov + cov.T)).max(), 0.0)))
+
+
 def _consistent(r_i: np.ndarray, r_j: np.ndarray, has_i, has_j, z_j: np.ndarray, px: float) -> np.ndarray:
     """Mask of matches whose stereo residuals in both keyframes lie within the chi-square-scaled threshold
     (px for a 2-D residual, px·sqrt(7.81/5.99) when the disparity is measured too, i.e. the same 95 % level)."""
@@ -87,12 +96,16 @@ def verify_relative_pose(
     reprojection_px: float = 2.0,
     pixel_sigma: float = 1.0,
     max_translation: float = 10.0,
+    max_translation_std: float = 0.15,
     ransac_iterations: int = 300,
 ) -> RelativePose | None:
     """Relative pose T_ij (query j -> candidate i camera) if the candidate is geometrically consistent, else None.
 
     PnP RANSAC from the candidate's 3-D points to the query pixels gives the initial pose and rejects outliers;
     a two-view stereo bundle adjustment over every match with depth in either keyframe then refines it.
+    Rejected: too few inliers, a translation above max_translation (m), or a pose the matches leave poorly
+    determined (largest translation standard deviation from the information above max_translation_std, m),
+    as when every inlier lies on one distant facade and a sideways shift looks like a small rotation.
     """
     K, b = camera.K, camera.baseline
     qi, ci = match_descriptors(query.descriptors, cand.descriptors, ratio, max_hamming)
@@ -132,5 +145,8 @@ def verify_relative_pose(
         sel = new_sel
     if sel.sum() < min_inliers or np.linalg.norm(T[:3, 3]) > max_translation:
         return None
+    info = info / pixel_sigma**2
+    if translation_std(info) > max_translation_std:
+        return None
     rms = float(np.sqrt(np.mean(np.square(np.concatenate([r_i[sel], r_j[sel]])))))
-    return RelativePose(T, info / pixel_sigma**2, len(inl), int(sel.sum()), rms)
+    return RelativePose(T, info, len(inl), int(sel.sum()), rms)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import scipy.sparse as sp
 
 from vslam.errors import VslamError
 from vslam.loop.hamming import hamming_distance, pairwise_hamming
@@ -37,24 +38,27 @@ def _kmeanspp_seeds(desc: np.ndarray, k: int, rng: np.random.Generator) -> np.nd
 
 
 def k_majority(
-    desc: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 10
+    desc: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 10, bits: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Cluster binary descriptors (n, B) uint8 into at most k clusters: (centroids (c, B) uint8, labels (n,))."""
+    """Cluster binary descriptors (n, B) uint8 into at most k clusters: (centroids (c, B) uint8, labels (n,)).
+
+    `bits` may pass np.unpackbits(desc, axis=1) when the caller already has it (the tree unpacks once).
+    """
     centroids = desc[_kmeanspp_seeds(desc, k, rng)].copy()
-    bits = np.unpackbits(desc, axis=1).astype(np.float32)
+    bits = np.unpackbits(desc, axis=1) if bits is None else bits
+    cols = np.arange(len(desc))
     labels = np.full(len(desc), -1)
     for _ in range(iterations):
         new = np.argmin(pairwise_hamming(desc, centroids), axis=1)
         if np.array_equal(new, labels):
             break
         labels = new
-        onehot = np.zeros((len(centroids), len(desc)), np.float32)
-        onehot[labels, np.arange(len(desc))] = 1.0
-        counts = onehot.sum(axis=1)
-        ones = onehot @ bits  # (c, bits): how many members have each bit set
+        # Per-cluster bit counts as a sparse one-hot product: O(n * bits), no dense (k, n) matrix.
+        onehot = sp.csr_matrix((np.ones(len(desc), np.int32), (labels, cols)), shape=(len(centroids), len(desc)))
+        ones = np.asarray(onehot @ bits)
+        counts = np.bincount(labels, minlength=len(centroids))
         keep = counts > 0
-        majority = (2.0 * ones[keep] > counts[keep, None]).astype(np.uint8)
-        centroids = np.packbits(majority, axis=1)
+        centroids = np.packbits((2 * ones[keep] > counts[keep, None]).astype(np.uint8), axis=1)
     labels = np.argmin(pairwise_hamming(desc, centroids), axis=1)
     used = np.unique(labels)
     remap = np.full(len(centroids), -1)
@@ -87,7 +91,7 @@ class BinaryVocabulary:
         depth: int = 3,
         seed: int = 0,
         iterations: int = 10,
-        max_descriptors: int = 60000,
+        max_descriptors: int = 40000,
     ) -> "BinaryVocabulary":
         """Learn a tree from per-image descriptor sets (each (n_i, B) uint8); idf from the same images."""
         sets = [np.ascontiguousarray(d, dtype=np.uint8) for d in descriptor_sets if len(d)]
@@ -100,6 +104,7 @@ class BinaryVocabulary:
         if len(allx) > max_descriptors:  # cluster a seeded subsample; idf below still uses every image
             allx = allx[np.sort(rng.choice(len(allx), max_descriptors, replace=False))]
 
+        allbits = np.unpackbits(allx, axis=1)
         centroids = [np.zeros(allx.shape[1], np.uint8)]
         children: list[list[int]] = [[]]
         stack = [(0, np.arange(len(allx)), 0)]
@@ -111,7 +116,7 @@ class BinaryVocabulary:
                 cents = np.unique(allx[members], axis=0)
                 groups = [np.array([], int)] * len(cents)  # single-descriptor children are leaves
             else:
-                cents, labels = k_majority(allx[members], branching, rng, iterations)
+                cents, labels = k_majority(allx[members], branching, rng, iterations, allbits[members])
                 groups = [members[labels == c] for c in range(len(cents))]
             for cent, grp in zip(cents, groups):
                 child = len(centroids)

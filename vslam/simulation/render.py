@@ -130,7 +130,8 @@ def _cast(scene: Scene, camera: StereoCamera, T_s_c: np.ndarray, near: float) ->
         cos = np.maximum(np.abs(D[:, 0]) / ray_len, np.float32(0.02))
         footprint = t * ray_len / np.float32(camera.fx) / np.sqrt(cos)
         pl = scene.planes[i]
-        image[v0:v1, u0:u1][mine] = pl.texture.sample(t * D[:, 1] - offs[1], t * D[:, 2] - offs[2], footprint) * pl.shade
+        grey = pl.texture.sample(t * D[:, 1] - offs[1], t * D[:, 2] - offs[2], footprint)
+        image[v0:v1, u0:u1][mine] = grey * pl.shade
     sky = plane < 0
     if sky.any():
         d_s = rays[sky] @ R.T.astype(np.float32)

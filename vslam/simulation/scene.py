@@ -156,7 +156,7 @@ def ground_texture(rng: np.random.Generator, layout: CityBlockLayout, half: tupl
     add_grain(rng, asphalt, 6.0, blur_texels=1.0)
     img = np.where(road, asphalt, img)
     # Kerbs: a bright line along both road edges.
-    kerb = (road == False) & (((dist_in > sw - 0.15) & (dist_in <= sw)) | ((dist_out < -sw + 0.15) & (dist_out >= -sw)))  # noqa: E712
+    kerb = ~road & (((dist_in > sw - 0.15) & (dist_in <= sw)) | ((dist_out < -sw + 0.15) & (dist_out >= -sw)))
     img[kerb] = 215
     # Lane markings: dashed centre line (3 m dash, 3 m gap) and a solid edge line on both sides.
     chx, chy = layout.centre_half
@@ -164,18 +164,15 @@ def ground_texture(rng: np.random.Generator, layout: CityBlockLayout, half: tupl
     seg = np.linalg.norm(np.diff(centre, axis=0, append=centre[:1]), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)[:-1]])
     on = np.mod(arc, 6.0) < 3.0
-    to_px = lambda p: np.round((p + [hx, hy]) * px * 8).astype(np.int32)  # 3 fractional bits for cv2
-    start = np.flatnonzero(on & ~np.roll(on, 1))
-    for s0 in start:
-        idx = [s0]
-        while on[(idx[-1] + 1) % len(on)] and len(idx) < len(on):
-            idx.append((idx[-1] + 1) % len(on))
-        cv2.polylines(img, [to_px(centre[idx])], False, 235.0, max(1, int(0.12 * px)), cv2.LINE_AA, 3)
-    for off in (sw + 0.35, -(sw + 0.35)):
-        if off > 0:
-            rect = np.array([[-ix - off, -iy - off], [ix + off, -iy - off], [ix + off, iy + off], [-ix - off, iy + off]])
-        else:
-            rect = np.array([[-ox - off, -oy - off], [ox + off, -oy - off], [ox + off, oy + off], [-ox - off, oy + off]])
+
+    def to_px(p: np.ndarray) -> np.ndarray:
+        return np.round((p + [hx, hy]) * px * 8).astype(np.int32)  # 3 fractional bits for cv2's shift=3
+
+    for run in np.split(np.arange(len(on)), np.flatnonzero(np.diff(on.astype(np.int8))) + 1):
+        if on[run[0]] and len(run) > 1:
+            cv2.polylines(img, [to_px(centre[run])], False, 235.0, max(1, int(0.12 * px)), cv2.LINE_AA, 3)
+    for bx, by in ((ix + sw + 0.35, iy + sw + 0.35), (ox - sw - 0.35, oy - sw - 0.35)):
+        rect = np.array([[-bx, -by], [bx, -by], [bx, by], [-bx, by]])
         cv2.polylines(img, [to_px(rect)], True, 225.0, max(1, int(0.1 * px)), cv2.LINE_AA, 3)
     return np.clip(img, 0, 255)
 
@@ -233,7 +230,7 @@ def _street_objects(rng: np.random.Generator, layout: CityBlockLayout, texel: fl
     lx, ly = layout.lane_half
     straight = {0: lx - layout.corner_radius, 1: ly - layout.corner_radius}
     ix, iy = layout.inner_half_x, layout.inner_half_y
-    # Each side: (axis along the side, sign of the side, inner facade coordinate, outward direction sign).
+    # Each side of the block: (axis the side runs along, -1 for the south/west side or +1 for north/east).
     for along_axis, side in [(0, -1), (1, 1), (0, 1), (1, -1)]:
         across_axis = 1 - along_axis
         inner = (iy if along_axis == 0 else ix)

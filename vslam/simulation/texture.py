@@ -115,7 +115,8 @@ def scatter_shapes(
             cv2.ellipse(img, (int(cx[i]), int(cy[i])), (max(1, int(sx / 2)), max(1, int(sy / 2))),
                         float(angles[i]), 0, 360, float(vals[i]), -1, cv2.LINE_AA)
         elif kinds[i] < ellipse_share + 0.1:
-            pts = np.array([[cx[i], cy[i] - sy / 2], [cx[i] - sx / 2, cy[i] + sy / 2], [cx[i] + sx / 2, cy[i] + sy / 2]])
+            pts = np.array([[cx[i], cy[i] - sy / 2], [cx[i] - sx / 2, cy[i] + sy / 2],
+                            [cx[i] + sx / 2, cy[i] + sy / 2]])
             cv2.fillConvexPoly(img, pts.astype(np.int32), float(vals[i]), cv2.LINE_AA)
         else:
             _rect(img, cx[i] - sx / 2, cy[i] - sy / 2, cx[i] + sx / 2, cy[i] + sy / 2, vals[i])

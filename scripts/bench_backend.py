@@ -1,0 +1,85 @@
+#!/usr/bin/env python
+"""Benchmark: our sparse Gauss-Newton vs GTSAM's GaussNewtonOptimizer on ../shared/data/posegraphs.
+
+Same process, same start (the file's poses, first pose fixed: a prior in GTSAM), same stopping rule (relative or
+absolute cost decrease below 1e-5). Solve time = optimisation only (no file reading, no graph building), best of
+--repeats. Prints both final costs, iterations, times and the ratio ours / GTSAM (< 1 means we are faster).
+Timings on a shared machine are indicative; the ratio is measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_DATA = ROOT.parent / "shared" / "data" / "posegraphs"
+
+
+def bench_one(path: Path, repeats: int) -> dict:
+    """Best-of-`repeats` solve times and final costs of both optimisers on one g2o file."""
+    import gtsam
+
+    from vslam.backend.g2o_io import read_g2o
+    from vslam.backend.gauss_newton import optimize
+
+    graph = read_g2o(path)
+    graph.fix(graph.node_ids[0])
+    is3d = graph.dim == 3
+    g, v = gtsam.readG2o(str(path), is3d)
+    first = graph.node_ids[0]
+    if is3d:
+        g.add(gtsam.PriorFactorPose3(first, v.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
+    else:
+        g.add(gtsam.PriorFactorPose2(first, v.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
+    ours_t, theirs_t = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ours = optimize(graph, solver="gn")  # includes building the sparse pattern and the ordering
+        ours_t.append(time.perf_counter() - t0)
+        params = gtsam.GaussNewtonParams()
+        params.setRelativeErrorTol(1e-5)
+        params.setAbsoluteErrorTol(1e-5)
+        t0 = time.perf_counter()
+        opt = gtsam.GaussNewtonOptimizer(g, v, params)
+        res = opt.optimize()
+        theirs_t.append(time.perf_counter() - t0)
+    return {
+        "graph": path.stem,
+        "nodes": graph.num_nodes,
+        "edges": graph.num_edges,
+        "ours_cost": ours.final_cost,
+        "gtsam_cost": g.error(res),
+        "ours_iterations": ours.iterations,
+        "gtsam_iterations": opt.iterations(),
+        "ours_s": min(ours_t),
+        "gtsam_s": min(theirs_t),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark and print the table; returns the exit status."""
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder of .g2o files")
+    ap.add_argument("--repeats", type=int, default=3, help="best of N runs")
+    ap.add_argument("graphs", nargs="*", help="graph names (default: every .g2o in --data)")
+    args = ap.parse_args(argv)
+    if not args.data.is_dir():
+        print(f"bench_backend: data folder {args.data} not found (pass --data)", file=sys.stderr)
+        return 2
+    paths = [args.data / f"{n}.g2o" for n in args.graphs] if args.graphs else sorted(args.data.glob("*.g2o"))
+    print("| graph | poses / edges | our final cost | GTSAM final cost | our iters | GTSAM iters | "
+          "ours (s) | GTSAM (s) | ratio ours/GTSAM |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for p in paths:
+        r = bench_one(p, args.repeats)
+        print(f"| {r['graph']} | {r['nodes']} / {r['edges']} | {r['ours_cost']:.9g} | {r['gtsam_cost']:.9g} | "
+              f"{r['ours_iterations']} | {r['gtsam_iterations']} | {r['ours_s']:.3f} | {r['gtsam_s']:.3f} | "
+              f"{r['ours_s'] / r['gtsam_s']:.2f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,154 @@
+"""Windowed bundle adjustment of the newest keyframes and the points they see: stereo reprojection error
+(u_left, v, u_right), Huber kernel, Levenberg-Marquardt with the points eliminated by the Schur complement.
+
+Poses T_w_c are perturbed on the right, T Exp(delta), tangent order [rotation, translation]; points in world
+coordinates (metres). The oldest keyframe of the window is held fixed (it anchors the gauge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, stereo_residuals, whitening
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_exp
+
+
+@dataclass
+class BundleProblem:
+    """Observations of a window: keyframe slot (O,), point slot (O,), measurement (O, 3) with nan u_right for mono,
+    stereo flag (O,), keypoint sigma (O,) px, disparity sigma (px); initial poses (K, 4, 4) and points (P, 3);
+    `fixed` (K,) bool."""
+
+    kf: np.ndarray
+    pt: np.ndarray
+    meas: np.ndarray
+    stereo: np.ndarray
+    sigma: np.ndarray
+    sigma_d: float
+    poses: np.ndarray
+    points: np.ndarray
+    fixed: np.ndarray
+
+
+@dataclass
+class BundleResult:
+    """Refined poses (K, 4, 4), points (P, 3), point information matrices (P, 3, 3), inlier mask (O,), and the
+    total cost before and after (sum of Huber-weighted whitened squared errors)."""
+
+    poses: np.ndarray
+    points: np.ndarray
+    point_info: np.ndarray
+    inliers: np.ndarray
+    cost_before: float
+    cost_after: float
+
+
+def _linearise(prob: BundleProblem, poses: np.ndarray, points: np.ndarray, camera: StereoCamera, W: np.ndarray):
+    """Whitened residuals (O, 3), pose Jacobians (O, 3, 6) and point Jacobians (O, 3, 3) of all observations, with
+    square-root information W (O, 3, 3)."""
+    n_obs = len(prob.kf)
+    r = np.zeros((n_obs, 3))
+    Jc = np.zeros((n_obs, 3, 6))
+    Jp = np.zeros((n_obs, 3, 3))
+    for k in range(len(poses)):  # loop over the few keyframes of the window; each is vectorised over its points
+        sel = np.flatnonzero(prob.kf == k)
+        if len(sel) == 0:
+            continue
+        rk, Jk, Jproj, _ = stereo_residuals(poses[k], points[prob.pt[sel]], prob.meas[sel], camera)
+        r[sel] = rk
+        Jc[sel] = Jk
+        # d X_c / d X_w = R_c_w = R_w_c^T
+        Jp[sel] = Jproj @ poses[k][:3, :3].T
+    return np.einsum("oij,oj->oi", W, r), W @ Jc, W @ Jp
+
+
+def _robust_weights(rw: np.ndarray, stereo: np.ndarray, huber: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Per-observation Huber weights (O,) and chi2 values (O,) of whitened residuals."""
+    chi2 = np.sum(rw * rw, axis=1)
+    if not huber:
+        return np.ones(len(chi2)), chi2
+    delta = np.where(stereo, np.sqrt(CHI2_STEREO), np.sqrt(CHI2_MONO))
+    e = np.sqrt(chi2)
+    return np.where(e > delta, delta / np.maximum(e, 1e-12), 1.0), chi2
+
+
+def _cost(rw: np.ndarray, stereo: np.ndarray, inl: np.ndarray) -> float:
+    """Huber cost of the inlier observations."""
+    chi2 = np.sum(rw * rw, axis=1)
+    delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
+    e = np.sqrt(chi2)
+    rho = np.where(chi2 <= delta2, chi2, 2.0 * np.sqrt(delta2) * e - delta2)
+    return float(np.sum(rho[inl]))
+
+
+def solve_bundle(
+    prob: BundleProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2, lam: float = 1e-3
+) -> BundleResult:
+    """Levenberg-Marquardt on the window; after each round, observations with chi2 above the 95 % quantile are
+    dropped (a point keeps its other observations)."""
+    K, P = len(prob.poses), len(prob.points)
+    poses, points = prob.poses.copy(), prob.points.copy()
+    inl = np.ones(len(prob.kf), bool)
+    free = np.flatnonzero(~prob.fixed)
+    W = whitening(measurement_covariance(prob.sigma, prob.sigma_d, prob.stereo), prob.stereo)
+    rw, Jc, Jp = _linearise(prob, poses, points, camera, W)
+    cost_before = _cost(rw, prob.stereo, inl)
+    cost = cost_before
+    Hpp = np.zeros((P, 3, 3))
+    for rnd in range(rounds):
+        for _ in range(iterations):
+            w, _ = _robust_weights(rw, prob.stereo, huber=True)
+            w = w * inl
+            Hcc = np.zeros((K, 6, 6))
+            np.add.at(Hcc, prob.kf, w[:, None, None] * np.einsum("oki,okj->oij", Jc, Jc))
+            Hpp = np.zeros((P, 3, 3))
+            np.add.at(Hpp, prob.pt, w[:, None, None] * np.einsum("oki,okj->oij", Jp, Jp))
+            bc = np.zeros((K, 6))
+            np.add.at(bc, prob.kf, w[:, None] * np.einsum("oki,ok->oi", Jc, rw))
+            bp = np.zeros((P, 3))
+            np.add.at(bp, prob.pt, w[:, None] * np.einsum("oki,ok->oi", Jp, rw))
+            # Each point has at most one observation per keyframe: W[p, k] = Jc^T Jp of that observation.
+            Wcp = np.zeros((P, K, 6, 3))
+            Wcp[prob.pt, prob.kf] = w[:, None, None] * np.einsum("oki,okj->oij", Jc, Jp)
+            improved = False
+            for _attempt in range(4):
+                # Marquardt damping, plus a tiny absolute term so points whose observations all became
+                # outliers stay invertible (they then do not move).
+                Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-6)
+                Hpp_inv = np.linalg.inv(Hpp_d)
+                Y = np.einsum("pkia,pab->pkib", Wcp, Hpp_inv)
+                S = np.zeros((K, 6, K, 6))
+                S[np.arange(K), :, np.arange(K), :] = Hcc + np.eye(6) * (lam * np.einsum("kii->ki", Hcc)[:, :, None] + 1e-9)
+                S -= np.einsum("pkia,plja->kilj", Y, Wcp)
+                rhs = bc - np.einsum("pkia,pa->ki", Y, bp)
+                Sf = S[free][:, :, free].reshape(len(free) * 6, len(free) * 6)
+                try:
+                    dx = np.linalg.solve(Sf, rhs[free].reshape(-1))
+                except np.linalg.LinAlgError:
+                    lam *= 10
+                    continue
+                dxc = np.zeros((K, 6))
+                dxc[free] = dx.reshape(-1, 6)
+                dxp = np.einsum("pab,pb->pa", Hpp_inv, bp - np.einsum("pkia,ki->pa", Wcp, dxc))
+                new_poses = poses @ se3_exp(dxc)
+                new_points = points + dxp
+                rw_new, Jc_new, Jp_new = _linearise(prob, new_poses, new_points, camera, W)
+                new_cost = _cost(rw_new, prob.stereo, inl)
+                if new_cost < cost:
+                    poses, points, rw, Jc, Jp, cost = new_poses, new_points, rw_new, Jc_new, Jp_new, new_cost
+                    lam = max(lam / 3.0, 1e-7)
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved:
+                break
+        _, chi2 = _robust_weights(rw, prob.stereo, huber=False)
+        inl = chi2 <= np.where(prob.stereo, CHI2_STEREO, CHI2_MONO)
+        cost = _cost(rw, prob.stereo, inl)
+    w = inl.astype(float)
+    Hpp = np.zeros((P, 3, 3))
+    np.add.at(Hpp, prob.pt, w[:, None, None] * np.einsum("oki,okj->oij", Jp, Jp))
+    return BundleResult(poses, points, Hpp, inl, cost_before, cost)
