@@ -29,7 +29,12 @@ $(STAMP): pyproject.toml | syslibs
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	@touch $(STAMP)
 
-demo: syslibs $(STAMP)
+# The sample is committed; regenerate it (deterministic, about 30 s) if it was deleted.
+SAMPLE := sequences/sample/poses/00.txt
+$(SAMPLE): | $(STAMP)
+	$(BIN)/python scripts/make_sample.py -o sequences/sample
+
+demo: syslibs $(STAMP) $(SAMPLE)
 	$(BIN)/vslam run sequences/sample -o results/sample
 
 test: syslibs $(STAMP)

@@ -9,7 +9,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from vslam.calibration.calib_file import read_kitti_cam_to_cam, write_calib_yaml
+from vslam.calibration.calib_file import read_kitti_cam_to_cam
+from vslam.datasets.calib_yaml import write_calib_yaml
 from vslam.errors import VslamError
 
 ATTRIBUTION = (

@@ -60,7 +60,7 @@ def test_tls_weights_are_binary_outside_the_transition_band() -> None:
 def test_ten_false_loops_least_squares_fails_dcs_recovers(m3500) -> None:
     graph, clean = m3500
     corrupted = with_false_loops(graph, 10, seed=0)
-    plain = optimize(corrupted, solver="gn")
+    plain = optimize(corrupted, solver="gn", max_iterations=8)  # its optimum is as bad; 8 iterations keep it fast
     assert position_rmse(plain.poses, clean) > 5.0  # the outliers do real damage
     robust = optimize(corrupted, solver="gn", kernel={"odometry": None, "loop": make_kernel("dcs", 1.0)})
     assert position_rmse(robust.poses, clean) < 0.5

@@ -12,15 +12,11 @@ import yaml
 
 from conftest import ROOT, data_path
 from vslam.calibration.boards import Board, Detection, detect_board, parse_board_size
-from vslam.calibration.calib_file import (
-    read_calib_yaml,
-    read_kitti_cam_to_cam,
-    read_kitti_calib_txt,
-    write_calib_yaml,
-)
+from vslam.calibration.calib_file import read_kitti_cam_to_cam, read_kitti_calib_txt
 from vslam.calibration.rig import detect_pairs
 from vslam.calibration.stereo import calibrate_stereo, outlier_threshold, rectified_vertical_errors
 from vslam.cli import main as cli_main
+from vslam.datasets.calib_yaml import read_calib_yaml, write_calib_yaml
 from vslam.errors import VslamError
 
 CHESS = ("stereo_calibration", "chessboard_9x6_640x512")
@@ -345,6 +341,120 @@ def test_error_bad_arguments() -> None:
         Board(7, 5, 0.04, charuco=True, marker_m=0.03, dictionary="DICT_9X9_1")
     with pytest.raises(VslamError, match="positive"):
         Board(9, 6, 0.0)
+
+
+# ---------------------------------------------------------------- calib.yaml reader and writer
+
+KITTI_YAML = ROOT / "calib" / "kitti_2011_09_26.yaml"
+
+
+def _write_doc(path: Path, doc: dict) -> Path:
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def test_calib_yaml_round_trip_is_byte_identical(tmp_path: Path) -> None:
+    """Reading and writing back a calib.yaml reproduces the file, header comment, key order and extras included."""
+    calib = read_calib_yaml(KITTI_YAML)
+    assert "source" in calib.extra and calib.Q is not None
+    out = write_calib_yaml(tmp_path / "calib.yaml", calib)
+    assert out.read_bytes() == KITTI_YAML.read_bytes()
+
+
+def test_calib_yaml_without_rectification_is_computed(tmp_path: Path) -> None:
+    """No `rectification` entry: R1, R2, P1, P2, Q are those of cv2.stereoRectify(alpha=0, zero disparity)."""
+    doc = yaml.safe_load(KITTI_YAML.read_text())
+    del doc["rectification"]
+    doc["rms_px"] = 0.3
+    calib = read_calib_yaml(_write_doc(tmp_path / "c.yaml", doc))
+    R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+        np.array(doc["left"]["K"]), np.array(doc["left"]["D"]), np.array(doc["right"]["K"]),
+        np.array(doc["right"]["D"]), tuple(doc["image_size"]), np.array(doc["R"]), np.array(doc["T"]).reshape(3, 1),
+        flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    for got, ref in ((calib.R1, R1), (calib.R2, R2), (calib.P1, P1), (calib.P2, P2), (calib.Q, Q)):
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-12)
+    assert calib.rms_px == 0.3
+
+
+def test_calib_yaml_rectification_without_q(tmp_path: Path) -> None:
+    """A rectification entry without Q (the folder loader's format allows it) reads, and is written back without Q."""
+    doc = yaml.safe_load(KITTI_YAML.read_text())
+    del doc["rectification"]["Q"]
+    doc.pop("rms_px")
+    calib = read_calib_yaml(_write_doc(tmp_path / "c.yaml", doc))
+    assert calib.Q is None and np.isnan(calib.rms_px)
+    np.testing.assert_array_equal(calib.P2, np.array(doc["rectification"]["P2"]))
+    again = yaml.safe_load(write_calib_yaml(tmp_path / "d.yaml", calib).read_text())
+    assert set(again["rectification"]) == {"R1", "R2", "P1", "P2"}
+
+
+def _broken(doc: dict, case: str) -> dict:
+    """A copy of `doc` with one user error in it."""
+    doc = yaml.safe_load(yaml.safe_dump(doc))
+    if case == "missing_R":
+        del doc["R"]
+    elif case == "left_not_mapping":
+        doc["left"] = [1, 2, 3]
+    elif case == "K_shape":
+        doc["left"]["K"] = [[1, 0, 2], [0, 1, 2]]
+    elif case == "T_text":
+        doc["T"] = ["a", "b", "c"]
+    elif case == "nan":
+        doc["right"]["K"][0][0] = float("nan")
+    elif case == "det":
+        doc["R"] = (2 * np.eye(3)).tolist()
+    elif case == "distortion":
+        doc["right"]["D"] = [0.1, 0.2, 0.0]
+    elif case == "rect_incomplete":
+        del doc["rectification"]["P2"]
+    elif case == "rect_shape":
+        doc["rectification"]["P1"] = np.eye(3).tolist()
+    elif case == "image_size":
+        doc["image_size"] = [1392.5, 512]
+    return doc
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing_R", r"no 'R' entry; calib.yaml needs image_size"),
+    ("left_not_mapping", r"'left' must be a mapping with K"),
+    ("K_shape", r"'left.K' must be 3 x 3 finite numbers"),
+    ("T_text", r"'T' must be 3 finite numbers"),
+    ("nan", r"'right.K' must be 3 x 3 finite numbers"),
+    ("det", r"'R' is not a rotation matrix \(det 8.0000"),
+    ("distortion", r"'right.D' has 3 coefficients"),
+    ("rect_incomplete", r"'rectification' needs R1, R2 \(3x3\) and P1, P2"),
+    ("rect_shape", r"'rectification.P1' must be 3 x 4"),
+    ("image_size", r"'image_size' must be \[width, height\] in whole pixels"),
+])
+def test_calib_yaml_errors_name_file_and_key(tmp_path: Path, case: str, message: str) -> None:
+    path = _write_doc(tmp_path / "calib.yaml", _broken(yaml.safe_load(KITTI_YAML.read_text()), case))
+    with pytest.raises(VslamError, match=message) as e:
+        read_calib_yaml(path)
+    assert str(e.value).startswith(str(path))
+
+
+def test_calib_yaml_missing_file_and_bad_yaml(tmp_path: Path) -> None:
+    with pytest.raises(VslamError, match="calibration file not found; run `vslam calibrate"):
+        read_calib_yaml(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("image_size: [1, 2\nleft: {K: \n")
+    with pytest.raises(VslamError, match="not valid YAML") as e:
+        read_calib_yaml(bad)
+    assert str(bad) in str(e.value)
+    bad.write_text("- just\n- a list\n")
+    with pytest.raises(VslamError, match="expected a YAML mapping"):
+        read_calib_yaml(bad)
+
+
+def test_kitti_cam_to_cam_missing_row_names_file(tmp_path: Path) -> None:
+    src = data_path("kitti_raw_unrect", "2011_09_26", "calib_cam_to_cam.txt")
+    broken = tmp_path / "calib_cam_to_cam.txt"
+    broken.write_text("".join(l + "\n" for l in src.read_text().splitlines() if not l.startswith("D_01:")))
+    with pytest.raises(VslamError, match=r"row 'D_01:' is missing, expected 5 numbers") as e:
+        read_kitti_cam_to_cam(broken)
+    assert str(broken) in str(e.value)
+    with pytest.raises(VslamError, match="file not found"):
+        read_kitti_cam_to_cam(tmp_path / "nope.txt")
 
 
 # ---------------------------------------------------------------- example calibration files in calib/

@@ -197,6 +197,32 @@ def test_synthetic_revisit_recovers_relative_pose():
     assert info.shape == (6, 6) and np.allclose(info, info.T) and np.linalg.eigvalsh(info).min() > 0
 
 
+def test_synthetic_runs_are_deterministic():
+    a, _ = _synthetic_run(revisit=True)
+    b, _ = _synthetic_run(revisit=True)
+    assert len(a) == len(b) == 1
+    np.testing.assert_array_equal(a[0].T_ij, b[0].T_ij)
+    np.testing.assert_array_equal(a[0].information, b[0].information)
+
+
+def test_detector_with_a_vocabulary_file_queries_from_the_first_keyframe(tmp_path):
+    rng = np.random.default_rng(11)
+    scenes = [_random_scene(rng) for _ in range(4)]
+    voc = BinaryVocabulary.train([d for _, d in scenes], branching=8, depth=3, seed=0)
+    path = voc.save(tmp_path / "voc.npz")
+    det = LoopDetector(LoopConfig(vocabulary_path=str(path), min_separation=2), CAM)
+    assert det.add_keyframe(0, *_observe(rng, *scenes[0], np.eye(4))) == []
+    assert det.add_keyframe(1, *_observe(rng, *scenes[1], np.eye(4))) == []
+    loops = det.add_keyframe(2, *_observe(rng, *scenes[0], se3_exp(np.r_[0, 0.05, 0, 0.5, 0, 1.0])))
+    assert [(c.i, c.j) for c in loops] == [(0, 2)]
+    with pytest.raises(VslamError):
+        det.add_keyframe(3, np.zeros((5, 2)), np.zeros((5, 16), np.uint8), np.zeros((5, 3)))  # 16-byte descriptors
+    with pytest.raises(VslamError):
+        det.add_keyframe(2, *_observe(rng, *scenes[1], np.eye(4)))  # id already used
+    with pytest.raises(VslamError):
+        LoopDetector(LoopConfig(vocabulary_path=str(tmp_path / "none.npz")), CAM)
+
+
 def test_synthetic_unrelated_keyframes_give_no_loop():
     loops, _ = _synthetic_run(revisit=False)
     assert loops == []
@@ -298,7 +324,7 @@ def _kitti_clip(name: str):
         P = np.loadtxt(data_path("kitti_raw", "ground_truth", "2011_09_26_drive_0001_sync.txt")).reshape(-1, 3, 4)
         rows = {l.split(":")[0]: l.split()[1:] for l in open(day / "calib_cam_to_cam.txt") if ":" in l}
         P0, P1 = (np.array(rows[k], float).reshape(3, 4) for k in ("P_rect_00", "P_rect_01"))
-        paths = lambda i: (drive / "image_00" / "data" / f"{i:010d}.png", drive / "image_01" / "data" / f"{i:010d}.png")  # noqa: E731
+        paths = lambda i: tuple(drive / d / "data" / f"{i:010d}.png" for d in ("image_00", "image_01"))  # noqa: E731
         size = (1242, 375)
     cam = StereoCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], -P1[0, 3] / P1[0, 0], *size)
     T = make_pose(P[:, :, :3], P[:, :, 3])
@@ -356,3 +382,63 @@ def test_kitti_s2_revisit_pose_matches_ground_truth():
     assert e[:, 3].max() < 0.5, e[:, 3]
     assert np.median(e[:, 4]) < 1.5 and e[:, 4].max() < 6.0, e[:, 4]
     assert np.all((e[:, 5] > 0.95) & (e[:, 5] < 1.35)), e[:, 5]
+
+
+# ---------------------------------------------------------------- the built-in synthetic sample with a real loop
+
+
+def _sample_clip():
+    """(camera, T_w_c ground truth, loader) of sequences/sample (KITTI layout); skips when it is not there."""
+    import cv2
+
+    from conftest import ROOT
+    from vslam.geometry import make_pose
+
+    root = ROOT / "sequences" / "sample"
+    seq, poses = root / "sequences" / "00", root / "poses" / "00.txt"
+    if not (seq / "calib.txt").is_file() or not poses.is_file():
+        pytest.skip(f"built-in sample {root} not found (made by scripts/make_sample.py)")
+    calib = {l.split(":")[0]: np.array(l.split()[1:], float).reshape(3, 4) for l in open(seq / "calib.txt")}
+    P0, P1 = calib["P0"], calib["P1"]
+    first = cv2.imread(str(seq / "image_0" / "000000.png"), cv2.IMREAD_GRAYSCALE)
+    cam = StereoCamera(P0[0, 0], P0[1, 1], P0[0, 2], P0[1, 2], -P1[0, 3] / P1[0, 0], first.shape[1], first.shape[0])
+    P = np.loadtxt(poses).reshape(-1, 3, 4)
+    load = lambda i: tuple(  # noqa: E731
+        cv2.imread(str(seq / d / f"{i:06d}.png"), cv2.IMREAD_GRAYSCALE) for d in ("image_0", "image_1")
+    )
+    return cam, make_pose(P[:, :, :3], P[:, :, 3]), load
+
+
+@pytest.mark.slow
+def test_sample_loop_found_where_ground_truth_revisits_and_nowhere_else():
+    cam, T, load = _sample_clip()
+    cfg = LoopConfig()
+    det = LoopDetector(cfg, cam)
+    frames = list(range(0, len(T), 2))  # every second frame is a keyframe
+    loops = []
+    for f in frames:
+        loops += det.add_keyframe(f, *stereo_features(*load(f), cam))
+    loops += det.flush()
+
+    pos = T[frames, :3, 3]
+    fwd = T[frames, :3, 2]
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=2)
+    heading = np.degrees(np.arccos(np.clip(fwd @ fwd.T, -1, 1)))
+    k = np.arange(len(frames))
+    older = k[None, :] <= k[:, None] - cfg.min_separation
+    revisit = ((dist < 2.0) & (heading < 30) & older).any(axis=1)  # ground truth: the camera is back at a place
+    assert revisit.any(), "the sample has no revisit in its ground truth"
+
+    idx = {f: n for n, f in enumerate(frames)}
+    errors = []
+    for c in loops:
+        a, b = idx[c.i], idx[c.j]
+        assert dist[b, a] < 8.0 and heading[b, a] < 30, f"false loop {c.i}->{c.j}: {dist[b, a]:.1f} m apart"
+        errors.append(pose_error(c.T_ij, se3_inverse(T[c.i]) @ T[c.j]))
+    found = {idx[c.j] for c in loops}
+    recall = np.mean([n in found for n in np.flatnonzero(revisit)])
+    e = np.array(errors)
+    print(f"sample: {len(loops)} loops, recall of revisiting keyframes {recall:.2f}, median error "
+          f"{np.median(e[:, 0]) * 100:.1f} cm / {np.median(e[:, 1]):.3f} deg, max {e[:, 0].max() * 100:.1f} cm")
+    assert recall >= 0.5
+    assert np.median(e[:, 0]) < 0.10 and np.median(e[:, 1]) < 0.3

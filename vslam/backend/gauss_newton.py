@@ -19,7 +19,7 @@ import numpy as np
 from vslam.backend.graph import PoseGraph
 from vslam.backend.kernels import KernelSpec, RobustKernel, edge_losses_and_weights, resolve_kernels
 from vslam.backend.linear_system import NormalEquations
-from vslam.backend.residuals import Group, between_errors_and_jacobians
+from vslam.backend.residuals import Group, between_errors_and_jacobian_factors
 
 
 @dataclass(frozen=True)
@@ -88,8 +88,7 @@ class PoseGraphProblem:
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
         e = self.group.log(self.Z_inv @ (self.group.inverse(poses[self.i]) @ poses[self.j]))
-        s = np.einsum("ea,eab,eb->e", e, self.information, e)
-        return e, s
+        return e, _quadratic_forms(self.information, e)
 
     def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Per-edge robust losses and IRLS weights (E,), times fixed edge weights (GNC) when given."""
@@ -111,16 +110,27 @@ class PoseGraphProblem:
         self, poses: np.ndarray, edge_weights: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
-        e, Ji, Jj = between_errors_and_jacobians(self.group, poses, self.i, self.j, self.Z_inv)
+        e, Jj, Ad = between_errors_and_jacobian_factors(self.group, poses, self.i, self.j, self.Z_inv)
         omega = self.information
         if self.robust or edge_weights is not None:
-            s = np.einsum("ea,eab,eb->e", e, omega, e)
-            _, w = self.losses_and_weights(s, edge_weights)
+            _, w = self.losses_and_weights(_quadratic_forms(omega, e), edge_weights)
             omega = omega * w[:, None, None]
-        J = np.concatenate([Ji, Jj], axis=2)  # (E, k, 2k)
-        OJ = omega @ J
-        H_blocks = np.swapaxes(J, 1, 2) @ OJ  # (E, 2k, 2k)
-        g_blocks = np.einsum("eka,ek->ea", OJ, e)  # (E, 2k)
+        # With Ji = -Jj Ad: H_jj = Jj^T Ω Jj = B, H_ij = -Ad^T B, H_ii = Ad^T B Ad; g_j = Jj^T Ω e, g_i = -Ad^T g_j.
+        OJ = omega @ Jj
+        JjT = np.swapaxes(Jj, 1, 2)
+        B = JjT @ OJ
+        AdT = np.swapaxes(Ad, 1, 2)
+        C = AdT @ B  # -H_ij
+        E, k = e.shape
+        H_blocks = np.empty((E, 2, k, 2, k))
+        H_blocks[:, 0, :, 0, :] = C @ Ad
+        H_blocks[:, 0, :, 1, :] = -C
+        H_blocks[:, 1, :, 0, :] = -np.swapaxes(C, 1, 2)
+        H_blocks[:, 1, :, 1, :] = B
+        g_j = (JjT @ (omega @ e[:, :, None]))[:, :, 0]
+        g_blocks = np.empty((E, 2, k))
+        g_blocks[:, 0] = -(AdT @ g_j[:, :, None])[:, :, 0]
+        g_blocks[:, 1] = g_j
         return self.system.assemble(H_blocks, g_blocks)
 
     def retract(self, poses: np.ndarray, step: np.ndarray) -> np.ndarray:
@@ -129,6 +139,11 @@ class PoseGraphProblem:
         free = self.system.free_nodes
         out[free] = self.group.retract(poses[free], step)
         return out
+
+
+def _quadratic_forms(omega: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """e^T Ω e per edge (E,) for information (E, k, k) and errors (E, k) (matmul: much faster than einsum)."""
+    return np.sum((omega @ e[:, :, None])[:, :, 0] * e, axis=1)
 
 
 def graph_cost(graph: PoseGraph, kernel: KernelSpec = None) -> float:
@@ -148,12 +163,14 @@ def optimize(
     edge_weights: np.ndarray | None = None,
     problem: PoseGraphProblem | None = None,
     initial_poses: np.ndarray | None = None,
+    reuse_factorization: bool = True,
     verbose: bool = False,
 ) -> OptimizationResult:
     """Optimise the poses of `graph` (left unchanged) by Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').
 
     edge_weights (E,) scale each edge's cost (GNC); problem reuses a prebuilt PoseGraphProblem of this graph;
-    initial_poses (N, d, d) replaces the graph's poses as the starting point.
+    initial_poses (N, d, d) replaces the graph's poses as the starting point; reuse_factorization lets late
+    iterations solve by CG preconditioned with the previous factorisation (same step to 1e-10, fewer factorisations).
     """
     if solver not in ("gn", "lm"):
         raise ValueError(f"solver must be 'gn' or 'lm', got {solver!r}")
@@ -169,15 +186,18 @@ def optimize(
         print(f"{'iter':>4} {'cost':>16} {'step':>10} {'lambda':>8} {'time_s':>8}")
         print(f"{0:>4} {cost:>16.9g} {'':>10} {'':>8} {0.0:>8.3f}")
     iteration = 0
+    last_relative_decrease = 1.0
     if problem.system.n == 0 or len(problem.i) == 0:
         converged, reason = True, "nothing to optimise"
     while not converged and iteration < max_iterations:
         iteration += 1
         data, grad = problem.linearize(poses, edge_weights)
         rejected = 0
+        # Near convergence H barely changes: the previous factorisation preconditions CG well (exact to 1e-10).
+        reuse = reuse_factorization and damping == 0.0 and bool(log) and last_relative_decrease < 1e-2
         while True:
             try:
-                step = problem.system.solve(data, grad, damping)
+                step = problem.system.solve(data, grad, damping, reuse_factor=reuse and rejected == 0)
                 new_poses = problem.retract(poses, step)
                 new_cost = problem.cost(new_poses, edge_weights)
             except np.linalg.LinAlgError:
@@ -195,6 +215,7 @@ def optimize(
             break
         step_norm = float(np.linalg.norm(step))
         decrease = cost - new_cost
+        last_relative_decrease = decrease / cost if cost > 0 else 0.0
         poses, old_cost, cost = new_poses, cost, new_cost
         log.append(IterationLog(iteration, cost, step_norm, damping, time.perf_counter() - start, rejected))
         if verbose:

@@ -47,36 +47,59 @@ class NormalEquations:
         block_of_node[free] = np.arange(int(free.sum()))
         self.num_blocks = int(free.sum())
         self.free_nodes = np.flatnonzero(free)
-        n = self.num_blocks * k
-        self.n = n
+        self.n = self.num_blocks * k
         bi, bj = block_of_node[i], block_of_node[j]
         order = block_ordering(self.num_blocks, bi, bj)
         new_pos = np.empty(self.num_blocks, dtype=np.int64)
         new_pos[order] = np.arange(self.num_blocks)
-        # Scalar index of each of the 2k rows of an edge block in the permuted system (-1 for fixed nodes).
+        M = self.num_blocks
+        # Edge ends in the permuted block order (-1 for fixed nodes).
+        pi = np.where(bi >= 0, new_pos[np.maximum(bi, 0)], -1)
+        pj = np.where(bj >= 0, new_pos[np.maximum(bj, 0)], -1)
+        ends = np.stack([pi, pj], axis=1)  # (E, 2)
+        # Block pattern: every diagonal block plus both off-diagonal blocks of each edge between free nodes.
+        both = (pi >= 0) & (pj >= 0) & (pi != pj)
+        keys = np.unique(np.concatenate([
+            np.arange(M, dtype=np.int64) * (M + 1),
+            pj[both] * M + pi[both], pi[both] * M + pj[both],
+        ]))  # key = block_col * M + block_row, sorted = block CSC order
+        bcol, brow = keys // M, keys % M
+        bptr = np.concatenate([[0], np.cumsum(np.bincount(bcol, minlength=M))])
+        count = np.diff(bptr)  # blocks per block column
+        rank = np.arange(len(keys)) - bptr[bcol]
+        # Scalar CSC: column J*k+b holds count[J]*k rows; block t at (brow, bcol) puts entry (a, b) at
+        # k^2 bptr[J] + b count[J] k + rank k + a.
+        base = k * k * bptr[bcol] + rank * k  # (T,)
+        stride = count[bcol] * k  # (T,)
         r = np.arange(k)
-        pi = np.where(bi[:, None] >= 0, new_pos[np.maximum(bi, 0)][:, None] * k + r, -1)
-        pj = np.where(bj[:, None] >= 0, new_pos[np.maximum(bj, 0)][:, None] * k + r, -1)
-        idx = np.concatenate([pi, pj], axis=1)  # (E, 2k)
-        E, m = idx.shape
-        rows = np.broadcast_to(idx[:, :, None], (E, m, m)).ravel()
-        cols = np.broadcast_to(idx[:, None, :], (E, m, m)).ravel()
-        valid = (rows >= 0) & (cols >= 0)
-        self._h_take = None if valid.all() else np.flatnonzero(valid)
-        key = cols[valid] * n + rows[valid]
-        # Diagonal entries always present, so LM damping and isolated nodes never hit a missing entry.
-        diag_key = np.arange(n, dtype=np.int64) * (n + 1)
-        uniq, inv = np.unique(np.concatenate([key, diag_key]), return_inverse=True)
-        self._h_scatter = inv[: len(key)]
-        self.nnz = len(uniq)
-        self._indices = (uniq % n).astype(np.int32)
-        self._indptr = np.concatenate([[0], np.cumsum(np.bincount(uniq // n, minlength=n))]).astype(np.int32)
-        self._diag_pos = np.searchsorted(uniq, diag_key)
-        gidx = idx.ravel()
+        self.nnz = int(k * k * len(keys))
+        self._indptr = (k * k * bptr[:-1, None] + r[None, :] * (count * k)[:, None]).ravel()
+        self._indptr = np.append(self._indptr, self.nnz).astype(np.int32)
+        pos_ab = base[:, None, None] + r[:, None] + r[None, :] * stride[:, None, None]  # (T, a, b)
+        indices = np.empty(self.nnz, dtype=np.int32)
+        indices[pos_ab.ravel()] = np.broadcast_to((brow[:, None] * k + r)[:, :, None], pos_ab.shape).ravel()
+        self._indices = indices
+        diag_t = np.searchsorted(keys, np.arange(M, dtype=np.int64) * (M + 1))
+        self._diag_pos = pos_ab[diag_t][:, r, r].ravel()  # block order, which is the scalar order
+        # Scatter of each edge's (2k x 2k) block, laid out (E, p, a, q, b), into the CSC data.
+        E = len(i)
+        P = ends[:, :, None]
+        Q = ends[:, None, :]
+        valid = (P >= 0) & (Q >= 0)  # (E, 2, 2)
+        t = np.searchsorted(keys, np.where(valid, Q * M + P, 0))
+        scatter = (base[t][:, :, None, :, None] + r[None, None, :, None, None]
+                   + r[None, None, None, None, :] * stride[t][:, :, None, :, None])  # (E, p, a, q, b)
+        valid_full = np.broadcast_to(valid[:, :, None, :, None], scatter.shape).ravel()
+        self._h_take = None if valid_full.all() else np.flatnonzero(valid_full)
+        self._h_scatter = scatter.ravel() if self._h_take is None else scatter.ravel()[self._h_take]
+        gidx = np.where(ends[:, :, None] >= 0, ends[:, :, None] * k + r, -1).ravel()  # (E, p, a)
         self._g_take = None if (gidx >= 0).all() else np.flatnonzero(gidx >= 0)
         self._g_scatter = gidx if self._g_take is None else gidx[self._g_take]
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
+        self._lu = None
+        self.factorizations = 0
+        self.pcg_solves = 0
 
     def assemble(self, H_blocks: np.ndarray, g_blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and g (n,) from edge blocks H_e (E, 2k, 2k) and g_e (E, 2k), duplicates summed."""
@@ -90,8 +113,14 @@ class NormalEquations:
         """Diagonal (n,) of H given its CSC data."""
         return data[self._diag_pos]
 
-    def solve(self, data: np.ndarray, grad: np.ndarray, damping: float = 0.0) -> np.ndarray:
-        """Step d (num_nodes_free, k) solving (H + damping diag(H)) d = -g; raises np.linalg.LinAlgError if singular."""
+    def solve(
+        self, data: np.ndarray, grad: np.ndarray, damping: float = 0.0, reuse_factor: bool = False
+    ) -> np.ndarray:
+        """Step d (free nodes, k) solving (H + damping diag(H)) d = -g; raises np.linalg.LinAlgError if singular.
+
+        With reuse_factor, first tries conjugate gradients preconditioned by the previous factorisation (cheap when
+        H changed little, i.e. near convergence) and factorises afresh only if that does not converge.
+        """
         if self.n == 0:
             return np.zeros((0, self.k))
         if damping > 0.0:
@@ -100,11 +129,39 @@ class NormalEquations:
             # Marquardt scaling, floored so that zero-curvature directions are damped too.
             data[self._diag_pos] = diag + damping * np.maximum(diag, 1e-9 * max(diag.max(), 1.0))
         H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
-        try:
-            lu = sla.splu(H, permc_spec="NATURAL", **_SUPERLU_SPD)
-        except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
-            raise np.linalg.LinAlgError(str(exc)) from exc
-        x = lu.solve(-grad)
+        x = self._pcg(H, -grad) if reuse_factor and self._lu is not None else None
+        if x is None:
+            try:
+                self._lu = sla.splu(H, permc_spec="NATURAL", **_SUPERLU_SPD)
+            except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
+                self._lu = None
+                raise np.linalg.LinAlgError(str(exc)) from exc
+            x = self._lu.solve(-grad)
+            self.factorizations += 1
         if not np.all(np.isfinite(x)):
             raise np.linalg.LinAlgError("non-finite step: the normal equations are singular (unconstrained node?)")
         return x[self._node_pos]
+
+    def _pcg(self, H: sp.csc_matrix, b: np.ndarray, tolerance: float = 1e-10, max_iterations: int = 12):
+        """Solution of H x = b by CG preconditioned with the stored factorisation, or None if not converged."""
+        lu = self._lu
+        nb = float(np.linalg.norm(b))
+        if nb == 0.0:
+            return np.zeros_like(b)
+        x = lu.solve(b)
+        r = b - H @ x
+        for _ in range(max_iterations):
+            if np.linalg.norm(r) <= tolerance * nb:
+                self.pcg_solves += 1
+                return x
+            z = lu.solve(r)
+            if _ == 0:
+                p, rz = z, float(r @ z)
+            else:
+                rz_new = float(r @ z)
+                p, rz = z + (rz_new / rz) * p, rz_new
+            Hp = H @ p
+            alpha = rz / float(p @ Hp)
+            x = x + alpha * p
+            r = r - alpha * Hp
+        return None

@@ -49,3 +49,12 @@ def between_errors_and_jacobians(
     Jj = group.jr_inverse(e)
     Ji = -Jj @ group.adjoint(group.inverse(D))  # Ad(X_j^-1 X_i)
     return e, Ji, Jj
+
+
+def between_errors_and_jacobian_factors(
+    group: Group, poses: np.ndarray, i: np.ndarray, j: np.ndarray, Z_inv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Errors e (E, k), Jj = Jr^-1(e) and Ad = Ad(X_j^-1 X_i) (E, k, k), so that de/dd_i = -Jj Ad (saves a product)."""
+    D = group.inverse(poses[i]) @ poses[j]
+    e = group.log(Z_inv @ D)
+    return e, group.jr_inverse(e), group.adjoint(group.inverse(D))

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from vslam.calibration.boards import Board
-from vslam.calibration.calib_file import StereoCalibration
+from vslam.datasets.calib_yaml import StereoCalibration
 from vslam.calibration.images import display_names
 from vslam.calibration.stereo import OUTLIER_RULE, StereoResult, outlier_threshold
 

@@ -10,10 +10,11 @@ import numpy as np
 from tqdm import tqdm
 
 from vslam.calibration.boards import Board, Detection, detect_board, probe_board_size, probe_dictionary
-from vslam.calibration.calib_file import write_calib_yaml, write_kitti_calib_txt
+from vslam.calibration.calib_file import write_kitti_calib_txt
 from vslam.calibration.images import check_size, display_names, pair_images, read_grey
 from vslam.calibration.report import build_report, write_report_json, write_rectified_pair
 from vslam.calibration.stereo import MIN_PAIRS, StereoResult, calibrate_stereo
+from vslam.datasets.calib_yaml import write_calib_yaml
 from vslam.errors import VslamError
 
 # When the first pair shows no board, check at once whether a nearby board size is found (a wrong --board makes

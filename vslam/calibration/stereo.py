@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from vslam.calibration.boards import MIN_CHARUCO_CORNERS, Board, Detection, align_corner_order
-from vslam.calibration.calib_file import StereoCalibration, rectify
+from vslam.datasets.calib_yaml import StereoCalibration
 from vslam.errors import VslamError
 
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-7)
@@ -107,9 +107,7 @@ def _solve(
     rms, K1, D1, K2, D2, R, T = out[:7]
     per_view = np.asarray(out[-1], np.float64).reshape(-1, 2)
     D1, D2 = np.ravel(D1)[:5], np.ravel(D2)[:5]
-    rect = rectify(image_size, K1, D1, K2, D2, R, T)
-    calib = StereoCalibration(tuple(image_size), K1, D1, K2, D2, R, np.ravel(T), rect["R1"], rect["R2"],
-                              rect["P1"], rect["P2"], rect["Q"], float(rms))
+    calib = StereoCalibration.from_extrinsics(image_size, K1, D1, K2, D2, R, T, float(rms))
     return calib, mono_l, mono_r, lv, rv, per_view
 
 

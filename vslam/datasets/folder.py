@@ -1,15 +1,10 @@
 """A generic stereo folder: <dir>/left/, <dir>/right/ (images, paired by sorted name), <dir>/calib.yaml,
 optional <dir>/times.txt (seconds, one a line; without it nominal 10 Hz: 0, 0.1, ...), optional ground truth.
 
-calib.yaml (what `vslam calibrate` writes):
-    image_size: [width, height]
-    left:  {K: [[fx,0,cx],[0,fy,cy],[0,0,1]], D: [k1,k2,p1,p2,k3]}
-    right: {K: ..., D: ...}
-    R: 3x3, T: [tx, ty, tz]      # x_right = R @ x_left + T, metres (OpenCV stereoCalibrate convention)
-    rectification: {R1, R2, P1, P2, Q}   # optional, as cv2.stereoRectify returns them
-    rms_px: float                # optional
-Without `rectification` it is computed with cv2.stereoRectify (alpha=0, CALIB_ZERO_DISPARITY). When both D are
-zero, R is the identity, T lies along x and both K are equal, the images are taken as already rectified (no remap).
+calib.yaml is what `vslam calibrate` writes, read by `vslam.datasets.calib_yaml.read_calib_yaml` (format there and
+in calib/README.md). When both D are zero, R is the identity, T lies along x and both K are equal, the images are
+taken as already rectified (no remap); otherwise they are remapped with the file's rectification (computed with
+cv2.stereoRectify, alpha=0, CALIB_ZERO_DISPARITY, when the file has none).
 Ground truth (`gt`, else <dir>/ground_truth.txt when present) holds poses of the left camera; when the images are
 rectified on load they are turned into the rectified left camera, T_w_c · [R1^T | 0].
 """
@@ -27,87 +22,16 @@ from vslam.datasets.base import (
     list_images,
     read_grey,
     read_times,
-    read_yaml,
     require_dir,
 )
+from vslam.datasets.calib_yaml import read_calib_yaml
 from vslam.datasets.ground_truth import ground_truth_for_frames
-from vslam.datasets.rectify import StereoRectification, StereoRectifier, stereo_rectify
+from vslam.datasets.rectify import StereoRectification, StereoRectifier
 from vslam.errors import VslamError
 from vslam.geometry.camera import StereoCamera
 from vslam.trajectory.core import Trajectory
 
 NOMINAL_RATE_HZ = 10.0
-
-
-def _matrix(value: object, shape: tuple[int, ...], key: str, path: Path) -> np.ndarray:
-    """`value` as a float array of `shape`; VslamError naming the file and the key otherwise."""
-    try:
-        a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a.size != int(np.prod(shape)) or not np.all(np.isfinite(a)):
-        raise VslamError(f"{path}: '{key}' must be {' x '.join(map(str, shape))} finite numbers; found {value!r}")
-    return a.reshape(shape)
-
-
-def _distortion(value: object, key: str, path: Path) -> np.ndarray:
-    """Distortion coefficients (4, 5, 8, 12 or 14 numbers, OpenCV order)."""
-    a = np.asarray(value if value is not None else [0.0] * 5, dtype=np.float64).reshape(-1)
-    if a.size not in (4, 5, 8, 12, 14):
-        raise VslamError(f"{path}: '{key}' has {a.size} coefficients; give [k1, k2, p1, p2, k3] (OpenCV order)")
-    return a
-
-
-class StereoCalibration:
-    """The contents of a calib.yaml: intrinsics, distortion, extrinsics and optional rectification."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = Path(path)
-        data = read_yaml(self.path, "stereo calibration calib.yaml")
-        for key in ("image_size", "left", "right", "R", "T"):
-            if key not in data:
-                raise VslamError(
-                    f"{self.path}: no '{key}' entry; calib.yaml needs image_size, left {{K, D}}, right {{K, D}}, R, T "
-                    "(write it with `vslam calibrate`)"
-                )
-        w, h = _matrix(data["image_size"], (2,), "image_size", self.path)
-        self.size = (int(w), int(h))
-        cams = []
-        for side in ("left", "right"):
-            c = data[side]
-            if not isinstance(c, dict) or "K" not in c:
-                raise VslamError(f"{self.path}: '{side}' must be a mapping with K (3x3) and D (distortion)")
-            cams.append((_matrix(c["K"], (3, 3), f"{side}.K", self.path), _distortion(c.get("D"), f"{side}.D", self.path)))
-        (self.K1, self.D1), (self.K2, self.D2) = cams
-        self.R = _matrix(data["R"], (3, 3), "R", self.path)
-        self.T = _matrix(data["T"], (3,), "T", self.path)
-        self.rms_px = float(data["rms_px"]) if data.get("rms_px") is not None else None
-        rect = data.get("rectification")
-        self.rectification: StereoRectification | None = None
-        if rect is not None:
-            if not isinstance(rect, dict) or not all(k in rect for k in ("R1", "R2", "P1", "P2")):
-                raise VslamError(f"{self.path}: 'rectification' needs R1, R2 (3x3) and P1, P2 (3x4) as cv2.stereoRectify gives")
-            self.rectification = StereoRectification(
-                _matrix(rect["R1"], (3, 3), "rectification.R1", self.path),
-                _matrix(rect["R2"], (3, 3), "rectification.R2", self.path),
-                _matrix(rect["P1"], (3, 4), "rectification.P1", self.path),
-                _matrix(rect["P2"], (3, 4), "rectification.P2", self.path),
-            )
-
-    def is_rectified(self) -> bool:
-        """True when the images need no remap: zero distortion, R = I, T along x, equal intrinsics."""
-        return (
-            not np.any(self.D1) and not np.any(self.D2)
-            and np.allclose(self.R, np.eye(3), atol=1e-12, rtol=0)
-            and self.T[1] == 0 and self.T[2] == 0
-            and np.allclose(self.K1, self.K2, atol=1e-12, rtol=0)
-        )
-
-    def rectified(self) -> StereoRectification:
-        """The rectification (given, or computed with cv2.stereoRectify alpha=0, zero disparity)."""
-        if self.rectification is None:
-            self.rectification = stereo_rectify(self.K1, self.D1, self.K2, self.D2, self.R, self.T, self.size)
-        return self.rectification
 
 
 def camera_from_rectification(rect: StereoRectification, size: tuple[int, int], path: Path) -> StereoCamera:
@@ -142,8 +66,9 @@ class StereoFolder(Sequence):
         self._right = list_images(right_dir)
         check_pair_counts(self._left, self._right, left_dir, right_dir)
         calib_path = self.path / "calib.yaml"
-        self.calibration = StereoCalibration(calib_path)
-        size = self.calibration.size
+        self.calibration = read_calib_yaml(calib_path)
+        c = self.calibration
+        size = c.image_size
         first = read_grey(self._left[0])
         if (first.shape[1], first.shape[0]) != size:
             raise VslamError(
@@ -152,13 +77,12 @@ class StereoFolder(Sequence):
             )
         self._shape = first.shape
         self._rectifier: StereoRectifier | None = None
-        if self.calibration.is_rectified():
-            c = self.calibration
+        if c.is_rectified():
+            # Already rectified images keep their own K: the file's (or a recomputed) rectification is not applied.
             rect = StereoRectification(np.eye(3), np.eye(3), np.column_stack([c.K1, np.zeros(3)]),
                                        np.column_stack([c.K2, c.K2 @ c.T]))
         else:
-            c = self.calibration
-            rect = c.rectified()
+            rect = c.rectification()
             self._rectifier = StereoRectifier(c.K1, c.D1, c.K2, c.D2, rect, size, size, str(calib_path))
         self.rectified_on_load = self._rectifier is not None
         self.camera = camera_from_rectification(rect, size, calib_path)

@@ -47,7 +47,7 @@ def read_kitti_raw_timestamps(path: Path, n_frames: int) -> tuple[np.ndarray, np
     return rel_ns.astype(np.float64) * 1e-9, stamps[0]
 
 
-def _calib_vector(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
+def calib_vector(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
     """Row `key` of calib_cam_to_cam.txt with exactly `size` numbers; VslamError naming the file otherwise."""
     v = calib.get(key)
     if v is None or v.size != size:
@@ -79,7 +79,7 @@ class KittiRaw(Sequence):
         calib = read_kitti_calib(calib_path)
         P_left = projection(calib, "P_rect_00", calib_path)
         P_right = projection(calib, "P_rect_01", calib_path)
-        w_rect, h_rect = (int(x) for x in _calib_vector(calib, "S_rect_00", 2, calib_path))
+        w_rect, h_rect = (int(x) for x in calib_vector(calib, "S_rect_00", 2, calib_path))
 
         first = read_grey(self._left[0])
         h, w = first.shape
@@ -89,9 +89,9 @@ class KittiRaw(Sequence):
         if (w, h) == (w_rect, h_rect) and not self.path.name.endswith("_extract"):
             self._raw_shape = (h, w)
         elif raw_size is not None and (w, h) == raw_size:
-            K = [_calib_vector(calib, f"K_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
-            D = [_calib_vector(calib, f"D_0{i}", 5, calib_path) for i in (0, 1)]
-            R = [_calib_vector(calib, f"R_rect_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
+            K = [calib_vector(calib, f"K_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
+            D = [calib_vector(calib, f"D_0{i}", 5, calib_path) for i in (0, 1)]
+            R = [calib_vector(calib, f"R_rect_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
             rect = StereoRectification(R[0], R[1], P_left, P_right)
             self._rectifier = StereoRectifier(K[0], D[0], K[1], D[1], rect, (w, h), (w_rect, h_rect), str(calib_path))
             self._raw_shape = (h, w)

@@ -11,27 +11,33 @@ from vslam.errors import VslamError
 
 @dataclass(frozen=True)
 class StereoRectification:
-    """Rectifying rotations R1, R2 (raw camera -> rectified camera) and rectified projections P1, P2 (3x4, px)."""
+    """Rectifying rotations R1, R2 (raw camera -> rectified camera), rectified projections P1, P2 (3x4, px) and,
+    when known, the 4x4 disparity-to-depth matrix Q of cv2.stereoRectify."""
 
     R1: np.ndarray
     R2: np.ndarray
     P1: np.ndarray
     P2: np.ndarray
+    Q: np.ndarray | None = None
 
 
 def stereo_rectify(
     K1: np.ndarray, D1: np.ndarray, K2: np.ndarray, D2: np.ndarray, R: np.ndarray, T: np.ndarray,
     size: tuple[int, int],
 ) -> StereoRectification:
-    """cv2.stereoRectify (alpha=0, zero disparity) for x_right = R x_left + T (metres); size (width, height) px."""
+    """cv2.stereoRectify (alpha=0, zero disparity) for x_right = R x_left + T (metres); size (width, height) px.
+
+    The project's one call of cv2.stereoRectify: alpha=0 keeps only valid pixels, CALIB_ZERO_DISPARITY gives both
+    rectified cameras the same principal point, so disparity = fx * baseline / depth.
+    """
     import cv2
 
-    R1, R2, P1, P2, _Q, _roi1, _roi2 = cv2.stereoRectify(
+    R1, R2, P1, P2, Q, _roi1, _roi2 = cv2.stereoRectify(
         np.asarray(K1, np.float64), np.asarray(D1, np.float64), np.asarray(K2, np.float64),
         np.asarray(D2, np.float64), (int(size[0]), int(size[1])), np.asarray(R, np.float64),
         np.asarray(T, np.float64).reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0,
     )
-    return StereoRectification(R1, R2, P1, P2)
+    return StereoRectification(R1, R2, P1, P2, Q)
 
 
 class StereoRectifier:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import sparse
 
 from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, stereo_residuals, whitening
 from vslam.geometry.camera import StereoCamera
@@ -84,56 +85,62 @@ def _cost(rw: np.ndarray, stereo: np.ndarray, inl: np.ndarray) -> float:
     return float(np.sum(rho[inl]))
 
 
+def _aggregator(index: np.ndarray, n: int) -> sparse.csr_matrix:
+    """Sparse (n, O) matrix summing per-observation rows into their group (a fast np.add.at)."""
+    return sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
+
+
 def solve_bundle(
     prob: BundleProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2, lam: float = 1e-3
 ) -> BundleResult:
     """Levenberg-Marquardt on the window; after each round, observations with chi2 above the 95 % quantile are
     dropped (a point keeps its other observations)."""
-    K, P = len(prob.poses), len(prob.points)
+    K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
     poses, points = prob.poses.copy(), prob.points.copy()
-    inl = np.ones(len(prob.kf), bool)
+    inl = np.ones(O, bool)
     free = np.flatnonzero(~prob.fixed)
     W = whitening(measurement_covariance(prob.sigma, prob.sigma_d, prob.stereo), prob.stereo)
     rw, Jc, Jp = _linearise(prob, poses, points, camera, W)
     cost_before = _cost(rw, prob.stereo, inl)
     cost = cost_before
-    Hpp = np.zeros((P, 3, 3))
+    sum_kf, sum_pt = _aggregator(prob.kf, K), _aggregator(prob.pt, P)
+    K6 = 6 * K
     for rnd in range(rounds):
         for _ in range(iterations):
             w, _ = _robust_weights(rw, prob.stereo, huber=True)
             w = w * inl
-            Hcc = np.zeros((K, 6, 6))
-            np.add.at(Hcc, prob.kf, w[:, None, None] * np.einsum("oki,okj->oij", Jc, Jc))
-            Hpp = np.zeros((P, 3, 3))
-            np.add.at(Hpp, prob.pt, w[:, None, None] * np.einsum("oki,okj->oij", Jp, Jp))
-            bc = np.zeros((K, 6))
-            np.add.at(bc, prob.kf, w[:, None] * np.einsum("oki,ok->oi", Jc, rw))
-            bp = np.zeros((P, 3))
-            np.add.at(bp, prob.pt, w[:, None] * np.einsum("oki,ok->oi", Jp, rw))
-            # Each point has at most one observation per keyframe: W[p, k] = Jc^T Jp of that observation.
+            JcT = np.swapaxes(Jc, 1, 2)
+            JpT = np.swapaxes(Jp, 1, 2)
+            Hcc = (sum_kf @ (w[:, None] * (JcT @ Jc).reshape(O, 36))).reshape(K, 6, 6)
+            Hpp = (sum_pt @ (w[:, None] * (JpT @ Jp).reshape(O, 9))).reshape(P, 3, 3)
+            bc = sum_kf @ (w[:, None] * (JcT @ rw[:, :, None])[:, :, 0])
+            bp = sum_pt @ (w[:, None] * (JpT @ rw[:, :, None])[:, :, 0])
+            # Each point has at most one observation per keyframe: Wcp[p, k] = Jc^T Jp of that observation.
             Wcp = np.zeros((P, K, 6, 3))
-            Wcp[prob.pt, prob.kf] = w[:, None, None] * np.einsum("oki,okj->oij", Jc, Jp)
+            Wcp[prob.pt, prob.kf] = w[:, None, None] * (JcT @ Jp)
+            Wcp = Wcp.reshape(P, K6, 3)
             improved = False
             for _attempt in range(4):
                 # Marquardt damping, plus a tiny absolute term so points whose observations all became
                 # outliers stay invertible (they then do not move).
                 Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-6)
                 Hpp_inv = np.linalg.inv(Hpp_d)
-                Y = np.einsum("pkia,pab->pkib", Wcp, Hpp_inv)
-                S = np.zeros((K, 6, K, 6))
-                S[np.arange(K), :, np.arange(K), :] = Hcc + np.eye(6) * (lam * np.einsum("kii->ki", Hcc)[:, :, None] + 1e-9)
-                S -= np.einsum("pkia,plja->kilj", Y, Wcp)
-                rhs = bc - np.einsum("pkia,pa->ki", Y, bp)
-                Sf = S[free][:, :, free].reshape(len(free) * 6, len(free) * 6)
+                Y = Wcp @ Hpp_inv  # (P, 6K, 3)
+                S = -(np.swapaxes(Y, 0, 1).reshape(K6, 3 * P) @ np.swapaxes(Wcp, 0, 1).reshape(K6, 3 * P).T)
+                Hcc_d = Hcc + np.eye(6) * (lam * np.einsum("kii->ki", Hcc)[:, :, None] + 1e-9)
+                for k in range(K):
+                    S[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += Hcc_d[k]
+                rhs = bc.reshape(-1) - (Y @ bp[:, :, None]).sum(axis=0)[:, 0]
+                fidx = (6 * free[:, None] + np.arange(6)).reshape(-1)
                 try:
-                    dx = np.linalg.solve(Sf, rhs[free].reshape(-1))
+                    dx = np.linalg.solve(S[np.ix_(fidx, fidx)], rhs[fidx])
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                dxc = np.zeros((K, 6))
-                dxc[free] = dx.reshape(-1, 6)
-                dxp = np.einsum("pab,pb->pa", Hpp_inv, bp - np.einsum("pkia,ki->pa", Wcp, dxc))
-                new_poses = poses @ se3_exp(dxc)
+                dxc = np.zeros(K6)
+                dxc[fidx] = dx
+                dxp = (Hpp_inv @ (bp - (np.swapaxes(Wcp, 1, 2) @ dxc))[:, :, None])[:, :, 0]
+                new_poses = poses @ se3_exp(dxc.reshape(K, 6))
                 new_points = points + dxp
                 rw_new, Jc_new, Jp_new = _linearise(prob, new_poses, new_points, camera, W)
                 new_cost = _cost(rw_new, prob.stereo, inl)
@@ -148,7 +155,6 @@ def solve_bundle(
         _, chi2 = _robust_weights(rw, prob.stereo, huber=False)
         inl = chi2 <= np.where(prob.stereo, CHI2_STEREO, CHI2_MONO)
         cost = _cost(rw, prob.stereo, inl)
-    w = inl.astype(float)
-    Hpp = np.zeros((P, 3, 3))
-    np.add.at(Hpp, prob.pt, w[:, None, None] * np.einsum("oki,okj->oij", Jp, Jp))
+    JpT = np.swapaxes(Jp, 1, 2)
+    Hpp = (sum_pt @ (inl[:, None] * (JpT @ Jp).reshape(O, 9))).reshape(P, 3, 3)
     return BundleResult(poses, points, Hpp, inl, cost_before, cost)

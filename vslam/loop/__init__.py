@@ -1,7 +1,11 @@
 """Loop closure: bag-of-binary-words place recognition over keyframes and PnP-based geometric verification.
 
-Usage (the pipeline): `det = LoopDetector(LoopConfig(), camera)` (camera: the rectified StereoCamera), then for each new keyframe
-`for c in det.add_keyframe(kf_id, uv, descriptors, points_c): graph.add_loop(c.i, c.j, c.T_ij, c.information)`.
+Usage (the pipeline), with `camera` the rectified StereoCamera of the sequence:
+    det = LoopDetector(LoopConfig(), camera)
+    for each new keyframe:
+        for c in det.add_keyframe(kf_id, uv, descriptors, points_c):
+            graph.add_edge(c.i, c.j, c.T_ij, c.information, kind="loop")
+    at the end: det.flush() (only matters for sequences shorter than the vocabulary's training keyframes).
 Frames: T_ij ≈ X_i^-1 X_j maps query (j) camera coordinates to the older keyframe's (i); tangent order
 [rotation, translation] like every vslam pose-graph edge.
 """

@@ -74,7 +74,8 @@ class LoopDetector:
             raise VslamError("LoopDetector needs the rectified StereoCamera (intrinsics and baseline) of the sequence")
         self.config = config
         self.camera = camera
-        self.vocabulary = None if self.config.vocabulary_path is None else BinaryVocabulary.load(self.config.vocabulary_path)
+        path = config.vocabulary_path
+        self.vocabulary = None if path is None else BinaryVocabulary.load(path)
         self._keyframes: list[KeyframeFeatures] = []
         self._db: BowDatabase | None = None if self.vocabulary is None else BowDatabase(self.vocabulary.size)
         self._ids: set[int] = set()
@@ -127,6 +128,12 @@ class LoopDetector:
             )
         if desc.dtype != np.uint8:
             raise VslamError(f"keyframe {kf_id}: descriptors must be uint8 binary (ORB), got {desc.dtype}")
+        width = None if self.vocabulary is None else self.vocabulary.centroids.shape[1]
+        if width is not None and desc.shape[1] != width:
+            raise VslamError(
+                f"keyframe {kf_id}: descriptors have {desc.shape[1]} bytes but the vocabulary "
+                f"{self.config.vocabulary_path} was trained on {width}-byte descriptors; use a matching vocabulary"
+            )
         if int(kf_id) in self._ids:
             raise VslamError(f"keyframe id {kf_id} was already added to the loop detector")
         return KeyframeFeatures(int(kf_id), uv, desc, pts)
@@ -158,8 +165,10 @@ class LoopDetector:
                 ratio=cfg.ratio, max_hamming=cfg.max_hamming, min_inliers=cfg.min_inliers,
                 reprojection_px=cfg.ransac_reprojection_px, pixel_sigma=cfg.pixel_sigma,
                 max_translation=cfg.max_translation, max_translation_std=cfg.max_translation_std,
-                ransac_iterations=cfg.ransac_iterations,
+                ransac_iterations=cfg.ransac_iterations, seed=cfg.seed,
             )
             if rel is not None:
-                loops.append(LoopConstraint(cand.kf_id, query.kf_id, rel.T_ij, rel.information, rel.inliers, float(eta[c])))
+                loops.append(
+                    LoopConstraint(cand.kf_id, query.kf_id, rel.T_ij, rel.information, rel.inliers, float(eta[c]))
+                )
         return loops

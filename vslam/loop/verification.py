@@ -98,6 +98,7 @@ def verify_relative_pose(
     max_translation: float = 10.0,
     max_translation_std: float = 0.15,
     ransac_iterations: int = 300,
+    seed: int = 0,
 ) -> RelativePose | None:
     """Relative pose T_ij (query j -> candidate i camera) if the candidate is geometrically consistent, else None.
 
@@ -112,6 +113,7 @@ def verify_relative_pose(
     with_3d = cand.has_depth[ci]
     if with_3d.sum() < max(min_inliers, 6):
         return None
+    cv2.setRNGSeed(seed)  # RANSAC sampling: same input and seed, same pose
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         cand.points_c[ci[with_3d]].astype(np.float64), query.keypoints_uv[qi[with_3d]].astype(np.float64), K, None,
         iterationsCount=ransac_iterations, reprojectionError=reprojection_px, confidence=0.999,
