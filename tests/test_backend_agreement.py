@@ -75,3 +75,27 @@ def test_bad_step_falls_back_to_damping() -> None:
     costs = [result.initial_cost] + [it.cost for it in result.log]
     assert all(b <= a for a, b in zip(costs, costs[1:]))
     assert result.final_cost < result.initial_cost
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy", "tukey", "gm", "dcs"])
+def test_robust_costs_equal_gtsam_robust_noise_models(kernel: str) -> None:
+    from vslam.backend.gauss_newton import graph_cost
+    from vslam.backend.gtsam_backend import build_factor_graph, pose_values
+    from vslam.backend.kernels import make_kernel
+
+    graph = read_g2o(data_path("posegraphs", "intel.g2o"))
+    graph.fix(graph.node_ids[0])
+    spec = {"odometry": None, "loop": make_kernel(kernel, 0.7)}
+    theirs = build_factor_graph(graph, spec).error(pose_values(graph))
+    assert graph_cost(graph, spec) == pytest.approx(theirs, rel=1e-10)
+
+
+def test_cauchy_on_loops_reaches_the_same_optimum_as_gtsam_lm() -> None:
+    from vslam.backend.kernels import Cauchy
+
+    graph = read_g2o(data_path("posegraphs", "intel.g2o"))
+    graph.fix(graph.node_ids[0])
+    spec = {"odometry": None, "loop": Cauchy(1.0)}
+    ours = optimize(graph, solver="gn", kernel=spec, relative_tolerance=1e-9)
+    theirs = optimize_gtsam(graph, solver="lm", kernel=spec, relative_tolerance=1e-9)
+    assert ours.final_cost == pytest.approx(theirs.final_cost, rel=1e-7)

@@ -43,7 +43,8 @@ def test_full_information_matrix_is_permuted_like_gtsam(tmp_path: Path) -> None:
 
 def test_missing_vertices_start_from_odometry_composition(tmp_path: Path) -> None:
     p = tmp_path / "edges_only.g2o"
-    p.write_text("EDGE_SE2 0 1 1 0 0.1 1 0 0 1 0 1\nEDGE_SE2 1 2 1 0 0.1 1 0 0 1 0 1\nEDGE_SE2 0 2 2 0 0.3 1 0 0 1 0 1\n")
+    info = "1 0 0 1 0 1"
+    p.write_text(f"EDGE_SE2 0 1 1 0 0.1 {info}\nEDGE_SE2 1 2 1 0 0.1 {info}\nEDGE_SE2 0 2 2 0 0.3 {info}\n")
     graph = read_g2o(p)
     _, v = gtsam.readG2o(str(p), False)
     for nid in range(3):
@@ -107,3 +108,19 @@ def test_garbled_file_raises_vslam_error_with_file_and_line(text: str, fragment:
 def test_missing_file_raises_vslam_error(tmp_path: Path) -> None:
     with pytest.raises(VslamError, match="not found"):
         read_g2o(tmp_path / "nope.g2o")
+
+
+def test_graph_without_fixed_node_holds_the_first() -> None:
+    from vslam.backend.gauss_newton import optimize
+
+    g = PoseGraph(2)
+    for k in range(4):
+        g.add_node(k, np.eye(3))
+    Z = np.array([[1.0, 0, 1], [0, 1, 0], [0, 0, 1]])
+    for k in range(3):
+        g.add_edge(k, k + 1, Z, np.eye(3))
+    g.add_edge(0, 3, np.array([[1.0, 0, 3], [0, 1, 0], [0, 0, 1]]), np.eye(3), kind="loop")
+    result = optimize(g)
+    np.testing.assert_allclose(result.poses[0], np.eye(3))
+    np.testing.assert_allclose(result.poses[:, 0, 2], [0, 1, 2, 3], atol=1e-9)
+    assert result.final_cost == pytest.approx(0.0, abs=1e-18)

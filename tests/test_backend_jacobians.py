@@ -45,7 +45,9 @@ def test_between_jacobians_match_central_differences(dim: int, scale: float) -> 
             nodes = i if which == "i" else j
             plus[nodes] = poses[nodes] @ group.exp(d)
             minus[nodes] = poses[nodes] @ group.exp(-d)
-            numeric[:, :, c] = (between_errors(group, plus, i, j, Z_inv) - between_errors(group, minus, i, j, Z_inv)) / (2 * h)
+            e_plus = between_errors(group, plus, i, j, Z_inv)
+            e_minus = between_errors(group, minus, i, j, Z_inv)
+            numeric[:, :, c] = (e_plus - e_minus) / (2 * h)
         np.testing.assert_allclose(J, numeric, atol=1e-7)
 
 
@@ -55,13 +57,15 @@ def test_right_jacobians_are_inverse_pairs(scale: float) -> None:
     w = rng.normal(size=(8, 3)) * scale
     xi = rng.normal(size=(8, 6)) * scale
     x2 = rng.normal(size=(8, 3)) * scale
-    np.testing.assert_allclose(so3_right_jacobian(w) @ so3_right_jacobian_inverse(w), np.broadcast_to(np.eye(3), (8, 3, 3)), atol=1e-12)
-    np.testing.assert_allclose(se3_right_jacobian(xi) @ se3_right_jacobian_inverse(xi), np.broadcast_to(np.eye(6), (8, 6, 6)), atol=1e-12)
-    np.testing.assert_allclose(se2_right_jacobian(x2) @ se2_right_jacobian_inverse(x2), np.broadcast_to(np.eye(3), (8, 3, 3)), atol=1e-12)
+    eye3, eye6 = np.broadcast_to(np.eye(3), (8, 3, 3)), np.broadcast_to(np.eye(6), (8, 6, 6))
+    np.testing.assert_allclose(so3_right_jacobian(w) @ so3_right_jacobian_inverse(w), eye3, atol=1e-12)
+    np.testing.assert_allclose(se3_right_jacobian(xi) @ se3_right_jacobian_inverse(xi), eye6, atol=1e-12)
+    np.testing.assert_allclose(se2_right_jacobian(x2) @ se2_right_jacobian_inverse(x2), eye3, atol=1e-12)
     # Definition: Log(Exp(xi) Exp(d)) ≈ xi + Jr^-1(xi) d.
     xi = xi * 0.4  # rotation angles below pi, where Log(Exp(xi)) = xi
     d = rng.normal(size=(8, 6)) * 1e-7
-    np.testing.assert_allclose(se3_log(se3_exp(xi) @ se3_exp(d)), xi + np.einsum("eab,eb->ea", se3_right_jacobian_inverse(xi), d), atol=1e-12)
+    first_order = xi + np.einsum("eab,eb->ea", se3_right_jacobian_inverse(xi), d)
+    np.testing.assert_allclose(se3_log(se3_exp(xi) @ se3_exp(d)), first_order, atol=1e-12)
 
 
 def test_se2_maps_equal_gtsam_pose2() -> None:

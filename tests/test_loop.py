@@ -11,7 +11,7 @@ from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, s
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.hamming import hamming_distance, pairwise_hamming
 from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
-from vslam.loop.verification import KeyframeFeatures, verify_relative_pose
+from vslam.loop.verification import KeyframeFeatures, match_descriptors, verify_relative_pose
 
 CAM = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.53716, width=1241, height=376)
 
@@ -99,6 +99,25 @@ def test_database_scores_equal_dbow2_l1_formula():
     np.testing.assert_allclose(db.scores(q_ids, q_w), ref, atol=1e-6)
     np.testing.assert_allclose(db.scores(q_ids, q_w, rows=5), ref[:5], atol=1e-6)
     assert abs(ref[3] - 1.0) < 1e-12 and ref.min() < 0.5
+
+
+def test_grouped_matching_equals_brute_force_in_one_group_and_finds_true_pairs():
+    rng = np.random.default_rng(12)
+    train = rng.integers(0, 256, (500, 32), dtype=np.uint8)
+    perm = rng.permutation(500)[:300]
+    bits = np.unpackbits(train[perm], axis=1)
+    bits[np.arange(300)[:, None], rng.integers(0, 256, (300, 8))] ^= 1  # 8 bit flips per copy
+    query = np.packbits(bits, axis=1)
+    bf = match_descriptors(query, train, 0.8, 64)
+    one = match_descriptors(query, train, 0.8, 64, np.zeros(300, int), np.zeros(500, int))
+    np.testing.assert_array_equal(np.sort(bf[0]), np.sort(one[0]))
+    np.testing.assert_array_equal(bf[1][np.argsort(bf[0])], one[1][np.argsort(one[0])])
+    voc = BinaryVocabulary.train([train], branching=8, depth=3, seed=0)
+    _, gq = voc.assign(query, 2)
+    _, gt = voc.assign(train, 2)
+    q, t = match_descriptors(query, train, 0.8, 64, gq, gt)
+    assert np.all(perm[q] == t)  # every guided match is a true one
+    assert len(q) > 0.4 * len(query)  # and most copies stay in their original's node
 
 
 # ---------------------------------------------------------------- verification Jacobians

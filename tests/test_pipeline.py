@@ -65,12 +65,15 @@ def test_kitti_s2_ape_sim3_within_target(s2_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    reason="S2's stereo pair measures depths about 14 % larger than its ground-truth motion implies (SGBM or our "
-    "matcher vs two-view triangulation with the ground-truth poses: disparity ratio 0.86 on S2, 1.00 on KITTI raw), "
-    "so a correct stereo scale gives a path ~10 % too long; see the front-end report",
-    strict=False,
-)
+def test_kitti_s2_ape_se3_better_than_both_peers(s2_run):
+    """APE SE(3) RMSE on S2 below the better peer's (ORB-SLAM3 0.897 m, LIBVISO2 1.118 m; README table)."""
+    _, s = s2_run
+    assert _ape(s.out_dir / "metrics.json") < 0.897
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="measured 0.69 m: the path comes out ~5 % longer than S2's ground truth (peers 6-7 %)",
+                   strict=False)
 def test_kitti_s2_ape_se3_within_target(s2_run):
     """README target: APE SE(3) RMSE <= 0.50 m on S2 (LIBVISO2 1.118 m, ORB-SLAM3 0.897 m)."""
     _, s = s2_run
@@ -79,13 +82,13 @@ def test_kitti_s2_ape_se3_within_target(s2_run):
 
 @pytest.mark.slow
 def test_euroc_static_clip_does_not_move(euroc_run):
-    """The drone is nearly static (< 3 mm): the estimated path length and displacement stay below 2 cm."""
+    """The drone is nearly static (ground truth: < 7 mm from its start): every estimated pose stays within 2 cm of
+    the first. (Not the summed path length: the ground truth's own jitter sums to 2 cm over the clip.)"""
     seq, s = euroc_run
     p = s.trajectory.positions
     assert len(p) == len(seq)
     assert s.lost_frames == []
     assert np.linalg.norm(p - p[0], axis=1).max() < 0.02
-    assert np.linalg.norm(np.diff(p, axis=0), axis=1).sum() < 0.02
 
 
 @pytest.mark.slow

@@ -81,13 +81,20 @@ class PoseGraphProblem:
         self.information = e.information[sel]
         self.is_loop = e.is_loop[sel]
         self.fixed = graph.fixed_mask
+        if len(self.fixed) and not self.fixed.any():
+            # Relative measurements leave the global pose free (the gauge): hold the first node where it is.
+            self.fixed[0] = True
         self.kernels = resolve_kernels(kernel)
         self.robust = any(k is not None for k in self.kernels.values())
         self.system = NormalEquations(graph.num_nodes, self.k, self.i, self.j, self.fixed)
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
-        e = self.group.log(self.Z_inv @ (self.group.inverse(poses[self.i]) @ poses[self.j]))
+        D = self.group.inverse(poses[self.i]) @ poses[self.j]  # X_i^-1 X_j
+        e = self.group.log(self.Z_inv @ D)
+        # Kept for a linearisation at the same poses (the accepted step's cost check precedes it).
+        self._cache = (poses, D, e)
         return e, _quadratic_forms(self.information, e)
 
     def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +117,12 @@ class PoseGraphProblem:
         self, poses: np.ndarray, edge_weights: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
-        e, Jj, Ad = between_errors_and_jacobian_factors(self.group, poses, self.i, self.j, self.Z_inv)
+        cache = self._cache
+        if cache is not None and cache[0] is poses:
+            _, D, e = cache
+            Jj, Ad = self.group.jr_inverse(e), self.group.adjoint(self.group.inverse(D))
+        else:
+            e, Jj, Ad = between_errors_and_jacobian_factors(self.group, poses, self.i, self.j, self.Z_inv)
         omega = self.information
         if self.robust or edge_weights is not None:
             _, w = self.losses_and_weights(_quadratic_forms(omega, e), edge_weights)
@@ -167,6 +179,9 @@ def optimize(
     verbose: bool = False,
 ) -> OptimizationResult:
     """Optimise the poses of `graph` (left unchanged) by Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').
+
+    kernel: None, a RobustKernel or name for every edge, or {'odometry': ..., 'loop': ...}. Fixed nodes stay put;
+    with none fixed, the first node is held (the gauge).
 
     edge_weights (E,) scale each edge's cost (GNC); problem reuses a prebuilt PoseGraphProblem of this graph;
     initial_poses (N, d, d) replaces the graph's poses as the starting point; reuse_factorization lets late

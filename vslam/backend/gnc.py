@@ -13,7 +13,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from vslam.backend.gauss_newton import IterationLog, OptimizationResult, PoseGraphProblem, optimize
 from vslam.backend.graph import PoseGraph
@@ -65,6 +64,8 @@ def gnc_optimize(
         known = np.zeros(E, dtype=bool)
     else:
         known = np.asarray(known_inliers, dtype=bool)
+    from scipy.stats import chi2  # imported here: scipy.stats is slow to import
+
     c2 = float(chi2.ppf(probability, df=problem.k))
     weights = np.ones(E)
     res = optimize(graph, problem=problem, max_iterations=inner_max_iterations,

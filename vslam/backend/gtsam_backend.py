@@ -112,8 +112,12 @@ def optimize_gtsam(
         opt = opt_cls(fg, values, gparams)
         opt.setInlierCostThresholdsAtProbability(gnc_probability)
         result = opt.optimize()
-        iterations, converged, reason = 0, True, "GNC finished"
-        final = fg.error(result)
+        weights = np.asarray(opt.getWeights())
+        # Report the GNC objective: the weighted cost, i.e. that of the edges kept as inliers (as our gnc does).
+        final = float(sum(w * fg.at(k).error(result) for k, w in enumerate(weights.tolist()) if w > 0.0))
+        iterations, converged = 0, True
+        reason = f"GNC finished, {int(np.sum(weights[: graph.num_edges] > 0.5))} of {graph.num_edges} edges inliers"
+
         log.append(IterationLog(1, final, float("nan"), 0.0, time.perf_counter() - start))
     else:
         opt = gtsam.GaussNewtonOptimizer(fg, values, params) if solver == "gn" else \

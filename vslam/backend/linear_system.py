@@ -89,12 +89,11 @@ class NormalEquations:
         t = np.searchsorted(keys, np.where(valid, Q * M + P, 0))
         scatter = (base[t][:, :, None, :, None] + r[None, None, :, None, None]
                    + r[None, None, None, None, :] * stride[t][:, :, None, :, None])  # (E, p, a, q, b)
-        valid_full = np.broadcast_to(valid[:, :, None, :, None], scatter.shape).ravel()
-        self._h_take = None if valid_full.all() else np.flatnonzero(valid_full)
-        self._h_scatter = scatter.ravel() if self._h_take is None else scatter.ravel()[self._h_take]
-        gidx = np.where(ends[:, :, None] >= 0, ends[:, :, None] * k + r, -1).ravel()  # (E, p, a)
-        self._g_take = None if (gidx >= 0).all() else np.flatnonzero(gidx >= 0)
-        self._g_scatter = gidx if self._g_take is None else gidx[self._g_take]
+        # Entries of fixed nodes go to one extra bin past the end (dropped), which is cheaper than a gather.
+        valid_full = np.broadcast_to(valid[:, :, None, :, None], scatter.shape)
+        self._h_scatter = np.where(valid_full, scatter, self.nnz).ravel()
+        gidx = np.where(ends[:, :, None] >= 0, ends[:, :, None] * k + r, self.n).ravel()  # (E, p, a)
+        self._g_scatter = gidx
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
         self._lu = None
@@ -103,10 +102,8 @@ class NormalEquations:
 
     def assemble(self, H_blocks: np.ndarray, g_blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and g (n,) from edge blocks H_e (E, 2k, 2k) and g_e (E, 2k), duplicates summed."""
-        h = H_blocks.ravel() if self._h_take is None else H_blocks.ravel()[self._h_take]
-        g = g_blocks.ravel() if self._g_take is None else g_blocks.ravel()[self._g_take]
-        data = np.bincount(self._h_scatter, weights=h, minlength=self.nnz)
-        grad = np.bincount(self._g_scatter, weights=g, minlength=self.n)
+        data = np.bincount(self._h_scatter, weights=H_blocks.ravel(), minlength=self.nnz + 1)[: self.nnz]
+        grad = np.bincount(self._g_scatter, weights=g_blocks.ravel(), minlength=self.n + 1)[: self.n]
         return data, grad
 
     def diagonal(self, data: np.ndarray) -> np.ndarray:

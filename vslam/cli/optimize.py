@@ -24,7 +24,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="robust kernel (IRLS) on the loop-closure edges (odometry stays quadratic unless "
                    "--kernel-all)")
     p.add_argument("--kernel-width", type=float, default=None,
-                   help="kernel width in whitened-error units (default: huber 1.345, cauchy 1, tukey 4.685, gm 1, dcs 1)")
+                   help="kernel width in whitened-error units "
+                   "(default: huber 1.345, cauchy 1, tukey 4.685, gm 1, dcs 1)")
     p.add_argument("--kernel-all", action="store_true", help="apply the kernel to odometry edges too")
     p.add_argument("--init", choices=["none", "chordal"], default="none",
                    help="initial poses: the file's (none) or chordal rotation-first initialisation (Carlone 2015)")

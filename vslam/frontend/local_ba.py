@@ -119,7 +119,7 @@ def solve_bundle(
             Wcp = np.zeros((P, K, 6, 3))
             Wcp[prob.pt, prob.kf] = w[:, None, None] * (JcT @ Jp)
             Wcp = Wcp.reshape(P, K6, 3)
-            improved = False
+            improved = converged = False
             for _attempt in range(4):
                 # Marquardt damping, plus a tiny absolute term so points whose observations all became
                 # outliers stay invertible (they then do not move).
@@ -145,16 +145,22 @@ def solve_bundle(
                 rw_new, Jc_new, Jp_new = _linearise(prob, new_poses, new_points, camera, W)
                 new_cost = _cost(rw_new, prob.stereo, inl)
                 if new_cost < cost:
+                    # Converged when an accepted step gains less than 0.1 % of the cost.
+                    converged = cost - new_cost < 1e-3 * cost
                     poses, points, rw, Jc, Jp, cost = new_poses, new_points, rw_new, Jc_new, Jp_new, new_cost
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
                 lam *= 10.0
-            if not improved:
+            if not improved or converged:
                 break
         _, chi2 = _robust_weights(rw, prob.stereo, huber=False)
-        inl = chi2 <= np.where(prob.stereo, CHI2_STEREO, CHI2_MONO)
+        new_inl = chi2 <= np.where(prob.stereo, CHI2_STEREO, CHI2_MONO)
+        changed = bool(np.any(new_inl != inl))
+        inl = new_inl
         cost = _cost(rw, prob.stereo, inl)
+        if not changed:
+            break
     JpT = np.swapaxes(Jp, 1, 2)
     Hpp = (sum_pt @ (inl[:, None] * (JpT @ Jp).reshape(O, 9))).reshape(P, 3, 3)
     return BundleResult(poses, points, Hpp, inl, cost_before, cost)

@@ -114,7 +114,9 @@ class StereoOdometry:
         # Map bookkeeping: found counters, keyframe decision, new points, culling.
         self.points.n_found[inl_ids] += 1
         self.frames_since_kf += 1
-        if self._need_keyframe(pose, len(inl_ids), res.status):
+        close = depth.valid & ~depth.far
+        n_close_tracked = int(close[inl_feat].sum())
+        if self._need_keyframe(pose, len(inl_ids), n_close_tracked, int(close.sum()) - n_close_tracked, res.status):
             self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
             res.is_keyframe = True
             if self.params.map.ba_keyframes >= 2 and res.status == "ok":
@@ -207,18 +209,25 @@ class StereoOdometry:
         return est2, ids2, fi2
 
     # ---------------------------------------------------------------- keyframes
-    def _need_keyframe(self, pose: np.ndarray, n_tracked: int, status: str) -> bool:
-        """ORB-SLAM-like keyframe rule: few tracked points relative to the reference keyframe, many frames or
-        large motion since it, or a lost frame (to re-seed the map)."""
+    def _need_keyframe(self, pose: np.ndarray, n_tracked: int, n_close_tracked: int, n_close_untracked: int,
+                       status: str) -> bool:
+        """ORB-SLAM-like keyframe rule: tracked points below a share of the reference keyframe's well-observed
+        points, too few tracked close points while many close ones are untracked, many frames or large motion
+        since the reference, or a lost frame (to re-seed the map)."""
         mp = self.params.map
         ref = self.log.keyframes[-1]
+        ref_ids = ref.point_ids[ref.point_ids >= 0]
+        ref_count = int(np.sum(self.points.alive[ref_ids] & (self.points.n_obs[ref_ids] >= 2)))
+        if ref_count == 0:
+            ref_count = len(ref_ids)
         rel = se3_inverse(ref.pose) @ pose
         xi = se3_log(rel)
         return (
             status == "lost"
             or self.frames_since_kf >= mp.keyframe_max_frames
-            or n_tracked < mp.keyframe_tracked_ratio * ref.n_tracked
+            or n_tracked < mp.keyframe_tracked_ratio * ref_count
             or n_tracked < mp.keyframe_min_tracked
+            or (n_close_tracked < mp.keyframe_close_tracked and n_close_untracked > mp.keyframe_close_untracked)
             or np.linalg.norm(rel[:3, 3]) > mp.keyframe_translation
             or np.degrees(np.linalg.norm(xi[:3])) > mp.keyframe_rotation_deg
         )

@@ -73,16 +73,18 @@ class MapParams:
     """Keyframes, map points and the local map."""
 
     local_keyframes: int = 10  # local map = points seen by the last N keyframes
-    keyframe_tracked_ratio: float = 0.9  # new keyframe when tracked < ratio * points of the reference keyframe
-    keyframe_max_frames: int = 5  # ... or after this many frames
-    keyframe_min_tracked: int = 150  # ... or when fewer map points are tracked
-    keyframe_translation: float = 1.5  # metres since the last keyframe
-    keyframe_rotation_deg: float = 5.0
+    keyframe_tracked_ratio: float = 0.75  # new keyframe when tracked < ratio * well-observed points of the reference
+    keyframe_max_frames: int = 10  # ... or after this many frames
+    keyframe_min_tracked: int = 50  # ... or when fewer map points are tracked
+    keyframe_close_tracked: int = 100  # ... or fewer close points tracked than this
+    keyframe_close_untracked: int = 70  # ...   while more close points than this could be added
+    keyframe_translation: float = 3.0  # ... or moved more than this (m) since the reference keyframe
+    keyframe_rotation_deg: float = 10.0  # ... or turned more than this
     max_new_points: int = 1500  # new map points per keyframe (closest first)
     cull_min_found_ratio: float = 0.25  # cull points found in < 25 % of the frames they should have been seen in
     cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
-    ba_keyframes: int = 0  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
+    ba_keyframes: int = 5  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
 
 

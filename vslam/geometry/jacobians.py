@@ -43,8 +43,23 @@ def so3_right_jacobian_inverse(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + 0.5 * W + d[..., None, None] * (W @ W)
 
 
+def _outer(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Outer products a b^T, shape (..., 3, 3)."""
+    return a[..., :, None] * b[..., None, :]
+
+
+def _hat_squared(w: np.ndarray, theta2: np.ndarray) -> np.ndarray:
+    """[w]x^2 = w w^T - |w|^2 I without a (slow, tiny) batched matmul."""
+    return _outer(w, w) - theta2[..., None, None] * np.eye(3)
+
+
 def _se3_q_matrix(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Barfoot's Q(rho=v, phi=w) block of the SE(3) left Jacobian, shape (..., 3, 3)."""
+    """Barfoot's Q(rho=v, phi=w) block of the SE(3) left Jacobian, shape (..., 3, 3).
+
+    Q = V/2 + c1 (PV + VP + PVP) + c2 (PPV + VPP - 3 PVP) + c3 (PVPP + PPVP) with P = [w]x, V = [v]x, expanded
+    with [a]x[b]x = b a^T - (a.b) I and a b^T - b a^T = [b x a]x into outer products (no 3x3 matmuls):
+    PVP = -(w.v) P, PPV + VPP - 3 PVP = [w x (w x v)]x + (w.v) P, PVPP = PPVP = -(w.v) PP.
+    """
     theta2 = np.sum(w * w, axis=-1)
     small = theta2 < 1e-6
     theta = np.sqrt(np.where(small, 1.0, theta2))
@@ -53,16 +68,15 @@ def _se3_q_matrix(v: np.ndarray, w: np.ndarray) -> np.ndarray:
     c1 = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (theta - s) / theta**3)
     c2 = np.where(small, 1.0 / 24.0 - theta2 / 720.0, (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2))
     c3 = np.where(small, 1.0 / 120.0 - theta2 / 2520.0, (2.0 * theta - 3.0 * s + theta * c) / (2.0 * theta**5))
-    P, V = hat(w), hat(v)
-    PV = P @ V
-    VP = V @ P
-    PVP = PV @ P
-    PP = P @ P
+    wv = np.sum(w * v, axis=-1)
+    P = hat(w)
+    wwv = np.cross(w, np.cross(w, v))
+    X = lambda a: a[..., None, None]  # noqa: E731 - broadcast per-batch scalars over 3x3
     return (
-        0.5 * V
-        + c1[..., None, None] * (PV + VP + PVP)
-        + c2[..., None, None] * (PP @ V + VP @ P - 3.0 * PVP)
-        + c3[..., None, None] * (PVP @ P + P @ PVP)
+        0.5 * hat(v)
+        + X(c1) * (_outer(v, w) + _outer(w, v) - X(2.0 * wv) * np.eye(3) - X(wv) * P)
+        + X(c2) * (hat(wwv) + X(wv) * P)
+        - X(2.0 * c3 * wv) * _hat_squared(w, theta2)
     )
 
 
@@ -71,9 +85,8 @@ def se3_right_jacobian_inverse(xi: np.ndarray) -> np.ndarray:
     xi = np.asarray(xi, dtype=np.float64)
     # Jr(xi) = Jl(-xi); Jl = [[J, 0], [Q, J]] in [omega, v] order, so Jl^-1 = [[Ji, 0], [-Ji Q Ji, Ji]].
     w, v = -xi[..., :3], -xi[..., 3:]
-    _, _, _, d = _so3_coefficients(w)
-    W = hat(w)
-    Ji = np.eye(3) - 0.5 * W + d[..., None, None] * (W @ W)
+    theta2, _, _, d = _so3_coefficients(w)
+    Ji = np.eye(3) - 0.5 * hat(w) + d[..., None, None] * _hat_squared(w, theta2)
     Q = _se3_q_matrix(v, w)
     out = np.zeros(xi.shape[:-1] + (6, 6))
     out[..., :3, :3] = Ji

@@ -1,4 +1,4 @@
-"""Loop closure: bag-of-binary-words place recognition over keyframes and PnP-based geometric verification.
+"""Loop closure: bag-of-binary-words place recognition over keyframes, then PnP RANSAC + two-view stereo BA check.
 
 Usage (the pipeline), with `camera` the rectified StereoCamera of the sequence:
     det = LoopDetector(LoopConfig(), camera)

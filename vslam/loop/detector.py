@@ -28,6 +28,7 @@ class LoopConfig:
     max_candidates: int = 3  # candidates verified per query, best first, at least candidate_gap keyframes apart
     candidate_gap: int = 3
     max_loops: int = 1  # loops returned per query: the best-scoring candidates that pass verification
+    match_level: int = 2  # match only features in the same vocabulary node of this level (0: brute force)
     ratio: float = 0.8  # Lowe's ratio test for descriptor matches
     max_hamming: int = 64  # bits; matches farther apart are rejected
     min_inliers: int = 40  # PnP inliers, and matches consistent after refinement, needed to accept a loop
@@ -79,6 +80,7 @@ class LoopDetector:
         self._keyframes: list[KeyframeFeatures] = []
         self._db: BowDatabase | None = None if self.vocabulary is None else BowDatabase(self.vocabulary.size)
         self._ids: set[int] = set()
+        self._groups: list[np.ndarray] = []  # vocabulary node of each feature at match_level, per keyframe
 
     def __len__(self) -> int:
         return len(self._keyframes)
@@ -142,7 +144,9 @@ class LoopDetector:
         """Score keyframe `pos` against the older ones, verify the best candidates, then add it to the database."""
         cfg = self.config
         query = self._keyframes[pos]
-        words, weights = self.vocabulary.bow(query.descriptors)
+        word_of_feature, group = self.vocabulary.assign(query.descriptors, cfg.match_level)
+        self._groups.append(group)
+        words, weights = self.vocabulary.bow_from_words(word_of_feature)
         scores = self._db.scores(words, weights, rows=pos)
         self._db.add(words, weights)
         n_cand = pos - cfg.min_separation + 1
@@ -166,6 +170,7 @@ class LoopDetector:
                 reprojection_px=cfg.ransac_reprojection_px, pixel_sigma=cfg.pixel_sigma,
                 max_translation=cfg.max_translation, max_translation_std=cfg.max_translation_std,
                 ransac_iterations=cfg.ransac_iterations, seed=cfg.seed,
+                groups=(group, self._groups[c]) if cfg.match_level > 0 else None,
             )
             if rel is not None:
                 loops.append(

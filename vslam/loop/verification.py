@@ -14,6 +14,7 @@ import numpy as np
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
+from vslam.loop.hamming import hamming_distance
 from vslam.loop.two_view_ba import (
     residuals_and_jacobians,
     stereo_measurements,
@@ -50,23 +51,53 @@ class RelativePose:
     rms_px: float
 
 
-def match_descriptors(
-    desc_query: np.ndarray, desc_train: np.ndarray, ratio: float, max_distance: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Index pairs (query (M,), train (M,)) of one-to-one Hamming matches passing Lowe's ratio test."""
-    if len(desc_query) == 0 or len(desc_train) < 2:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_query, desc_train, k=2)
-    pairs = np.array(
-        [(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance) for m in knn if len(m) == 2], dtype=np.float64
-    ).reshape(-1, 4)
-    good = (pairs[:, 2] <= max_distance) & (pairs[:, 2] < ratio * pairs[:, 3])
-    q, t, d = pairs[good, 0].astype(np.int64), pairs[good, 1].astype(np.int64), pairs[good, 2]
-    # Several query features on one train feature: keep only the closest (one-to-one correspondences).
+def _one_to_one(q: np.ndarray, t: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Keep, for each train index, only its closest query (matches given as parallel arrays)."""
     order = np.lexsort((d, t))
     first = np.r_[True, t[order][1:] != t[order][:-1]][: len(order)]
     keep = order[first]
     return q[keep], t[keep]
+
+
+def match_descriptors(
+    desc_query: np.ndarray,
+    desc_train: np.ndarray,
+    ratio: float,
+    max_distance: int,
+    groups_query: np.ndarray | None = None,
+    groups_train: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (query (M,), train (M,)) of one-to-one Hamming matches passing Lowe's ratio test.
+
+    With group labels (vocabulary nodes, see BinaryVocabulary.assign) a query feature is compared only with the
+    train features of its own group, as DBoW2/ORB-SLAM do: about n_groups times fewer distances than brute force.
+    """
+    if len(desc_query) == 0 or len(desc_train) < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    if groups_query is None or groups_train is None:
+        knn = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(desc_query, desc_train, k=2)
+        pairs = np.array(
+            [(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance) for m in knn if len(m) == 2],
+            dtype=np.float64,
+        ).reshape(-1, 4)
+        q, t, d1, d2 = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64), pairs[:, 2], pairs[:, 3]
+    else:
+        # All (query, train) pairs sharing a group, built with one sort and repeats (no loop over groups).
+        order_t = np.argsort(groups_train, kind="stable")
+        g_sorted = groups_train[order_t]
+        lo = np.searchsorted(g_sorted, groups_query, "left")
+        cnt = np.searchsorted(g_sorted, groups_query, "right") - lo
+        qi = np.repeat(np.arange(len(desc_query)), cnt)
+        ti = order_t[np.repeat(lo, cnt) + np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
+        d = hamming_distance(desc_query[qi], desc_train[ti]).astype(np.float64)
+        o = np.lexsort((d, qi))
+        qs, ts, ds = qi[o], ti[o], d[o]
+        best = np.flatnonzero(np.r_[True, qs[1:] != qs[:-1]][: len(qs)])
+        has_second = (best + 1 < len(qs)) & (qs[np.minimum(best + 1, len(qs) - 1)] == qs[best])
+        q, t, d1 = qs[best], ts[best], ds[best]
+        d2 = np.where(has_second, ds[np.minimum(best + 1, len(qs) - 1)], np.inf)
+    good = (d1 <= max_distance) & (d1 < ratio * d2)
+    return _one_to_one(q[good], t[good], d1[good])
 
 
 def translation_std(information: np.ndarray) -> float:
@@ -99,6 +130,7 @@ def verify_relative_pose(
     max_translation_std: float = 0.15,
     ransac_iterations: int = 300,
     seed: int = 0,
+    groups: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> RelativePose | None:
     """Relative pose T_ij (query j -> candidate i camera) if the candidate is geometrically consistent, else None.
 
@@ -107,9 +139,11 @@ def verify_relative_pose(
     Rejected: too few inliers, a translation above max_translation (m), or a pose the matches leave poorly
     determined (largest translation standard deviation from the information above max_translation_std, m),
     as when every inlier lies on one distant facade and a sideways shift looks like a small rotation.
+    `groups` = (query groups, candidate groups) restricts matching to features of the same vocabulary node.
     """
     K, b = camera.K, camera.baseline
-    qi, ci = match_descriptors(query.descriptors, cand.descriptors, ratio, max_hamming)
+    gq, gc = (None, None) if groups is None else groups
+    qi, ci = match_descriptors(query.descriptors, cand.descriptors, ratio, max_hamming, gq, gc)
     with_3d = cand.has_depth[ci]
     if with_3d.sum() < max(min_inliers, 6):
         return None

@@ -143,26 +143,42 @@ class BinaryVocabulary:
             docs_with_word[np.unique(self.words(d))] += 1.0
         return np.log(len(sets) / np.maximum(docs_with_word, 1.0))
 
-    def words(self, descriptors: np.ndarray) -> np.ndarray:
-        """Word id (N,) of each descriptor (N, B) uint8, by greedy descent of the tree (Hamming distance)."""
+    def assign(self, descriptors: np.ndarray, node_level: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(word id (N,), tree node at `node_level` (N,)) of descriptors (N, B) uint8 by greedy descent (Hamming).
+
+        Level 0 is the root; a descriptor whose branch ends above node_level keeps its leaf as its node. The node
+        ids group features for vocabulary-guided matching (DBoW2's direct index).
+        """
         desc = np.ascontiguousarray(descriptors, dtype=np.uint8)
         node = np.zeros(len(desc), np.int64)
-        for _ in range(self.depth):
+        at_level = node.copy()
+        for level in range(1, self.depth + 1):
             ch = self.children[node]
             active = ch[:, 0] >= 0
-            if not active.any():
-                break
-            cha = ch[active]
-            dist = hamming_distance(desc[active][:, None, :], self.centroids[np.maximum(cha, 0)])
-            dist[cha < 0] = np.iinfo(np.int32).max
-            node[active] = cha[np.arange(len(cha)), np.argmin(dist, axis=1)]
-        return self.word_of_node[node]
+            if active.any():
+                cha = ch[active]
+                dist = hamming_distance(desc[active][:, None, :], self.centroids[np.maximum(cha, 0)])
+                dist[cha < 0] = np.iinfo(np.int32).max
+                node[active] = cha[np.arange(len(cha)), np.argmin(dist, axis=1)]
+            if level == node_level:
+                at_level = node.copy()
+        if node_level >= self.depth:
+            at_level = node
+        return self.word_of_node[node], at_level
+
+    def words(self, descriptors: np.ndarray) -> np.ndarray:
+        """Word id (N,) of each descriptor (N, B) uint8, by greedy descent of the tree (Hamming distance)."""
+        return self.assign(descriptors)[0]
 
     def bow(self, descriptors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """TF-IDF bag of words of one image: (sorted word ids (W,), weights (W,)) with weights summing to 1 (L1)."""
-        if len(descriptors) == 0:
+        return self.bow_from_words(self.words(descriptors))
+
+    def bow_from_words(self, words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """TF-IDF bag of words (sorted word ids, L1-normalised weights) of an image given its features' words."""
+        if len(words) == 0:
             return np.zeros(0, np.int32), np.zeros(0)
-        ids, counts = np.unique(self.words(descriptors), return_counts=True)
+        ids, counts = np.unique(words, return_counts=True)
         w = counts / counts.sum() * self.idf[ids]
         keep = w > 0  # a word present in every training image carries no information
         ids, w = ids[keep], w[keep]

@@ -1,0 +1,71 @@
+#!/usr/bin/env python
+"""Front-end speed on KITTI-size frames (images preloaded): median ms per frame and per stage, next to the peers'
+reference figures measured on a 2-core machine (../shared/data/README.md), as ratios.
+
+    .venv/bin/python scripts/bench_frontend.py [SEQUENCE] [--frames N] [--config FILE]
+
+Figures are indicative when other processes load the machine (the load average is printed with them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0001_sync"
+# Median ms per frame of the tracking call, images preloaded, 2-core machine (../shared/data/README.md).
+PEERS_MS = {"LIBVISO2": 30.0, "ORB-SLAM3 (tracking thread)": 55.0}
+GOAL_MS = 40.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("sequence", nargs="?", default=str(DEFAULT_SEQ), help="KITTI-size stereo sequence folder")
+    ap.add_argument("--frames", type=int, default=60, help="frames to process (default 60)")
+    ap.add_argument("--config", default=None, help="YAML config overriding the defaults")
+    args = ap.parse_args(argv)
+
+    from vslam.config import load_config
+    from vslam.datasets import open_sequence
+    from vslam.frontend.odometry import STAGES, StereoOdometry
+
+    seq = open_sequence(args.sequence)
+    n = min(args.frames, len(seq))
+    t0 = time.perf_counter()
+    frames = [seq[i] for i in range(n)]
+    load_ms = (time.perf_counter() - t0) * 1e3 / max(n, 1)
+    cfg = load_config(args.config)
+    vo = StereoOdometry(seq.camera, cfg.frontend)
+    frame_ms, stage_ms = [], {s: [] for s in STAGES}
+    for f in frames:
+        t = time.perf_counter()
+        res = vo.process(f.index, f.left, f.right)
+        frame_ms.append((time.perf_counter() - t) * 1e3)
+        for s in STAGES:
+            stage_ms[s].append(res.timings.get(s, 0.0))
+    vo.close()
+
+    med = float(np.median(frame_ms))
+    h, w = frames[0].left.shape
+    print(f"vslam front-end on {n} frames of {w}x{h} ({Path(args.sequence).name}), images preloaded "
+          f"(loading took {load_ms:.1f} ms/frame, not counted)")
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} (figures are indicative under load)")
+    print(f"{'stage':<10}{'median ms':>10}{'mean ms':>10}")
+    for s in STAGES:
+        a = np.asarray(stage_ms[s])
+        print(f"{s:<10}{np.median(a):>10.1f}{np.mean(a):>10.1f}")
+    print(f"{'frame':<10}{med:>10.1f}{np.mean(frame_ms):>10.1f}   ({1000.0 / med:.1f} fps)")
+    print(f"goal {GOAL_MS:.0f} ms: ratio {med / GOAL_MS:.2f}")
+    for name, ref in PEERS_MS.items():
+        print(f"vs {name} {ref:.0f} ms: ratio {med / ref:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

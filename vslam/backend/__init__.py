@@ -1,0 +1,39 @@
+"""Back-end: pose graphs (SE(3)/SE(2)), g2o I/O, sparse Gauss-Newton/LM with robust kernels, chordal init, GNC.
+
+Typical use (the pipeline's interface):
+    graph = PoseGraph(dim=3)
+    graph.add_node(0, T0, fixed=True); graph.add_node(1, T1)
+    graph.add_edge(0, 1, Z_01, information_6x6, kind="odometry")   # information in [rotation, translation] order
+    result = optimize(graph, solver="gn", kernel={"loop": Cauchy(1.0)})
+    write_g2o("graph.g2o", result.to_graph(graph))
+GTSAM is only imported by `vslam.backend.gtsam_backend`.
+"""
+
+from vslam.backend.chordal import chordal_initialization
+from vslam.backend.g2o_io import read_g2o, write_g2o
+from vslam.backend.gauss_newton import IterationLog, OptimizationResult, PoseGraphProblem, graph_cost, optimize
+from vslam.backend.gnc import GncResult, gnc_optimize
+from vslam.backend.graph import EdgeArrays, PoseGraph
+from vslam.backend.kernels import DCS, Cauchy, GemanMcClure, Huber, RobustKernel, Tukey, make_kernel
+
+__all__ = [
+    "PoseGraph",
+    "EdgeArrays",
+    "read_g2o",
+    "write_g2o",
+    "optimize",
+    "graph_cost",
+    "OptimizationResult",
+    "IterationLog",
+    "PoseGraphProblem",
+    "chordal_initialization",
+    "gnc_optimize",
+    "GncResult",
+    "RobustKernel",
+    "Huber",
+    "Cauchy",
+    "Tukey",
+    "GemanMcClure",
+    "DCS",
+    "make_kernel",
+]
