@@ -56,14 +56,22 @@ def test_tls_weights_are_binary_outside_the_transition_band() -> None:
     np.testing.assert_array_equal(w, [1.0, 1.0, 0.0, 0.0])
 
 
+@pytest.fixture(scope="module")
+def ten_false_loops(m3500) -> PoseGraph:
+    return with_false_loops(m3500[0], 10, seed=0)
+
+
 @pytest.mark.slow
-def test_ten_false_loops_least_squares_fails_dcs_recovers(m3500) -> None:
-    graph, clean = m3500
-    corrupted = with_false_loops(graph, 10, seed=0)
-    plain = optimize(corrupted, solver="gn", max_iterations=8)  # its optimum is as bad; 8 iterations keep it fast
-    assert position_rmse(plain.poses, clean) > 5.0  # the outliers do real damage
-    robust = optimize(corrupted, solver="gn", kernel={"odometry": None, "loop": make_kernel("dcs", 1.0)})
-    assert position_rmse(robust.poses, clean) < 0.5
+def test_ten_false_loops_ruin_plain_least_squares(m3500, ten_false_loops) -> None:
+    plain = optimize(ten_false_loops, solver="gn", max_iterations=8)  # its optimum is as bad; 8 iterations are enough
+    assert position_rmse(plain.poses, m3500[1]) > 5.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kernel", ["dcs", "cauchy"])
+def test_ten_false_loops_robust_kernel_on_loops_recovers(kernel: str, m3500, ten_false_loops) -> None:
+    robust = optimize(ten_false_loops, solver="gn", kernel={"odometry": None, "loop": make_kernel(kernel, 1.0)})
+    assert position_rmse(robust.poses, m3500[1]) < 0.5
 
 
 @pytest.mark.slow

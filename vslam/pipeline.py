@@ -66,7 +66,7 @@ def keyframe_graph(log: KeyframeLog):
     graph = PoseGraph()
     for kf in log.keyframes:
         graph.add_node(kf.id, kf.pose, fixed=kf.id == 0)
-    for i, j, Z, info in log.edges:
+    for i, j, Z, info in log.odometry_edges():
         graph.add_edge(i, j, Z, 0.5 * (info + info.T), kind="odometry")
     return graph
 

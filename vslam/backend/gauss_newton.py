@@ -175,7 +175,6 @@ def optimize(
     edge_weights: np.ndarray | None = None,
     problem: PoseGraphProblem | None = None,
     initial_poses: np.ndarray | None = None,
-    reuse_factorization: bool = True,
     verbose: bool = False,
 ) -> OptimizationResult:
     """Optimise the poses of `graph` (left unchanged) by Gauss-Newton ('gn') or Levenberg-Marquardt ('lm').
@@ -184,8 +183,7 @@ def optimize(
     with none fixed, the first node is held (the gauge).
 
     edge_weights (E,) scale each edge's cost (GNC); problem reuses a prebuilt PoseGraphProblem of this graph;
-    initial_poses (N, d, d) replaces the graph's poses as the starting point; reuse_factorization lets late
-    iterations solve by CG preconditioned with the previous factorisation (same step to 1e-10, fewer factorisations).
+    initial_poses (N, d, d) replaces the graph's poses as the starting point.
     """
     if solver not in ("gn", "lm"):
         raise ValueError(f"solver must be 'gn' or 'lm', got {solver!r}")
@@ -201,18 +199,15 @@ def optimize(
         print(f"{'iter':>4} {'cost':>16} {'step':>10} {'lambda':>8} {'time_s':>8}")
         print(f"{0:>4} {cost:>16.9g} {'':>10} {'':>8} {0.0:>8.3f}")
     iteration = 0
-    last_relative_decrease = 1.0
     if problem.system.n == 0 or len(problem.i) == 0:
         converged, reason = True, "nothing to optimise"
     while not converged and iteration < max_iterations:
         iteration += 1
         data, grad = problem.linearize(poses, edge_weights)
         rejected = 0
-        # Near convergence H barely changes: the previous factorisation preconditions CG well (exact to 1e-10).
-        reuse = reuse_factorization and damping == 0.0 and bool(log) and last_relative_decrease < 1e-2
         while True:
             try:
-                step = problem.system.solve(data, grad, damping, reuse_factor=reuse and rejected == 0)
+                step = problem.system.solve(data, grad, damping)
                 new_poses = problem.retract(poses, step)
                 new_cost = problem.cost(new_poses, edge_weights)
             except np.linalg.LinAlgError:
@@ -230,7 +225,6 @@ def optimize(
             break
         step_norm = float(np.linalg.norm(step))
         decrease = cost - new_cost
-        last_relative_decrease = decrease / cost if cost > 0 else 0.0
         poses, old_cost, cost = new_poses, cost, new_cost
         log.append(IterationLog(iteration, cost, step_norm, damping, time.perf_counter() - start, rejected))
         if verbose:

@@ -6,9 +6,12 @@ CSC data array and assembly is one `np.bincount` (duplicates summed), with no CO
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node) with SuperLU's minimum degree on A^T + A, expanded to the k scalars of each
 node; each iteration then factorises with SuperLU in symmetric mode (no pivoting, the natural order of the already
-permuted matrix). scikit-sparse's CHOLMOD would be faster but does not build from PyPI here (it needs cholmod.h);
-measured alternatives on sphere2500 (15k unknowns): SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s,
-block MMD_AT_PLUS_A + natural 0.10 s per factorisation (see scripts/bench_backend.py).
+permuted matrix). Measured on sphere2500 (15k unknowns, one factorisation + solve, loaded 2-core machine):
+SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural 0.10 s; this block ordering
+gives 1.34M non-zeros in L, less than GTSAM's own COLAMD (1.49M) or METIS (1.50M) orderings of the same graph.
+CHOLMOD through scikit-sparse does not build from PyPI here (it needs cholmod.h); the self-contained `cholespy`
+wheel (CHOLMOD with reference BLAS, re-analysing every call) measured slower than SuperLU (0.20 s vs 0.19 s on
+sphere2500, 61 vs 33 ms on parking-garage), so it is not used.
 """
 
 from __future__ import annotations
@@ -96,9 +99,6 @@ class NormalEquations:
         self._g_scatter = gidx
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
-        self._lu = None
-        self.factorizations = 0
-        self.pcg_solves = 0
 
     def assemble(self, H_blocks: np.ndarray, g_blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and g (n,) from edge blocks H_e (E, 2k, 2k) and g_e (E, 2k), duplicates summed."""
@@ -110,14 +110,8 @@ class NormalEquations:
         """Diagonal (n,) of H given its CSC data."""
         return data[self._diag_pos]
 
-    def solve(
-        self, data: np.ndarray, grad: np.ndarray, damping: float = 0.0, reuse_factor: bool = False
-    ) -> np.ndarray:
-        """Step d (free nodes, k) solving (H + damping diag(H)) d = -g; raises np.linalg.LinAlgError if singular.
-
-        With reuse_factor, first tries conjugate gradients preconditioned by the previous factorisation (cheap when
-        H changed little, i.e. near convergence) and factorises afresh only if that does not converge.
-        """
+    def solve(self, data: np.ndarray, grad: np.ndarray, damping: float = 0.0) -> np.ndarray:
+        """Step d (free nodes, k) solving (H + damping diag(H)) d = -g; raises np.linalg.LinAlgError if singular."""
         if self.n == 0:
             return np.zeros((0, self.k))
         if damping > 0.0:
@@ -126,39 +120,11 @@ class NormalEquations:
             # Marquardt scaling, floored so that zero-curvature directions are damped too.
             data[self._diag_pos] = diag + damping * np.maximum(diag, 1e-9 * max(diag.max(), 1.0))
         H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
-        x = self._pcg(H, -grad) if reuse_factor and self._lu is not None else None
-        if x is None:
-            try:
-                self._lu = sla.splu(H, permc_spec="NATURAL", **_SUPERLU_SPD)
-            except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
-                self._lu = None
-                raise np.linalg.LinAlgError(str(exc)) from exc
-            x = self._lu.solve(-grad)
-            self.factorizations += 1
+        try:
+            lu = sla.splu(H, permc_spec="NATURAL", **_SUPERLU_SPD)
+        except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
+            raise np.linalg.LinAlgError(str(exc)) from exc
+        x = lu.solve(-grad)
         if not np.all(np.isfinite(x)):
             raise np.linalg.LinAlgError("non-finite step: the normal equations are singular (unconstrained node?)")
         return x[self._node_pos]
-
-    def _pcg(self, H: sp.csc_matrix, b: np.ndarray, tolerance: float = 1e-10, max_iterations: int = 12):
-        """Solution of H x = b by CG preconditioned with the stored factorisation, or None if not converged."""
-        lu = self._lu
-        nb = float(np.linalg.norm(b))
-        if nb == 0.0:
-            return np.zeros_like(b)
-        x = lu.solve(b)
-        r = b - H @ x
-        for _ in range(max_iterations):
-            if np.linalg.norm(r) <= tolerance * nb:
-                self.pcg_solves += 1
-                return x
-            z = lu.solve(r)
-            if _ == 0:
-                p, rz = z, float(r @ z)
-            else:
-                rz_new = float(r @ z)
-                p, rz = z + (rz_new / rz) * p, rz_new
-            Hp = H @ p
-            alpha = rz / float(p @ Hp)
-            x = x + alpha * p
-            r = r - alpha * Hp
-        return None

@@ -129,7 +129,15 @@ class MapPoints:
 
 @dataclass
 class KeyframeLog:
-    """All keyframes made so far (newest last) and the odometry edges joining consecutive ones."""
+    """All keyframes made so far (newest last) and the odometry edges joining consecutive ones: (i, j, 6x6
+    information in [rot, trans] order from the tracking refinement of keyframe j)."""
 
     keyframes: list[Keyframe] = field(default_factory=list)
-    edges: list[tuple[int, int, np.ndarray, np.ndarray]] = field(default_factory=list)  # (i, j, Z_ij, info 6x6)
+    edges: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
+
+    def odometry_edges(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
+        """Edges (i, j, Z_ij = X_i^-1 X_j from the current, bundle-adjusted keyframe poses, information)."""
+        from vslam.geometry.se3 import se3_inverse
+
+        poses = {kf.id: kf.pose for kf in self.keyframes}
+        return [(i, j, se3_inverse(poses[i]) @ poses[j], info) for i, j, info in self.edges]

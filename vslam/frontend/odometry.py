@@ -271,9 +271,9 @@ class StereoOdometry:
         kf = Keyframe(kf_id, index, pose.copy(), feats, depth, point_ids, n_tracked=int((point_ids >= 0).sum()))
         if self.log.keyframes:
             prev = self.log.keyframes[-1]
-            Z = se3_inverse(prev.pose) @ pose
+            # A lost frame has no refinement Hessian: a weak information says so to the back-end.
             info = hessian if hessian is not None else np.eye(6) * 1e-6
-            self.log.edges.append((prev.id, kf_id, Z, info))
+            self.log.edges.append((prev.id, kf_id, info))
         self.log.keyframes.append(kf)
         pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
         self.frames_since_kf = 0

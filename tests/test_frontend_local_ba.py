@@ -1,0 +1,73 @@
+"""Windowed bundle adjustment on a synthetic window with known poses and points."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.frontend.local_ba import BundleProblem, solve_bundle
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_exp, se3_inverse, se3_log
+
+CAM = StereoCamera(718.856, 718.856, 607.19, 185.22, 0.537, 1241, 376)
+
+
+def window(rng, n_kf=4, n_pts=300, noise=0.0):
+    """Keyframes driving forward 1 m apart (turning slightly) and points seen by all of them."""
+    poses = np.array([se3_exp(np.array([0.0, 0.01 * k, 0.0, 0.0, 0.0, 1.0 * k])) for k in range(n_kf)])
+    uv = np.column_stack([rng.uniform(200, 1040, n_pts), rng.uniform(60, 320, n_pts)])
+    z = rng.uniform(8.0, 60.0, n_pts)
+    X = CAM.backproject(uv, z) + [0.0, 0.0, n_kf]  # in front of the last keyframe too
+    kf, pt, meas = [], [], []
+    for k in range(n_kf):
+        Tcw = se3_inverse(poses[k])
+        Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+        m = CAM.project_stereo(Xc)
+        m[:, :2] += rng.normal(0, noise, (n_pts, 2))
+        m[:, 2] = m[:, 0] - (m[:, 0] - m[:, 2] + rng.normal(0, noise * 0.35, n_pts))
+        kf.append(np.full(n_pts, k))
+        pt.append(np.arange(n_pts))
+        meas.append(m)
+    kf, pt, meas = np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
+    depth = np.tile(z, n_kf)
+    stereo = depth < 40 * CAM.baseline  # far points: (u, v) only
+    meas[~stereo, 2] = np.nan
+    return poses, X, kf, pt, meas, stereo
+
+
+def test_bundle_recovers_exact_window_from_perturbed_start():
+    rng = np.random.default_rng(0)
+    poses, X, kf, pt, meas, stereo = window(rng)
+    fixed = np.array([True, False, False, False])
+    start_poses = poses.copy()
+    for k in (1, 2, 3):
+        start_poses[k] = poses[k] @ se3_exp(rng.normal(0, [0.003] * 3 + [0.05] * 3))
+    start_pts = X + rng.normal(0, 0.2, X.shape)
+    prob = BundleProblem(kf, pt, meas, stereo, np.ones(len(kf)), 0.35, start_poses, start_pts, fixed)
+    res = solve_bundle(prob, CAM, iterations=20)
+    assert res.cost_after < 1e-6 * res.cost_before
+    for k in range(4):
+        np.testing.assert_allclose(se3_log(se3_inverse(poses[k]) @ res.poses[k]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(res.points, X, atol=1e-4)
+    np.testing.assert_array_equal(res.poses[0], start_poses[0])  # the fixed keyframe did not move
+
+
+def test_bundle_with_noise_improves_poses_and_rejects_outliers():
+    rng = np.random.default_rng(1)
+    poses, X, kf, pt, meas, stereo = window(rng, noise=0.5)
+    bad = rng.random(len(kf)) < 0.05
+    meas[bad, :2] += rng.uniform(-30, 30, (bad.sum(), 2))
+    start_poses = poses.copy()
+    for k in (1, 2, 3):
+        start_poses[k] = poses[k] @ se3_exp(rng.normal(0, [0.002] * 3 + [0.03] * 3))
+    start_pts = X + rng.normal(0, 0.1, X.shape)
+    fixed = np.array([True, False, False, False])
+    prob = BundleProblem(kf, pt, meas, stereo, np.full(len(kf), 0.5), 0.35 * 0.5, start_poses, start_pts, fixed)
+    res = solve_bundle(prob, CAM)
+    before = max(np.linalg.norm(se3_log(se3_inverse(poses[k]) @ start_poses[k])[3:]) for k in (1, 2, 3))
+    after = max(np.linalg.norm(se3_log(se3_inverse(poses[k]) @ res.poses[k])[3:]) for k in (1, 2, 3))
+    assert after < 0.01 < before
+    assert res.inliers[bad].mean() < 0.1 and res.inliers[~bad].mean() > 0.9
+    # Point information is positive definite for points keeping inlier observations from two keyframes.
+    seen = np.bincount(pt[res.inliers], minlength=len(X)) >= 2
+    assert seen.mean() > 0.9
+    assert np.all(np.linalg.eigvalsh(res.point_info[seen]) > 0)

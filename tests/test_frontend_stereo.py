@@ -1,0 +1,91 @@
+"""Stereo matching: sub-pixel disparity on a synthetic shifted image, depth and its uncertainty, KITTI vs SGBM."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from conftest import data_path
+from vslam.frontend.features import OrbExtractor
+from vslam.frontend.params import FeatureParams, StereoParams
+from vslam.frontend.stereo_matching import match_stereo, subpixel_right_column
+from vslam.geometry.camera import StereoCamera
+
+CAM = StereoCamera(700.0, 700.0, 320.0, 240.0, 0.5, 640, 480)
+
+
+def _texture(seed: int = 0, shape=(480, 640)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (shape[0] // 4, shape[1] // 4)).astype(np.float32)
+    img = cv2.resize(noise, (shape[1], shape[0]), interpolation=cv2.INTER_CUBIC)
+    return np.clip(cv2.GaussianBlur(img, (0, 0), 1.2), 0, 255).astype(np.uint8)
+
+
+def _shifted(img: np.ndarray, d: float) -> np.ndarray:
+    """The image as a right camera sees a fronto-parallel plane at disparity d: x_right = x_left - d."""
+    M = np.float32([[1, 0, -d], [0, 1, 0]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def test_subpixel_disparity_of_a_known_shift():
+    left = _texture()
+    for d in (7.25, 12.5, 20.8):
+        right = _shifted(left, d)
+        rng = np.random.default_rng(3)
+        u = rng.uniform(60, 580, 300).round()
+        v = rng.uniform(30, 450, 300).round()
+        start = np.round(u - d) + rng.integers(-2, 3, 300)  # a descriptor match within +-2 px
+        ur, ul0, ok = subpixel_right_column(left, right, u, v, start, 5, 4)
+        assert ok.mean() > 0.9
+        err = (ul0 - ur)[ok] - d
+        assert abs(np.median(err)) < 0.05
+        assert np.sqrt(np.mean(err**2)) < 0.15
+
+
+def test_match_stereo_on_synthetic_plane():
+    left = _texture(5)
+    d = 24.3  # z = 14.4 m, nearer than 40 baselines (20 m)
+    right = _shifted(left, d)
+    ex = OrbExtractor(FeatureParams(n_features=1000))
+    fl, fr = ex.extract(left), ex.extract(right)
+    s = match_stereo(fl, fr, left, right, CAM, StereoParams(), ex.scales)
+    assert s.valid.sum() > 300
+    np.testing.assert_allclose(np.median(s.disparity[s.valid]), d, atol=0.05)
+    assert np.mean(np.abs(s.disparity[s.valid] - d) < 0.5) > 0.95
+    # Depth and its first-order sigma: z = f b / d, sigma_z = z^2 / (f b) * sigma_d.
+    z = CAM.bf / s.disparity[s.valid]
+    np.testing.assert_allclose(s.depth[s.valid], z)
+    np.testing.assert_allclose(s.depth_sigma[s.valid], z**2 / CAM.bf * StereoParams().disparity_sigma_px)
+    assert not s.far[s.valid].any()
+    np.testing.assert_allclose(s.u_right[s.valid], fl.uv[s.valid, 0] - s.disparity[s.valid])
+
+
+def test_far_points_are_flagged():
+    left = _texture(6)
+    right = _shifted(left, 5.0)  # z = 350 / 5 = 70 m > 40 baselines (20 m)
+    ex = OrbExtractor(FeatureParams(n_features=800))
+    fl, fr = ex.extract(left), ex.extract(right)
+    s = match_stereo(fl, fr, left, right, CAM, StereoParams(), ex.scales)
+    assert s.valid.sum() > 200
+    assert s.far[s.valid].mean() > 0.95
+    # Unmatched features have no depth.
+    assert np.all(np.isinf(s.depth[~s.valid])) and np.all(np.isnan(s.u_right[~s.valid]))
+
+
+def test_kitti_disparities_agree_with_sgbm():
+    root = data_path("kitti_raw", "2011_09_26", "2011_09_26_drive_0001_sync")
+    left = cv2.imread(str(root / "image_00" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(root / "image_01" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
+    cam = StereoCamera(721.5377, 721.5377, 609.5593, 172.854, 0.5372, left.shape[1], left.shape[0])
+    ex = OrbExtractor(FeatureParams())
+    fl, fr = ex.extract(left), ex.extract(right)
+    s = match_stereo(fl, fr, left, right, cam, StereoParams(), ex.scales)
+    assert s.valid.sum() > 600
+    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=200, P2=800, uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_HH)
+    D = sgbm.compute(left, right).astype(np.float32) / 16.0
+    uv = np.rint(fl.uv[s.valid]).astype(int)
+    ref = D[uv[:, 1], uv[:, 0]]
+    m = ref > 0
+    err = s.disparity[s.valid][m] - ref[m]
+    assert np.median(np.abs(err)) < 0.3
+    assert np.mean(np.abs(err) > 2.0) < 0.05

@@ -1,0 +1,119 @@
+"""Projection-guided and brute-force association, orientation consistency, map-point bookkeeping."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.frontend.features import Features
+from vslam.frontend.map import MapPoints, stereo_point_covariance
+from vslam.frontend.params import TrackingParams
+from vslam.frontend.tracking import match_brute_force, match_by_projection, orientation_consistent, project_points
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_exp
+
+CAM = StereoCamera(700.0, 700.0, 320.0, 240.0, 0.5, 640, 480)
+SCALES = 1.2 ** np.arange(8)
+
+
+def flip_bits(desc, n_bits, rng):
+    """Descriptors with n_bits random bits flipped each."""
+    bits = np.unpackbits(desc, axis=1)
+    for row in bits:  # test helper, small
+        row[rng.choice(256, n_bits, replace=False)] ^= 1
+    return np.packbits(bits, axis=1)
+
+
+def test_project_points_matches_camera_model():
+    rng = np.random.default_rng(0)
+    T = se3_exp(np.array([0.02, 0.01, -0.03, 0.5, 0.1, 2.0]))
+    X = rng.uniform([-20, -5, 3], [20, 5, 60], (200, 3))
+    p = project_points(X, T, CAM, np.full(200, 10.0), np.zeros(200, np.int32), 1.2, 8)
+    Tcw = np.linalg.inv(T)
+    Xc = X @ Tcw[:3, :3].T + Tcw[:3, 3]
+    uv = CAM.project(Xc)
+    inside = (Xc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < 640) & (uv[:, 1] >= 0) & (uv[:, 1] < 480)
+    np.testing.assert_array_equal(p.in_view, inside)
+    np.testing.assert_allclose(p.uv[inside], uv[inside])
+    # A point seen at octave 0 from 10 m is predicted at a coarser octave from closer: log(10/d)/log(1.2).
+    d = np.linalg.norm(Xc, axis=1)
+    expect = np.clip(np.rint(np.log(10.0 / d) / np.log(1.2)), 0, 7)
+    np.testing.assert_array_equal(p.octave[inside], expect[inside])
+
+
+def test_orientation_consistency_drops_odd_rotations():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(0, 360, 200)
+    b = np.mod(a + 5.0 + rng.normal(0, 2, 200), 360)
+    b[:20] = rng.uniform(0, 360, 20)
+    keep = orientation_consistent(a, b, 30, 3)
+    assert keep[20:].mean() > 0.97
+    assert keep[:20].mean() < 0.4
+
+
+def _features(rng, n=600):
+    uv = np.column_stack([rng.uniform(10, 630, n), rng.uniform(10, 470, n)])
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    return Features(uv, np.zeros(n, np.int32), rng.uniform(0, 360, n), np.ones(n), desc)
+
+
+def test_match_by_projection_finds_the_true_features():
+    rng = np.random.default_rng(2)
+    feats = _features(rng)
+    truth = rng.choice(len(feats), 300, replace=False)
+    pred = feats.uv[truth] + rng.normal(0, 3.0, (300, 2))  # predicted projections a few px off
+    desc = flip_bits(feats.desc[truth], 20, rng)  # the map's descriptors differ by 20 bits
+    rows, fi = match_by_projection(pred, np.zeros(300, np.int32), desc, feats.angle[truth], feats, 12.0, SCALES,
+                                   TrackingParams())
+    assert len(rows) > 0.95 * 300
+    np.testing.assert_array_equal(fi, truth[rows])
+
+
+def test_match_brute_force_without_prediction():
+    rng = np.random.default_rng(3)
+    feats = _features(rng)
+    truth = rng.choice(len(feats), 200, replace=False)
+    desc = flip_bits(feats.desc[truth], 15, rng)
+    rows, fi = match_brute_force(desc, feats, TrackingParams())
+    assert len(rows) > 0.95 * 200
+    np.testing.assert_array_equal(fi, truth[rows])
+
+
+def test_stereo_point_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    uv = np.array([[400.0, 300.0]])
+    d = np.array([10.0])
+    X, C = stereo_point_covariance(CAM, uv, d, np.array([0.8]), np.array([0.3]))
+    np.testing.assert_allclose(X[0], CAM.backproject(uv, CAM.bf / d)[0])
+    n = 20000
+    uvs = uv + rng.normal(0, 0.8, (n, 2))
+    ds = d + rng.normal(0, 0.3, n)
+    Xs = CAM.backproject(uvs, CAM.bf / ds)
+    C_mc = np.cov(Xs.T)
+    np.testing.assert_allclose(np.sqrt(np.diag(C[0])), np.sqrt(np.diag(C_mc)), rtol=0.05)
+
+
+def test_map_point_fusion_is_the_information_weighted_mean():
+    pts = MapPoints(capacity=2)
+    C1, C2 = np.diag([1.0, 2.0, 4.0]), np.diag([4.0, 2.0, 1.0])
+    x1, x2 = np.array([1.0, 2.0, 3.0]), np.array([2.0, 0.0, 5.0])
+    ids = pts.add(np.array([x1, x1 + 1, x1 + 2]), np.array([C1] * 3), np.zeros((3, 32), np.uint8), np.zeros(3),
+                  np.zeros(3, np.int32), np.ones(3), np.zeros(3, bool), kf_id=0)  # grows beyond capacity 2
+    assert pts.n == 3 and list(ids) == [0, 1, 2]
+    pts.fuse(np.array([0]), x2[None], C2[None])
+    I1, I2 = np.linalg.inv(C1), np.linalg.inv(C2)
+    expect = np.linalg.solve(I1 + I2, I1 @ x1 + I2 @ x2)
+    np.testing.assert_allclose(pts.pos[0], expect)
+    np.testing.assert_allclose(pts.covariance(np.array([0]))[0], np.linalg.inv(I1 + I2))
+    np.testing.assert_allclose(pts.pos[1], x1 + 1)
+
+
+def test_cull_removes_points_rarely_found():
+    pts = MapPoints()
+    pts.add(np.zeros((2, 3)) + [0, 0, 5], np.array([np.eye(3)] * 2), np.zeros((2, 32), np.uint8), np.zeros(2),
+            np.zeros(2, np.int32), np.ones(2), np.zeros(2, bool), kf_id=0)
+    pts.n_visible[:2] = 10
+    pts.n_found[:2] = [1, 8]
+    pts.n_obs[:2] = [1, 3]
+    assert pts.cull(newest_kf=3, min_found_ratio=0.25, after_keyframes=2) == 1
+    assert list(pts.alive[:2]) == [False, True]
+    assert list(pts.local_ids(newest_kf=3, window=10)) == [1]
