@@ -15,7 +15,12 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread, as `vslam run` does (must be set before numpy loads): BLAS worker threads only spin on the
+# front-end's small products.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SEQ = ROOT.parent / "shared" / "data" / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0001_sync"
@@ -42,11 +47,12 @@ def main(argv: list[str] | None = None) -> int:
     load_ms = (time.perf_counter() - t0) * 1e3 / max(n, 1)
     cfg = load_config(args.config)
     vo = StereoOdometry(seq.camera, cfg.frontend)
-    frame_ms, stage_ms = [], {s: [] for s in STAGES}
+    frame_ms, cpu_ms, stage_ms = [], [], {s: [] for s in STAGES}
     for f in frames:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         res = vo.process(f.index, f.left, f.right)
         frame_ms.append((time.perf_counter() - t) * 1e3)
+        cpu_ms.append((time.process_time() - c) * 1e3)
         for s in STAGES:
             stage_ms[s].append(res.timings.get(s, 0.0))
     vo.close()
@@ -61,6 +67,8 @@ def main(argv: list[str] | None = None) -> int:
         a = np.asarray(stage_ms[s])
         print(f"{s:<10}{np.median(a):>10.1f}{np.mean(a):>10.1f}")
     print(f"{'frame':<10}{med:>10.1f}{np.mean(frame_ms):>10.1f}   ({1000.0 / med:.1f} fps)")
+    # CPU time of this process (all its threads): what the frame costs, whatever else runs on the machine.
+    print(f"{'frame CPU':<10}{np.median(cpu_ms):>10.1f}{np.mean(cpu_ms):>10.1f}   (process CPU time, load-independent)")
     print(f"goal {GOAL_MS:.0f} ms: ratio {med / GOAL_MS:.2f}")
     for name, ref in PEERS_MS.items():
         print(f"vs {name} {ref:.0f} ms: ratio {med / ref:.2f}")

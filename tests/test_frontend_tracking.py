@@ -117,3 +117,14 @@ def test_cull_removes_points_rarely_found():
     assert pts.cull(newest_kf=3, min_found_ratio=0.25, after_keyframes=2) == 1
     assert list(pts.alive[:2]) == [False, True]
     assert list(pts.local_ids(newest_kf=3, window=10)) == [1]
+
+
+def test_compact_keeps_selected_points_and_maps_ids():
+    pts = MapPoints()
+    pos = np.arange(15.0).reshape(5, 3)
+    pts.add(pos, np.array([np.eye(3)] * 5), np.zeros((5, 32), np.uint8), np.zeros(5), np.zeros(5, np.int32),
+            np.ones(5), np.zeros(5, bool), kf_id=0)
+    new_id = pts.compact(np.array([True, False, True, False, True]))
+    assert pts.n == 3 and list(new_id) == [0, -1, 1, -1, 2]
+    np.testing.assert_array_equal(pts.pos[:3], pos[[0, 2, 4]])
+    assert pts.alive[:3].all() and not pts.alive[3:5].any()

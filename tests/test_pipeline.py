@@ -94,7 +94,7 @@ def test_euroc_static_clip_does_not_move(euroc_run):
 @pytest.mark.slow
 def test_output_files(raw_run):
     """Every output file exists and is consistent: one pose per frame, timing schema, g2o graph, config."""
-    from vslam.backend.g2o_io import read_g2o
+    from vslam.backend import read_g2o
     from vslam.trajectory import read_kitti, read_tum
 
     seq, s = raw_run
@@ -107,7 +107,7 @@ def test_output_files(raw_run):
 
     timing = json.loads((out / "timing.json").read_text())
     assert set(timing["frame"]) == {"median_ms", "mean_ms"}
-    assert set(timing["stages"]) == {"load", "orb", "stereo", "track", "ransac", "refine", "map"}
+    assert set(timing["stages"]) == {"load", "orb", "stereo", "track", "ransac", "refine", "map", "ba"}
     assert all(v["median_ms"] >= 0 for v in timing["stages"].values())
 
     graph = read_g2o(out / "keyframes.g2o")
@@ -164,3 +164,28 @@ def test_cli_run_user_errors(tmp_path, capsys):
     assert main(["run", str(seq), "-o", str(tmp_path / "o"), "--config", str(bad)]) == 2
     err = capsys.readouterr().err
     assert "n_featurez" in err and "bad.yaml" in err
+
+
+def test_interrupted_run_keeps_results(tmp_path):
+    """Ctrl-C during a run: the frames done are in the trajectories, the graph, timing and summary are written."""
+    from vslam.datasets import open_sequence
+    from vslam.pipeline import run_pipeline
+
+    seq = open_sequence(data_path(*KITTI_S2))
+    real_load = seq.load
+
+    def load(i):
+        if i == 3:
+            raise KeyboardInterrupt
+        return real_load(i)
+
+    seq.load = load
+    cfg = Config()
+    cfg.run.progress = False
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(seq, tmp_path, cfg)
+    assert len((tmp_path / "trajectory.kitti.txt").read_text().splitlines()) == 3
+    assert len((tmp_path / "trajectory.tum").read_text().splitlines()) == 3
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["interrupted"] is True and summary["frames"] == 3
+    assert (tmp_path / "keyframes.g2o").exists() and (tmp_path / "timing.json").exists()

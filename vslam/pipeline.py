@@ -61,7 +61,7 @@ class TrajectoryWriter:
 
 def keyframe_graph(log: KeyframeLog):
     """PoseGraph of the keyframes (first one fixed) and their odometry edges (information in [rot, trans] order)."""
-    from vslam.backend.graph import PoseGraph
+    from vslam.backend import PoseGraph
 
     graph = PoseGraph()
     for kf in log.keyframes:
@@ -112,6 +112,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
 
         bar = tqdm(total=n, unit="frame", desc="vslam run", file=sys.stderr, dynamic_ncols=True)
     t_start = time.perf_counter()
+    interrupted = False
     try:
         for i in range(n):
             t0 = time.perf_counter()
@@ -132,15 +133,19 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(kf=len(odometry.log.keyframes), inl=res.n_inliers, lost=len(lost), refresh=False)
+    except KeyboardInterrupt:
+        # Keep what was done: the remaining outputs are written for the frames processed, then re-raised.
+        interrupted = True
     finally:
         writer.close()
         odometry.close()
         if bar is not None:
             bar.close()
     elapsed = time.perf_counter() - t_start
+    n = len(poses)
 
     paths = {"kitti": writer.kitti_path, "tum": writer.tum_path, "config": out / "config.yaml"}
-    from vslam.backend.g2o_io import write_g2o
+    from vslam.backend import write_g2o
 
     paths["g2o"] = out / "keyframes.g2o"
     write_g2o(paths["g2o"], keyframe_graph(odometry.log))
@@ -155,7 +160,9 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
         _evaluate(seq.ground_truth, traj, out, summary)
-    paths["summary"].write_text(json.dumps(_summary_json(summary, odometry.n_lost), indent=2) + "\n")
+    paths["summary"].write_text(json.dumps(_summary_json(summary, odometry.n_lost, interrupted), indent=2) + "\n")
+    if interrupted:
+        raise KeyboardInterrupt
     return summary
 
 
@@ -172,9 +179,10 @@ def _evaluate(gt: Trajectory, traj: Trajectory, out: Path, summary: RunSummary) 
     summary.paths["metrics_sim3"].write_text(json.dumps(summary.metrics_sim3, indent=2) + "\n")
 
 
-def _summary_json(summary: RunSummary, n_lost: int) -> dict:
+def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
     d = {
         "frames": summary.n_frames,
+        "interrupted": interrupted,
         "keyframes": summary.n_keyframes,
         "lost_frames": summary.lost_frames,
         "n_lost": n_lost,

@@ -69,8 +69,17 @@ class OptimizationResult:
 class PoseGraphProblem:
     """Everything fixed during an optimisation: group, inverse measurements, information, kernels, sparse pattern."""
 
-    def __init__(self, graph: PoseGraph, kernel: KernelSpec = None, edge_mask: np.ndarray | None = None) -> None:
-        """Problem of all edges of `graph`, or only of those where edge_mask (E,) is True."""
+    def __init__(
+        self,
+        graph: PoseGraph,
+        kernel: KernelSpec = None,
+        edge_mask: np.ndarray | None = None,
+        linear_solver: str = "auto",
+    ) -> None:
+        """Problem of all edges of `graph`, or only of those where edge_mask (E,) is True.
+
+        linear_solver: 'auto' (CHOLMOD if scikit-sparse is installed, else SuperLU), 'cholmod' or 'superlu'.
+        """
         e = graph.edges()
         sel = slice(None) if edge_mask is None else np.asarray(edge_mask, dtype=bool)
         self.graph = graph
@@ -86,16 +95,17 @@ class PoseGraphProblem:
             self.fixed[0] = True
         self.kernels = resolve_kernels(kernel)
         self.robust = any(k is not None for k in self.kernels.values())
-        self.system = NormalEquations(graph.num_nodes, self.k, self.i, self.j, self.fixed)
-        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.system = NormalEquations(graph.num_nodes, self.k, self.i, self.j, self.fixed, linear_solver)
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
         D = self.group.inverse(poses[self.i]) @ poses[self.j]  # X_i^-1 X_j
         e = self.group.log(self.Z_inv @ D)
+        s = _quadratic_forms(self.information, e)
         # Kept for a linearisation at the same poses (the accepted step's cost check precedes it).
-        self._cache = (poses, D, e)
-        return e, _quadratic_forms(self.information, e)
+        self._cache = (poses, D, e, s)
+        return e, s
 
     def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """Per-edge robust losses and IRLS weights (E,), times fixed edge weights (GNC) when given."""
@@ -119,31 +129,24 @@ class PoseGraphProblem:
         """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
         cache = self._cache
         if cache is not None and cache[0] is poses:
-            _, D, e = cache
+            _, D, e, s = cache
             Jj, Ad = self.group.jr_inverse(e), self.group.adjoint(self.group.inverse(D))
         else:
             e, Jj, Ad = between_errors_and_jacobian_factors(self.group, poses, self.i, self.j, self.Z_inv)
+            s = None
         omega = self.information
         if self.robust or edge_weights is not None:
-            _, w = self.losses_and_weights(_quadratic_forms(omega, e), edge_weights)
+            s = _quadratic_forms(omega, e) if s is None else s
+            _, w = self.losses_and_weights(s, edge_weights)
             omega = omega * w[:, None, None]
         # With Ji = -Jj Ad: H_jj = Jj^T Ω Jj = B, H_ij = -Ad^T B, H_ii = Ad^T B Ad; g_j = Jj^T Ω e, g_i = -Ad^T g_j.
-        OJ = omega @ Jj
         JjT = np.swapaxes(Jj, 1, 2)
-        B = JjT @ OJ
         AdT = np.swapaxes(Ad, 1, 2)
+        B = JjT @ (omega @ Jj)
         C = AdT @ B  # -H_ij
-        E, k = e.shape
-        H_blocks = np.empty((E, 2, k, 2, k))
-        H_blocks[:, 0, :, 0, :] = C @ Ad
-        H_blocks[:, 0, :, 1, :] = -C
-        H_blocks[:, 1, :, 0, :] = -np.swapaxes(C, 1, 2)
-        H_blocks[:, 1, :, 1, :] = B
-        g_j = (JjT @ (omega @ e[:, :, None]))[:, :, 0]
-        g_blocks = np.empty((E, 2, k))
-        g_blocks[:, 0] = -(AdT @ g_j[:, :, None])[:, :, 0]
-        g_blocks[:, 1] = g_j
-        return self.system.assemble(H_blocks, g_blocks)
+        g_j = JjT @ (omega @ e[:, :, None])
+        g_blocks = np.stack([-(AdT @ g_j)[:, :, 0], g_j[:, :, 0]], axis=1)  # (E, 2, k)
+        return self.system.assemble(C @ Ad, B, -C, g_blocks)
 
     def retract(self, poses: np.ndarray, step: np.ndarray) -> np.ndarray:
         """Poses with free nodes moved by step (free, k) on the manifold, X ⊞ d = X Exp(d)."""

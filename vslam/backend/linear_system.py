@@ -5,13 +5,18 @@ the graph's edges and fixed nodes, so it is built once: every edge block entry g
 CSC data array and assembly is one `np.bincount` (duplicates summed), with no COO -> CSC conversion per iteration.
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node) with SuperLU's minimum degree on A^T + A, expanded to the k scalars of each
-node; each iteration then factorises with SuperLU in symmetric mode (no pivoting, the natural order of the already
-permuted matrix). Measured on sphere2500 (15k unknowns, one factorisation + solve, loaded 2-core machine):
-SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural 0.10 s; this block ordering
-gives 1.34M non-zeros in L, less than GTSAM's own COLAMD (1.49M) or METIS (1.50M) orderings of the same graph.
-CHOLMOD through scikit-sparse does not build from PyPI here (it needs cholmod.h); the self-contained `cholespy`
-wheel (CHOLMOD with reference BLAS, re-analysing every call) measured slower than SuperLU (0.20 s vs 0.19 s on
-sphere2500, 61 vs 33 ms on parking-garage), so it is not used.
+node. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve, loaded 2-core machine): SuperLU's
+own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural 0.10 s; this block ordering gives
+1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M) orderings of the same graph, or CHOLMOD's
+AMD (1.55M) or METIS (1.63M), and fewer flops (2.7e8 vs 3.8e8 for CHOLMOD's AMD). Each iteration then factorises
+the already permuted matrix in its natural order, with one of two solvers:
+- CHOLMOD (scikit-sparse, preferred when `sksparse.cholmod` imports): the symbolic analysis (elimination tree,
+  supernodes, and CHOLMOD's own choice of supernodal vs simplicial from the flop count) is done once on the pattern,
+  then each iteration only refactorises numerically. Same H, loaded 2-core machine, OpenBLAS: sphere2500 40 ms vs
+  SuperLU's 99 ms, parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's reference BLAS the supernodal
+  factor is 3x slower (148 ms on sphere2500), so an optimised BLAS (e.g. libopenblas0) matters.
+  scikit-sparse 0.5 needs SuiteSparse >= 7; 0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
+- SuperLU (scipy, the fallback) in symmetric mode without pivoting, a full factorisation every iteration.
 """
 
 from __future__ import annotations
@@ -20,6 +25,12 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 
+try:
+    from sksparse import cholmod
+except ImportError:  # optional: `pip install vslam[fast]` with SuiteSparse's headers installed
+    cholmod = None
+
+LINEAR_SOLVERS = ("auto", "cholmod", "superlu")
 _SUPERLU_SPD = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
 
 
@@ -43,7 +54,18 @@ def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class NormalEquations:
     """Assembles and solves H d = -g for edge blocks; built once per graph structure (edges, fixed nodes)."""
 
-    def __init__(self, num_nodes: int, k: int, i: np.ndarray, j: np.ndarray, fixed: np.ndarray) -> None:
+    def __init__(
+        self, num_nodes: int, k: int, i: np.ndarray, j: np.ndarray, fixed: np.ndarray, linear_solver: str = "auto"
+    ) -> None:
+        """Pattern of the graph with edges (i, j) (E,) over num_nodes nodes of tangent dimension k.
+
+        linear_solver: 'cholmod', 'superlu' or 'auto' (CHOLMOD when scikit-sparse is installed, else SuperLU).
+        """
+        if linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
+        if linear_solver == "cholmod" and cholmod is None:
+            raise ImportError("linear_solver='cholmod' needs scikit-sparse (pip install scikit-sparse)")
+        self.linear_solver = "superlu" if linear_solver == "superlu" or cholmod is None else "cholmod"
         self.k = k
         free = ~np.asarray(fixed, dtype=bool)
         block_of_node = np.full(num_nodes, -1, dtype=np.int64)
@@ -60,11 +82,12 @@ class NormalEquations:
         pi = np.where(bi >= 0, new_pos[np.maximum(bi, 0)], -1)
         pj = np.where(bj >= 0, new_pos[np.maximum(bj, 0)], -1)
         ends = np.stack([pi, pj], axis=1)  # (E, 2)
-        # Block pattern: every diagonal block plus both off-diagonal blocks of each edge between free nodes.
+        # Block pattern of the LOWER triangle (H is symmetric; CHOLMOD reads only the lower part): every diagonal
+        # block, stored whole with its strict upper part left zero, plus one block per edge between free nodes.
         both = (pi >= 0) & (pj >= 0) & (pi != pj)
+        lo, hi = np.minimum(pi, pj), np.maximum(pi, pj)
         keys = np.unique(np.concatenate([
-            np.arange(M, dtype=np.int64) * (M + 1),
-            pj[both] * M + pi[both], pi[both] * M + pj[both],
+            np.arange(M, dtype=np.int64) * (M + 1), lo[both] * M + hi[both],
         ]))  # key = block_col * M + block_row, sorted = block CSC order
         bcol, brow = keys // M, keys % M
         bptr = np.concatenate([[0], np.cumsum(np.bincount(bcol, minlength=M))])
@@ -84,25 +107,58 @@ class NormalEquations:
         self._indices = indices
         diag_t = np.searchsorted(keys, np.arange(M, dtype=np.int64) * (M + 1))
         self._diag_pos = pos_ab[diag_t][:, r, r].ravel()  # block order, which is the scalar order
-        # Scatter of each edge's (2k x 2k) block, laid out (E, p, a, q, b), into the CSC data.
-        E = len(i)
-        P = ends[:, :, None]
-        Q = ends[:, None, :]
-        valid = (P >= 0) & (Q >= 0)  # (E, 2, 2)
-        t = np.searchsorted(keys, np.where(valid, Q * M + P, 0))
-        scatter = (base[t][:, :, None, :, None] + r[None, None, :, None, None]
-                   + r[None, None, None, None, :] * stride[t][:, :, None, :, None])  # (E, p, a, q, b)
-        # Entries of fixed nodes go to one extra bin past the end (dropped), which is cheaper than a gather.
-        valid_full = np.broadcast_to(valid[:, :, None, :, None], scatter.shape)
-        self._h_scatter = np.where(valid_full, scatter, self.nnz).ravel()
+        # Scatter of each edge's H_ii, H_jj lower triangles and H_ij into the CSC data (see `assemble`); H_ij lands
+        # transposed when node i comes before j. Entries of fixed nodes, and of self-loop edges (whose blocks sum to
+        # zero exactly: Ji = -Jj when X_i = X_j), go to one extra bin past the end (dropped).
+        self._tril = np.tril_indices(k)
+        pos_dropped = np.concatenate([pos_ab, np.full((1, k, k), self.nnz, dtype=pos_ab.dtype)])
+        T = len(keys)
+        t_ii = np.where((pi >= 0) & (pi != pj), diag_t[np.maximum(pi, 0)], T)
+        t_jj = np.where((pj >= 0) & (pi != pj), diag_t[np.maximum(pj, 0)], T)
+        t_ij = np.where(both, np.searchsorted(keys, np.where(both, lo * M + hi, 0)), T)
+        pos_ij = pos_dropped[t_ij]
+        pos_ij = np.where((pi > pj)[:, None, None], pos_ij, np.swapaxes(pos_ij, 1, 2))
+        self._h_scatter = np.concatenate([
+            pos_dropped[t_ii][:, self._tril[0], self._tril[1]],
+            pos_dropped[t_jj][:, self._tril[0], self._tril[1]],
+            pos_ij.reshape(len(pi), k * k),
+        ], axis=1).ravel()  # (E, 2 k(k+1)/2 + k^2)
         gidx = np.where(ends[:, :, None] >= 0, ends[:, :, None] * k + r, self.n).ravel()  # (E, p, a)
         self._g_scatter = gidx
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
+        self._factor = None
+        if self.linear_solver == "cholmod" and self.n > 0:
+            # Symbolic analysis of the pattern alone, reused by every numeric factorisation.
+            self._factor = cholmod.analyze(self._lower(np.ones(self.nnz)), mode="auto", ordering_method="natural")
 
-    def assemble(self, H_blocks: np.ndarray, g_blocks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """CSC data of H (nnz,) and g (n,) from edge blocks H_e (E, 2k, 2k) and g_e (E, 2k), duplicates summed."""
-        data = np.bincount(self._h_scatter, weights=H_blocks.ravel(), minlength=self.nnz + 1)[: self.nnz]
+    def _lower(self, data: np.ndarray) -> sp.csc_matrix:
+        """Lower triangle of H (n, n) as CSC, plus zeros above the diagonal inside diagonal blocks."""
+        H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
+        H.has_sorted_indices = True  # by construction; spares CHOLMOD's wrapper an O(nnz) check per call
+        return H
+
+    def matrix(self, data: np.ndarray) -> sp.csc_matrix:
+        """The full symmetric H (n, n) as CSC from its CSC data (nnz,)."""
+        L = self._lower(data)
+        return (L + sp.tril(L, k=-1, format="csc").T).tocsc()
+
+    def assemble(
+        self, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray, g_blocks: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and g (n,) from each edge's blocks H_ii, H_jj, H_ij (E, k, k) and g_e (E, 2, k).
+
+        Only the lower triangle is stored, so each edge contributes 2 k(k+1)/2 + k^2 entries (78 for SE(3)) instead
+        of (2k)^2 = 144: half the scatter, and much less memory traffic per iteration.
+        """
+        E, k = len(H_ii), self.k
+        rows, cols = self._tril
+        m = len(rows)
+        W = np.empty((E, 2 * m + k * k))
+        W[:, :m] = H_ii[:, rows, cols]
+        W[:, m: 2 * m] = H_jj[:, rows, cols]
+        W[:, 2 * m:] = H_ij.reshape(E, k * k)
+        data = np.bincount(self._h_scatter, weights=W.ravel(), minlength=self.nnz + 1)[: self.nnz]
         grad = np.bincount(self._g_scatter, weights=g_blocks.ravel(), minlength=self.n + 1)[: self.n]
         return data, grad
 
@@ -119,12 +175,18 @@ class NormalEquations:
             diag = data[self._diag_pos]
             # Marquardt scaling, floored so that zero-curvature directions are damped too.
             data[self._diag_pos] = diag + damping * np.maximum(diag, 1e-9 * max(diag.max(), 1.0))
-        H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
-        try:
-            lu = sla.splu(H, permc_spec="NATURAL", **_SUPERLU_SPD)
-        except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
-            raise np.linalg.LinAlgError(str(exc)) from exc
-        x = lu.solve(-grad)
+        if self._factor is not None:
+            try:
+                self._factor.cholesky_inplace(self._lower(data))
+            except cholmod.CholmodError as exc:  # not positive definite
+                raise np.linalg.LinAlgError(str(exc)) from exc
+            x = self._factor.solve_A(-grad)
+        else:
+            try:
+                lu = sla.splu(self.matrix(data), permc_spec="NATURAL", **_SUPERLU_SPD)
+            except RuntimeError as exc:  # SuperLU reports an exactly singular factor this way
+                raise np.linalg.LinAlgError(str(exc)) from exc
+            x = lu.solve(-grad)
         if not np.all(np.isfinite(x)):
             raise np.linalg.LinAlgError("non-finite step: the normal equations are singular (unconstrained node?)")
         return x[self._node_pos]

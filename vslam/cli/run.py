@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 FORMAT_CHOICES = ("kitti_odometry", "kitti_raw", "euroc", "folder")
 
@@ -13,7 +14,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "run",
         help="run the stereo SLAM front-end on a sequence",
         description="Run the stereo front-end (ORB features, stereo matching, map-point tracking, PnP RANSAC, "
-        "robust stereo refinement, keyframes) over SEQUENCE and write into OUT: trajectory.kitti.txt and "
+        "robust stereo refinement, keyframes, windowed bundle adjustment) over SEQUENCE and write into OUT: "
+        "trajectory.kitti.txt and "
         "trajectory.tum (one pose T_w_c per frame, written as it goes), keyframes.g2o (keyframe poses and odometry "
         "edges with information from the refinement Hessian), timing.json (median/mean ms per frame and per stage), "
         "config.yaml (the full configuration used), summary.json (frames, keyframes, frames reported lost), and, "
@@ -33,8 +35,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
+def single_threaded_blas() -> None:
+    """Ask OpenBLAS/OpenMP for one thread unless the user chose otherwise; must run before numpy is imported.
+
+    The front-end's linear algebra is many small products: BLAS worker threads only spin (measured: about
+    twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time)."""
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the pipeline and print where the results are."""
+    single_threaded_blas()
     from vslam.config import load_config
     from vslam.datasets import open_sequence
     from vslam.errors import VslamError

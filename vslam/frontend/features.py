@@ -94,19 +94,24 @@ class OrbExtractor:
 
     def extract(self, image: np.ndarray) -> Features:
         """Bucketed ORB features of a uint8 grey image (positions in level-0 pixels)."""
-        kps, desc = self._orb.detectAndCompute(image, None)
-        if not kps or desc is None:
+        # Detect the candidate pool, bucket, then describe only the kept ones (about a third cheaper than
+        # describing the whole pool).
+        kps = self._orb.detect(image, None)
+        if not kps:
             return Features.empty()
-        # One pass over cv2.KeyPoint objects is unavoidable (OpenCV returns Python objects).
-        attrs = np.array([(k.pt[0], k.pt[1], k.octave, k.angle, k.response) for k in kps], dtype=np.float64)
         h, w = image.shape[:2]
         p = self.params
-        idx = bucket_select(attrs[:, :2], attrs[:, 4], w, h, p.cell_size, p.n_features, p.fast_threshold)
-        a = attrs[idx]
+        # One pass over cv2.KeyPoint objects is unavoidable (OpenCV returns Python objects).
+        attrs = np.array([(k.pt[0], k.pt[1], k.response) for k in kps], dtype=np.float64)
+        idx = bucket_select(attrs[:, :2], attrs[:, 2], w, h, p.cell_size, p.n_features, p.fast_threshold)
+        kept, desc = self._orb.compute(image, [kps[i] for i in idx])
+        if not kept or desc is None:
+            return Features.empty()
+        a = np.array([(k.pt[0], k.pt[1], k.octave, k.angle, k.response) for k in kept], dtype=np.float64)
         return Features(
             uv=a[:, :2].copy(),
             octave=a[:, 2].astype(np.int32),
             angle=a[:, 3].copy(),
             response=a[:, 4].copy(),
-            desc=np.ascontiguousarray(desc[idx]),
+            desc=np.ascontiguousarray(desc),
         )

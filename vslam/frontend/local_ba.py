@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
-from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, stereo_residuals, whitening
+from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, project_stereo_camera, whitening
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.se3 import se3_exp
+from vslam.geometry.se3 import se3_exp, se3_inverse
+from vslam.geometry.so3 import hat
 
 
 @dataclass
@@ -50,20 +51,14 @@ class BundleResult:
 def _linearise(prob: BundleProblem, poses: np.ndarray, points: np.ndarray, camera: StereoCamera, W: np.ndarray):
     """Whitened residuals (O, 3), pose Jacobians (O, 3, 6) and point Jacobians (O, 3, 3) of all observations, with
     square-root information W (O, 3, 3)."""
-    n_obs = len(prob.kf)
-    r = np.zeros((n_obs, 3))
-    Jc = np.zeros((n_obs, 3, 6))
-    Jp = np.zeros((n_obs, 3, 3))
-    for k in range(len(poses)):  # loop over the few keyframes of the window; each is vectorised over its points
-        sel = np.flatnonzero(prob.kf == k)
-        if len(sel) == 0:
-            continue
-        rk, Jk, Jproj, _ = stereo_residuals(poses[k], points[prob.pt[sel]], prob.meas[sel], camera)
-        r[sel] = rk
-        Jc[sel] = Jk
-        # d X_c / d X_w = R_c_w = R_w_c^T
-        Jp[sel] = Jproj @ poses[k][:3, :3].T
-    return np.einsum("oij,oj->oi", W, r), W @ Jc, W @ Jp
+    T_c_w = se3_inverse(poses)  # the K keyframes, then gathered per observation
+    R = T_c_w[prob.kf, :3, :3]
+    X = np.einsum("oij,oj->oi", R, points[prob.pt]) + T_c_w[prob.kf, :3, 3]
+    pred, Jproj = project_stereo_camera(X, camera)
+    r = np.nan_to_num(prob.meas - pred)
+    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w
+    Jc = np.concatenate([Jproj @ hat(X), -Jproj], axis=2)
+    return np.einsum("oij,oj->oi", W, r), W @ Jc, W @ (Jproj @ R)
 
 
 def _robust_weights(rw: np.ndarray, stereo: np.ndarray, huber: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -109,28 +104,33 @@ def solve_bundle(
         for _ in range(iterations):
             w, _ = _robust_weights(rw, prob.stereo, huber=True)
             w = w * inl
-            JcT = np.swapaxes(Jc, 1, 2)
-            JpT = np.swapaxes(Jp, 1, 2)
-            Hcc = (sum_kf @ (w[:, None] * (JcT @ Jc).reshape(O, 36))).reshape(K, 6, 6)
-            Hpp = (sum_pt @ (w[:, None] * (JpT @ Jp).reshape(O, 9))).reshape(P, 3, 3)
-            bc = sum_kf @ (w[:, None] * (JcT @ rw[:, :, None])[:, :, 0])
-            bp = sum_pt @ (w[:, None] * (JpT @ rw[:, :, None])[:, :, 0])
-            # Each point has at most one observation per keyframe: Wcp[p, k] = Jc^T Jp of that observation.
-            Wcp = np.zeros((P, K, 6, 3))
-            Wcp[prob.pt, prob.kf] = w[:, None, None] * (JcT @ Jp)
-            Wcp = Wcp.reshape(P, K6, 3)
+            # One batched product gives all per-observation blocks: [Jc Jp]^T [Jc Jp] and [Jc Jp]^T r.
+            J = np.concatenate([Jc, Jp], axis=2)
+            JT = np.swapaxes(J, 1, 2) * w[:, None, None]
+            JJ = JT @ J
+            Jr = (JT @ rw[:, :, None])[:, :, 0]
+            Hcc = (sum_kf @ JJ[:, :6, :6].reshape(O, 36)).reshape(K, 6, 6)
+            Hpp = (sum_pt @ JJ[:, 6:, 6:].reshape(O, 9)).reshape(P, 3, 3)
+            bc = sum_kf @ Jr[:, :6]
+            bp = sum_pt @ Jr[:, 6:]
+            # Each point has at most one observation per keyframe: Wt[k, :, p, :] = Jc^T Jp of that observation,
+            # laid out (6K, P, 3) so that the Schur products below are plain matrix products without copies.
+            Wt = np.zeros((K, 6, P, 3))
+            Wt[prob.kf, :, prob.pt, :] = JJ[:, :6, 6:]
+            Wt = Wt.reshape(K6, P, 3)
+            Wf = Wt.reshape(K6, 3 * P)
             improved = converged = False
             for _attempt in range(4):
                 # Marquardt damping, plus a tiny absolute term so points whose observations all became
                 # outliers stay invertible (they then do not move).
                 Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-6)
                 Hpp_inv = np.linalg.inv(Hpp_d)
-                Y = Wcp @ Hpp_inv  # (P, 6K, 3)
-                S = -(np.swapaxes(Y, 0, 1).reshape(K6, 3 * P) @ np.swapaxes(Wcp, 0, 1).reshape(K6, 3 * P).T)
+                Y = (Wt[:, :, None, :] @ Hpp_inv[None])[:, :, 0, :]  # (6K, P, 3)
+                S = -(Y.reshape(K6, 3 * P) @ Wf.T)
                 Hcc_d = Hcc + np.eye(6) * (lam * np.einsum("kii->ki", Hcc)[:, :, None] + 1e-9)
                 for k in range(K):
                     S[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += Hcc_d[k]
-                rhs = bc.reshape(-1) - (Y @ bp[:, :, None]).sum(axis=0)[:, 0]
+                rhs = bc.reshape(-1) - Y.reshape(K6, 3 * P) @ bp.reshape(-1)
                 fidx = (6 * free[:, None] + np.arange(6)).reshape(-1)
                 try:
                     dx = np.linalg.solve(S[np.ix_(fidx, fidx)], rhs[fidx])
@@ -139,7 +139,7 @@ def solve_bundle(
                     continue
                 dxc = np.zeros(K6)
                 dxc[fidx] = dx
-                dxp = (Hpp_inv @ (bp - (np.swapaxes(Wcp, 1, 2) @ dxc))[:, :, None])[:, :, 0]
+                dxp = np.einsum("pab,pb->pa", Hpp_inv, bp - (dxc @ Wf).reshape(P, 3))
                 new_poses = poses @ se3_exp(dxc.reshape(K, 6))
                 new_points = points + dxp
                 rw_new, Jc_new, Jp_new = _linearise(prob, new_poses, new_points, camera, W)

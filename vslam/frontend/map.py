@@ -21,7 +21,13 @@ class Keyframe:
     features: Features
     stereo: StereoDepth
     point_ids: np.ndarray
-    n_tracked: int = 0  # map points tracked when it was made (reference count for the keyframe decision)
+
+    def release_observations(self) -> None:
+        """Drop the per-feature data (about 250 kB) once the keyframe has left every window that reads it; the
+        pose stays (trajectory, pose graph)."""
+        self.features = Features.empty()
+        self.stereo = StereoDepth(*(np.zeros(0, a.dtype) for a in vars(self.stereo).values()))
+        self.point_ids = np.zeros(0, np.int64)
 
 
 def stereo_point_covariance(
@@ -106,6 +112,19 @@ class MapPoints:
         rhs = np.einsum("nij,nj->ni", self.info[ids], self.pos[ids]) + np.einsum("nij,nj->ni", info_new, pos)
         self.pos[ids] = np.linalg.solve(info_sum, rhs[..., None])[..., 0]
         self.info[ids] = info_sum
+
+    def compact(self, keep: np.ndarray) -> np.ndarray:
+        """Keep only the points where `keep` (n,) is set, renumbered in order; returns the new id of every old id
+        (-1 for removed points), for remapping references."""
+        new_id = np.full(self.n, -1, np.int64)
+        kept = np.flatnonzero(keep[: self.n])
+        new_id[kept] = np.arange(len(kept))
+        for name, value in vars(self).items():
+            if isinstance(value, np.ndarray):
+                value[: len(kept)] = value[kept]
+        self.alive[len(kept) : self.n] = False
+        self.n = len(kept)
+        return new_id
 
     def covariance(self, ids: np.ndarray) -> np.ndarray:
         """Position covariances (M, 3, 3) in m^2 of points `ids`."""

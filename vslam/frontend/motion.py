@@ -56,10 +56,19 @@ def pnp_ransac(
 
 
 def stereo_projection(T_w_c: np.ndarray, pos_w: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, ...]:
-    """Predicted (u_left, v, u_right) px (M, 3) of world points (M, 3) at pose T_w_c, their Jacobians (M, 3, 3)
-    w.r.t. the camera-frame point, and the camera-frame points (M, 3)."""
+    """Predicted (u_left, v, u_right) px (M, 3) of world points (M, 3) at pose T_w_c (4, 4), or one pose per point
+    (M, 4, 4); their Jacobians (M, 3, 3) w.r.t. the camera-frame point, and the camera-frame points (M, 3)."""
     T_c_w = se3_inverse(T_w_c)
-    X = pos_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    if T_c_w.ndim == 2:
+        X = pos_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
+    else:
+        X = np.einsum("mij,mj->mi", T_c_w[:, :3, :3], pos_w) + T_c_w[:, :3, 3]
+    pred, Jp = project_stereo_camera(X, camera)
+    return pred, Jp, X
+
+
+def project_stereo_camera(X: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted (u_left, v, u_right) px (M, 3) of camera-frame points (M, 3) and the Jacobians (M, 3, 3)."""
     x, y, z = X[:, 0], X[:, 1], np.maximum(X[:, 2], 1e-6)
     iz = 1.0 / z
     fx, fy, bf = camera.fx, camera.fy, camera.bf
@@ -71,19 +80,18 @@ def stereo_projection(T_w_c: np.ndarray, pos_w: np.ndarray, camera: StereoCamera
     Jp[:, 1, 2] = -fy * y * iz * iz
     Jp[:, 2, 0] = fx * iz
     Jp[:, 2, 2] = -(fx * x - bf) * iz * iz
-    return pred, Jp, X
+    return pred, Jp
 
 
 def stereo_residuals(
     T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, camera: StereoCamera
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Residuals meas - predicted (M, 3) of (u_left, v, u_right) px (nan measurements give 0), Jacobians (M, 3, 6)
-    of the prediction w.r.t. the right perturbation [rot, trans] of T_w_c, point Jacobians (M, 3, 3) and
-    camera-frame points (M, 3)."""
+    of the prediction w.r.t. the right perturbation [rot, trans] of T_w_c (one pose or one per point), point
+    Jacobians (M, 3, 3) w.r.t. the camera-frame point, and camera-frame points (M, 3)."""
     pred, Jp, X = stereo_projection(T_w_c, pos_w, camera)
     # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ]
-    JX = np.concatenate([hat(X), -np.broadcast_to(np.eye(3), (len(X), 3, 3))], axis=2)
-    return np.nan_to_num(meas - pred), Jp @ JX, Jp, X
+    return np.nan_to_num(meas - pred), np.concatenate([Jp @ hat(X), -Jp], axis=2), Jp, X
 
 
 def measurement_covariance(sigma_px: np.ndarray, sigma_d: np.ndarray | float, stereo: np.ndarray) -> np.ndarray:

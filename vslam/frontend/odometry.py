@@ -11,7 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vslam.frontend.features import Features, OrbExtractor
-from vslam.frontend.local_ba import BundleProblem, solve_bundle
+from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.frontend.motion import PoseEstimate, pnp_ransac, refine_pose
 from vslam.frontend.params import FrontendParams
@@ -20,13 +20,14 @@ from vslam.frontend.tracking import match_brute_force, match_by_projection, proj
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse, se3_log
 
-STAGES = ("orb", "stereo", "track", "ransac", "refine", "map")
+# "ba": the windowed bundle adjustment at keyframes.
+STAGES = ("orb", "stereo", "track", "ransac", "refine", "map", "ba")
 
 
 @dataclass
 class FrameResult:
-    """Outcome of one frame: pose T_w_c, status ('init', 'ok' or 'lost'), match counts, keyframe flag, the
-    refinement Hessian (6x6, [rot, trans]) and per-stage times in milliseconds."""
+    """Outcome of one frame: pose T_w_c, status ('init', 'ok' or 'lost'), match counts, keyframe flag (and the
+    keyframe, e.g. for loop detection), the refinement Hessian (6x6, [rot, trans]) and per-stage times in ms."""
 
     index: int
     pose: np.ndarray
@@ -37,6 +38,7 @@ class FrameResult:
     n_inliers: int = 0
     search: str = ""
     is_keyframe: bool = False
+    keyframe: Keyframe | None = None  # the keyframe made from this frame (features, depths, map-point ids)
     hessian: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
 
@@ -54,6 +56,18 @@ class _Timer:
         self._t = now
 
 
+@dataclass
+class _BundleJob:
+    """A prepared bundle adjustment: the problem, its keyframes, and per observation the keyframe slot and
+    feature index; the map-point id of each point slot."""
+
+    problem: BundleProblem
+    window: list[Keyframe]
+    kf_slot: np.ndarray
+    feat: np.ndarray
+    point_ids: np.ndarray
+
+
 class StereoOdometry:
     """Stereo visual odometry against a local map of keyframe points; call `process` once per stereo pair."""
 
@@ -69,16 +83,15 @@ class StereoOdometry:
         self.frames_since_kf = 0
         self.n_lost = 0
         self._pool = ThreadPoolExecutor(max_workers=1)
-        cv2.setRNGSeed(int(self.params.seed))
 
     # ---------------------------------------------------------------- per frame
     def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
         """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images)."""
         timer = _Timer()
         # The right image is extracted in a worker thread: OpenCV releases the GIL, so both cores work.
-        fut = self._pool.submit(self.extractor.extract, right)
+        fut_r = self._pool.submit(self.extractor.extract, right)
         feats = self.extractor.extract(left)
-        feats_r = fut.result()
+        feats_r = fut_r.result()
         timer.lap("orb")
         depth = match_stereo(feats, feats_r, left, right, self.camera, self.params.stereo, self.scales)
         timer.lap("stereo")
@@ -86,11 +99,14 @@ class StereoOdometry:
             res = FrameResult(index, self.pose.copy(), "init", len(feats), int(depth.valid.sum()))
             self._make_keyframe(index, self.pose, feats, depth, np.zeros(0, np.int64), np.zeros(0, np.int64), None)
             res.is_keyframe = True
+            res.keyframe = self.log.keyframes[-1]
             timer.lap("map")
             res.timings = timer.ms
             return res
 
         T_pred = self.pose @ self.velocity
+        # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
+        cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
         ids, feat_idx, search = self._associate(T_pred, feats, timer)
         res = FrameResult(index, T_pred, "ok", len(feats), int(depth.valid.sum()), len(ids), search=search)
 
@@ -119,9 +135,17 @@ class StereoOdometry:
         if self._need_keyframe(pose, len(inl_ids), n_close_tracked, int(close.sum()) - n_close_tracked, res.status):
             self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
             res.is_keyframe = True
-            if self.params.map.ba_keyframes >= 2 and res.status == "ok":
-                pose = self._local_bundle_adjustment()
-                res.pose = pose
+            res.keyframe = self.log.keyframes[-1]
+            mp = self.params.map
+            n_kf = len(self.log.keyframes)
+            if mp.ba_keyframes >= 2 and res.status == "ok" and n_kf % max(1, mp.ba_every) == 0:
+                timer.lap("map")
+                job = self._prepare_bundle()
+                if job is not None:
+                    self._solve_bundle(job)
+                    pose = self.log.keyframes[-1].pose.copy()  # the adjusted pose of this keyframe
+                    res.pose = pose
+                timer.lap("ba")
         timer.lap("map")
 
         self.velocity = se3_inverse(self.pose) @ pose
@@ -159,9 +183,8 @@ class StereoOdometry:
     def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray) -> tuple[np.ndarray, ...]:
         """Stereo measurements (M, 3), stereo flags (M,) and pixel sigmas (M,) of features `fi`."""
         meas = np.column_stack([feats.uv[fi], depth.u_right[fi]])
+        # Far points constrain the rotation only: their disparity (u_right) is not used.
         stereo = depth.valid[fi] & ~depth.far[fi]
-        if self.params.motion.far_translation_weight > 0:
-            stereo = depth.valid[fi]
         sigma = self.params.motion.pixel_sigma * self.scales[feats.octave[fi]]
         return meas, stereo, sigma
 
@@ -268,35 +291,57 @@ class StereoOdometry:
             new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],
                               np.linalg.norm(Xc, axis=1), depth.far[new], kf_id)
             point_ids[new] = new_ids
-        kf = Keyframe(kf_id, index, pose.copy(), feats, depth, point_ids, n_tracked=int((point_ids >= 0).sum()))
+        kf = Keyframe(kf_id, index, pose.copy(), feats, depth, point_ids)
         if self.log.keyframes:
             prev = self.log.keyframes[-1]
             # A lost frame has no refinement Hessian: a weak information says so to the back-end.
             info = hessian if hessian is not None else np.eye(6) * 1e-6
             self.log.edges.append((prev.id, kf_id, info))
         self.log.keyframes.append(kf)
+        # Only the newest keyframes' features are read again (keyframe rule, bundle adjustment window).
+        keep = max(2, mp.ba_keyframes)
+        if len(self.log.keyframes) > keep:
+            self.log.keyframes[-keep - 1].release_observations()
         pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
+        if kf_id % 50 == 49:
+            self._compact_map(kf_id)
         self.frames_since_kf = 0
 
-    def _local_bundle_adjustment(self) -> np.ndarray:
-        """Bundle-adjust the newest keyframes with the points seen by at least two of them (oldest fixed); updates
-        poses, points (position and information) and drops outlier observations; returns the newest pose."""
+    def _compact_map(self, newest_kf: int) -> None:
+        """Drop culled points and points no keyframe of the local map sees any more (nothing reads them again: loop
+        closure keeps its own keyframe features), so memory and per-frame scans stay bounded on long runs."""
+        pts, window = self.points, self.params.map.local_keyframes
+        keep = pts.alive[: pts.n] & (pts.last_kf[: pts.n] > newest_kf - window)
+        new_id = pts.compact(keep)
+        for kf in self.log.keyframes[-max(2, self.params.map.ba_keyframes):]:
+            has = kf.point_ids >= 0
+            kf.point_ids[has] = new_id[kf.point_ids[has]]
+
+    def _prepare_bundle(self) -> "_BundleJob | None":
+        """The bundle-adjustment problem of the newest keyframes (oldest fixed) and the points seen by at least two
+        of them (None when there are too few)."""
         mp, pts = self.params.map, self.points
         window = self.log.keyframes[-mp.ba_keyframes:]
-        kf_slot, pid, feat, kf_list = [], [], [], []
+        kf_slot, pid, feat = [], [], []
         for slot, kf in enumerate(window):  # a handful of keyframes; each gathered vectorised
             f = np.flatnonzero(kf.point_ids >= 0)
             f = f[pts.alive[kf.point_ids[f]]]
             kf_slot.append(np.full(len(f), slot))
             pid.append(kf.point_ids[f])
             feat.append(f)
-        kf_slot, pid = np.concatenate(kf_slot), np.concatenate(pid)
+        kf_slot, pid, feat = np.concatenate(kf_slot), np.concatenate(pid), np.concatenate(feat)
         counts = np.bincount(pid, minlength=pts.n)
         keep = counts[pid] >= 2
+        cand = np.unique(pid[keep])
+        if len(cand) > mp.ba_max_points:
+            # Keep the points seen by most keyframes of the window; among equals, the oldest (longest tracked).
+            order = np.lexsort((cand, -counts[cand]))
+            chosen = np.zeros(pts.n, bool)
+            chosen[cand[order[: mp.ba_max_points]]] = True
+            keep &= chosen[pid]
         if keep.sum() < 20:
-            return window[-1].pose
-        kf_slot, pid = kf_slot[keep], pid[keep]
-        feat = np.concatenate(feat)[keep]
+            return None
+        kf_slot, pid, feat = kf_slot[keep], pid[keep], feat[keep]
         uniq, pt_slot = np.unique(pid, return_inverse=True)
         meas = np.zeros((len(pid), 3))
         stereo = np.zeros(len(pid), bool)
@@ -310,19 +355,26 @@ class StereoOdometry:
         fixed = np.zeros(len(window), bool)
         fixed[0] = True
         prob = BundleProblem(kf_slot, pt_slot, meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
-                             np.array([kf.pose for kf in window]),
-                             pts.pos[uniq].copy(), fixed)
-        res = solve_bundle(prob, self.camera, iterations=mp.ba_iterations)
-        if not res.cost_after < res.cost_before:
-            return window[-1].pose
-        for slot, kf in enumerate(window):
+                             np.array([kf.pose for kf in window]), pts.pos[uniq].copy(), fixed)
+        return _BundleJob(prob, window, kf_slot, feat, uniq)
+
+    def _solve_bundle(self, job: "_BundleJob") -> None:
+        """Solve a prepared bundle adjustment and apply it when it lowered the cost."""
+        res = solve_bundle(job.problem, self.camera, iterations=self.params.map.ba_iterations)
+        if res.cost_after < res.cost_before:
+            self._apply_bundle(job, res)
+
+    def _apply_bundle(self, job: "_BundleJob", res: BundleResult) -> None:
+        """Write the adjusted keyframe poses and points back and drop outlier observations."""
+        pts = self.points
+        for slot, kf in enumerate(job.window):
             kf.pose = res.poses[slot]
-            bad = (kf_slot == slot) & ~res.inliers
-            kf.point_ids[feat[bad]] = -1
-        pts.pos[uniq] = res.points
-        well = np.linalg.cond(res.point_info) < 1e12
-        pts.info[uniq[well]] = res.point_info[well]
-        return window[-1].pose.copy()
+            bad = (job.kf_slot == slot) & ~res.inliers
+            kf.point_ids[job.feat[bad]] = -1
+        alive = pts.alive[job.point_ids]
+        pts.pos[job.point_ids[alive]] = res.points[alive]
+        well = alive & (np.linalg.cond(res.point_info) < 1e12)
+        pts.info[job.point_ids[well]] = res.point_info[well]
 
     def close(self) -> None:
         """Stop the worker thread."""

@@ -64,8 +64,7 @@ class MotionParams:
     huber_stereo: float = 2.796  # sqrt(7.815): chi2(3) 95 %
     huber_mono: float = 2.448  # sqrt(5.991): chi2(2) 95 %
     refine_rounds: int = 4  # outlier re-classification rounds (ORB-SLAM's scheme)
-    refine_iterations: int = 10  # Gauss-Newton iterations per round
-    far_translation_weight: float = 0.0  # weight of far points' depth (u_right) residual; 0 = rotation only
+    refine_iterations: int = 5  # Gauss-Newton iterations per round (converges within 5 on KITTI)
 
 
 @dataclass
@@ -86,6 +85,8 @@ class MapParams:
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
     ba_keyframes: int = 5  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
+    ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
+    ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
 
 
 @dataclass

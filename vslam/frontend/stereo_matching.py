@@ -26,16 +26,37 @@ class StereoDepth:
     far: np.ndarray
 
 
-def band_candidates(v_query: np.ndarray, half_band: np.ndarray, v_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Train indices (N, K) whose row lies within +-half_band of each query row, and their validity mask (N, K)."""
+def band_pairs(v_query: np.ndarray, half_band: np.ndarray, v_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All (query, train) index pairs (M,) whose train row lies within +-half_band of the query row."""
     order = np.argsort(v_train, kind="stable")
     v_sorted = v_train[order]
     lo = np.searchsorted(v_sorted, v_query - half_band, side="left")
     hi = np.searchsorted(v_sorted, v_query + half_band, side="right")
-    k = int(max(1, (hi - lo).max(initial=1)))
-    slots = lo[:, None] + np.arange(k)[None, :]
-    ok = slots < hi[:, None]
-    return order[np.minimum(slots, len(order) - 1)], ok
+    counts = hi - lo
+    q = np.repeat(np.arange(len(v_query)), counts)
+    start = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+    return q, order[start + np.arange(len(q))]
+
+
+def best_two_sparse(q: np.ndarray, t: np.ndarray, dist: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
+    """Per query 0..n-1: the train index with the smallest distance (-1 if none), that distance and the second
+    smallest (NO_MATCH_DISTANCE when missing), from flat candidate pairs."""
+    best_t = np.full(n, -1, np.int64)
+    best = np.full(n, NO_MATCH_DISTANCE, np.int64)
+    second = np.full(n, NO_MATCH_DISTANCE, np.int64)
+    if len(q) == 0:
+        return best_t, best, second
+    order = np.lexsort((dist, q))
+    qs, ds, ts = q[order], dist[order], t[order]
+    first = np.ones(len(qs), bool)
+    first[1:] = qs[1:] != qs[:-1]
+    fi = np.flatnonzero(first)
+    best_t[qs[fi]] = ts[fi]
+    best[qs[fi]] = ds[fi]
+    nxt = fi + 1
+    has2 = (nxt < len(qs)) & (qs[np.minimum(nxt, len(qs) - 1)] == qs[fi])
+    second[qs[fi[has2]]] = ds[nxt[has2]]
+    return best_t, best, second
 
 
 def best_two(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -116,17 +137,13 @@ def match_stereo(
     if n == 0 or len(right) == 0:
         return _depth_from(u_right, disparity, camera, params)
     max_d = params.max_disparity_px or camera.bf / params.min_depth
-    cand, ok = band_candidates(left.uv[:, 1], params.row_tolerance * scales[left.octave], right.uv[:, 1])
-    d = left.uv[:, 0:1] - right.uv[cand, 0]
-    ok &= (d >= 0.0) & (d <= max_d)
-    ok &= np.abs(right.octave[cand] - left.octave[:, None]) <= params.max_octave_gap
-    # Hamming only on the admissible pairs (a fraction of the band), scattered back into the (N, K) table.
-    dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
-    qi, ki = np.nonzero(ok)
-    dist[qi, ki] = hamming(left.desc[qi], right.desc[cand[qi, ki]])
-    j, best, second = best_two(dist)
-    q = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
-    t = cand[q, j[q]]
+    qi, ti = band_pairs(left.uv[:, 1], params.row_tolerance * scales[left.octave], right.uv[:, 1])
+    d = left.uv[qi, 0] - right.uv[ti, 0]
+    ok = (d >= 0.0) & (d <= max_d) & (np.abs(right.octave[ti] - left.octave[qi]) <= params.max_octave_gap)
+    qi, ti = qi[ok], ti[ok]
+    best_t, best, second = best_two_sparse(qi, ti, hamming(left.desc[qi], right.desc[ti]), n)
+    q = np.flatnonzero((best_t >= 0) & (best <= params.max_hamming) & (best < params.ratio * second))
+    t = best_t[q]
     keep = unique_train(q, t, best[q])
     q, t = q[keep], t[keep]
     ur, ul0, good = subpixel_right_column(

@@ -1,0 +1,128 @@
+"""The two sparse solvers of the normal equations (CHOLMOD, SuperLU) give the same step as a dense solve."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import data_path
+from vslam.backend import linear_system
+from vslam.backend.g2o_io import read_g2o
+from vslam.backend.gauss_newton import PoseGraphProblem, optimize
+from vslam.backend.residuals import between_errors_and_jacobians
+from vslam.backend.graph import PoseGraph
+from vslam.geometry.se3 import se3_exp, se3_inverse
+
+needs_cholmod = pytest.mark.skipif(linear_system.cholmod is None, reason="scikit-sparse (CHOLMOD) not installed")
+SOLVERS = ["superlu", pytest.param("cholmod", marks=needs_cholmod)]
+
+
+def noisy_graph(num_nodes: int = 60, num_loops: int = 40, seed: int = 0) -> PoseGraph:
+    """SE(3) chain with random loops, a duplicated edge, full information matrices and two fixed nodes."""
+    rng = np.random.default_rng(seed)
+    truth = np.empty((num_nodes, 4, 4))
+    truth[0] = np.eye(4)
+    steps = se3_exp(np.column_stack([0.1 * rng.standard_normal((num_nodes - 1, 3)),
+                                     rng.standard_normal((num_nodes - 1, 3))]))
+    for n in range(1, num_nodes):
+        truth[n] = truth[n - 1] @ steps[n - 1]
+    i = np.concatenate([np.arange(num_nodes - 1), rng.integers(0, num_nodes, num_loops), [3]])
+    j = np.concatenate([np.arange(1, num_nodes), rng.integers(0, num_nodes, num_loops), [4]])
+    keep = i != j
+    i, j = i[keep], j[keep]
+    noise = se3_exp(0.02 * rng.standard_normal((len(i), 6)))
+    Z = se3_inverse(truth[i]) @ truth[j] @ noise
+    A = rng.standard_normal((len(i), 6, 6))
+    information = A @ np.swapaxes(A, 1, 2) + 6.0 * np.eye(6)
+    graph = PoseGraph(dim=3)
+    graph.add_nodes(np.arange(num_nodes), truth @ se3_exp(0.05 * rng.standard_normal((num_nodes, 6))))
+    graph.add_edges(i, j, Z, information)
+    graph.fix(0)
+    graph.fix(num_nodes // 2)
+    return graph
+
+
+def steps_of(problem: PoseGraphProblem, damping: float) -> np.ndarray:
+    """The step (free nodes, k) of the problem's normal equations at the graph's poses."""
+    data, grad = problem.linearize(problem.graph.poses)
+    return problem.system.solve(data, grad, damping)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_assembled_system_equals_dense_jacobian_products(solver: str) -> None:
+    graph = noisy_graph()
+    graph.add_edge(5, 5, se3_exp(np.full(6, 0.01)), np.eye(6))  # a self-loop: constant error, no curvature
+    problem = PoseGraphProblem(graph, linear_solver=solver)
+    data, grad = problem.linearize(graph.poses)
+    # Oracle: dense J^T Ω J and J^T Ω e from the per-edge Jacobians, over all nodes, then the free ones.
+    e, Ji, Jj = between_errors_and_jacobians(problem.group, graph.poses, problem.i, problem.j, problem.Z_inv)
+    E, k, N = len(e), problem.k, graph.num_nodes
+    A = np.zeros((E * k, N * k))
+    W = np.zeros((E * k, E * k))
+    for n, (i, j) in enumerate(zip(problem.i, problem.j)):
+        rows = slice(n * k, (n + 1) * k)
+        A[rows, i * k:(i + 1) * k] += Ji[n]
+        A[rows, j * k:(j + 1) * k] += Jj[n]
+        W[rows, rows] = problem.information[n]
+    free = (problem.system.free_nodes[:, None] * k + np.arange(k)).ravel()
+    H_dense = (A.T @ W @ A)[np.ix_(free, free)]
+    g_dense = (A.T @ W @ e.ravel())[free]
+    order = problem.system._node_pos.ravel()  # our position of each free node's coordinates
+    H = problem.system.matrix(data).toarray()[np.ix_(order, order)]
+    assert np.allclose(H, H_dense, rtol=1e-10, atol=1e-8 * np.abs(H_dense).max())
+    assert np.allclose(grad[order], g_dense, rtol=1e-10, atol=1e-8 * np.abs(g_dense).max())
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+@pytest.mark.parametrize("damping", [0.0, 1e-3])
+def test_solver_matches_a_dense_solve(solver: str, damping: float) -> None:
+    graph = noisy_graph()
+    problem = PoseGraphProblem(graph, linear_solver=solver)
+    assert problem.system.linear_solver == solver
+    data, grad = problem.linearize(graph.poses)
+    H = problem.system.matrix(data).toarray()
+    H[np.diag_indices_from(H)] += damping * np.diag(H)
+    dense = np.linalg.solve(H, -grad)[problem.system._node_pos]
+    scale = np.abs(dense).max()
+    assert scale > 1e-3  # a real step, not a converged graph
+    assert np.abs(steps_of(problem, damping) - dense).max() <= 1e-9 * scale
+
+
+@needs_cholmod
+@pytest.mark.parametrize("name", ["smallGrid3D", "intel"])
+def test_both_solvers_same_step_on_benchmarks(name: str) -> None:
+    graph = read_g2o(data_path("posegraphs", f"{name}.g2o"))
+    graph.fix(graph.node_ids[0])
+    d_lu = steps_of(PoseGraphProblem(graph, linear_solver="superlu"), 0.0)
+    d_ch = steps_of(PoseGraphProblem(graph, linear_solver="cholmod"), 0.0)
+    assert np.abs(d_ch - d_lu).max() <= 1e-9 * np.abs(d_lu).max()
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_solver_reaches_gtsam_optimum(solver: str) -> None:
+    # smallGrid3D GTSAM Gauss-Newton optimum 517.925335 (../shared/data/README.md).
+    graph = read_g2o(data_path("posegraphs", "smallGrid3D.g2o"))
+    graph.fix(graph.node_ids[0])
+    result = optimize(graph, problem=PoseGraphProblem(graph, linear_solver=solver))
+    assert result.converged
+    assert abs(result.final_cost - 517.925335) <= 1e-6 * 517.925335
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_unconstrained_node_raises_linalg_error(solver: str) -> None:
+    graph = noisy_graph(num_nodes=10, num_loops=0)
+    graph.add_node(99, np.eye(4))  # no edge touches it: a zero block in H
+    with pytest.raises(np.linalg.LinAlgError):
+        steps_of(PoseGraphProblem(graph, linear_solver=solver), 0.0)
+
+
+@needs_cholmod
+def test_auto_prefers_cholmod_and_falls_back_to_superlu(monkeypatch: pytest.MonkeyPatch) -> None:
+    graph = noisy_graph(num_nodes=10, num_loops=3)
+    assert PoseGraphProblem(graph).system.linear_solver == "cholmod"
+    monkeypatch.setattr(linear_system, "cholmod", None)  # as on a machine without scikit-sparse
+    assert PoseGraphProblem(graph).system.linear_solver == "superlu"
+    with pytest.raises(ImportError, match="scikit-sparse"):
+        PoseGraphProblem(graph, linear_solver="cholmod")
+    with pytest.raises(ValueError, match="linear_solver"):
+        PoseGraphProblem(graph, linear_solver="qr")
