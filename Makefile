@@ -22,11 +22,25 @@ syslibs:
 	    exit 1; \
 	  fi; \
 	fi
+	@# Optional: SuiteSparse + OpenBLAS let the back-end use CHOLMOD (scikit-sparse); without them it uses SuperLU.
+	@if [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null && \
+	    ! dpkg -s libsuitesparse-dev libopenblas0-serial >/dev/null 2>&1; then \
+	  echo "installing libsuitesparse-dev libopenblas0-serial (optional: faster back-end solver)"; \
+	  apt-get install -y -qq libsuitesparse-dev libopenblas0-serial >/dev/null 2>&1 || \
+	  (apt-get update -qq >/dev/null && apt-get install -y -qq libsuitesparse-dev libopenblas0-serial >/dev/null 2>&1) || \
+	  echo "SuiteSparse not installed: the back-end falls back to SuperLU"; \
+	fi
 
 $(STAMP): pyproject.toml | syslibs
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]'
+	@# scikit-sparse 0.5 needs SuiteSparse >= 7; Debian 12 has 5.12, which 0.4.x builds against.
+	@if [ -f /usr/include/suitesparse/cholmod.h ]; then \
+	  $(BIN)/python -m pip install -q 'scikit-sparse>=0.4.12,<0.5' 2>/dev/null || \
+	  $(BIN)/python -m pip install -q scikit-sparse 2>/dev/null || \
+	  echo "scikit-sparse did not build: the back-end uses SuperLU (slower)"; \
+	fi
 	@touch $(STAMP)
 
 # The sample is committed; regenerate it (deterministic, about 30 s) if it was deleted.

@@ -55,6 +55,7 @@ class TrajectoryWriter:
         self._tum.flush()
 
     def close(self) -> None:
+        """Close both files."""
         self._kitti.close()
         self._tum.close()
 
@@ -88,6 +89,7 @@ def timing_summary(stage_ms: dict[str, list[float]], frame_ms: list[float]) -> d
 
 
 def _warn(bar, message: str) -> None:
+    """Print a warning on stderr without breaking the progress bar."""
     if bar is not None:
         bar.write(message, file=sys.stderr)
     else:

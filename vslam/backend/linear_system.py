@@ -1,8 +1,10 @@
 """Sparse normal equations H d = -g of a pose graph: fixed sparsity pattern, vectorised assembly, sparse solve.
 
-The pattern (which scalar entries of H are non-zero, and where each edge's 2k x 2k block lands) depends only on
-the graph's edges and fixed nodes, so it is built once: every edge block entry gets a precomputed position in the
-CSC data array and assembly is one `np.bincount` (duplicates summed), with no COO -> CSC conversion per iteration.
+The pattern (which scalar entries of H are non-zero, and where each edge's blocks land) depends only on the graph's
+edges and fixed nodes, so it is built once: every edge block entry gets a precomputed position in the CSC data
+array and assembly is one `np.bincount` (duplicates summed), with no COO -> CSC conversion per iteration. Only the
+lower triangle of the symmetric H is stored (78 instead of 144 entries per SE(3) edge: parking-garage's whole
+optimisation 0.13-0.15 s instead of 0.16-0.18 s, mostly less memory traffic and fewer page faults).
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node) with SuperLU's minimum degree on A^T + A, expanded to the k scalars of each
 node. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve, loaded 2-core machine): SuperLU's
@@ -10,13 +12,14 @@ own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural 0.
 1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M) orderings of the same graph, or CHOLMOD's
 AMD (1.55M) or METIS (1.63M), and fewer flops (2.7e8 vs 3.8e8 for CHOLMOD's AMD). Each iteration then factorises
 the already permuted matrix in its natural order, with one of two solvers:
-- CHOLMOD (scikit-sparse, preferred when `sksparse.cholmod` imports): the symbolic analysis (elimination tree,
-  supernodes, and CHOLMOD's own choice of supernodal vs simplicial from the flop count) is done once on the pattern,
-  then each iteration only refactorises numerically. Same H, loaded 2-core machine, OpenBLAS: sphere2500 40 ms vs
-  SuperLU's 99 ms, parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's reference BLAS the supernodal
-  factor is 3x slower (148 ms on sphere2500), so an optimised BLAS (e.g. libopenblas0) matters.
-  scikit-sparse 0.5 needs SuiteSparse >= 7; 0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
-- SuperLU (scipy, the fallback) in symmetric mode without pivoting, a full factorisation every iteration.
+- CHOLMOD (scikit-sparse, preferred when `sksparse.cholmod` imports), which reads the lower triangle: the symbolic
+  analysis (elimination tree, supernodes, and CHOLMOD's own choice of supernodal vs simplicial from the flop count)
+  is done once on the pattern, then each iteration only refactorises numerically. Same H, loaded 2-core machine,
+  OpenBLAS: sphere2500 40 ms vs SuperLU's 99 ms, parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's
+  reference BLAS the supernodal factor is 3x slower (148 ms on sphere2500), so an optimised BLAS (libopenblas0)
+  matters. scikit-sparse 0.5 needs SuiteSparse >= 7; 0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
+- SuperLU (scipy, the fallback) in symmetric mode without pivoting on the mirrored full matrix, a full
+  factorisation every iteration.
 """
 
 from __future__ import annotations

@@ -51,6 +51,7 @@ class _Timer:
         self._t = time.perf_counter()
 
     def lap(self, stage: str) -> None:
+        """Charge the time since the previous lap to `stage`."""
         now = time.perf_counter()
         self.ms[stage] += (now - self._t) * 1e3
         self._t = now
@@ -136,9 +137,9 @@ class StereoOdometry:
             self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
             res.is_keyframe = True
             res.keyframe = self.log.keyframes[-1]
-            mp = self.params.map
+            mapp = self.params.map
             n_kf = len(self.log.keyframes)
-            if mp.ba_keyframes >= 2 and res.status == "ok" and n_kf % max(1, mp.ba_every) == 0:
+            if mapp.ba_keyframes >= 2 and res.status == "ok" and n_kf % max(1, mapp.ba_every) == 0:
                 timer.lap("map")
                 job = self._prepare_bundle()
                 if job is not None:
