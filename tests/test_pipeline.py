@@ -73,7 +73,7 @@ def test_kitti_s2_ape_se3_better_than_both_peers(s2_run):
 
 @pytest.mark.slow
 @pytest.mark.xfail(reason="measured 0.69 m: the path comes out ~5 % longer than S2's ground truth (peers 6-7 %)",
-                   strict=False)
+                   strict=True)
 def test_kitti_s2_ape_se3_within_target(s2_run):
     """README target: APE SE(3) RMSE <= 0.50 m on S2 (LIBVISO2 1.118 m, ORB-SLAM3 0.897 m)."""
     _, s = s2_run

@@ -10,6 +10,7 @@ from typing import Any
 
 from vslam.errors import VslamError
 from vslam.frontend.params import FrontendParams
+from vslam.loop.detector import LoopConfig
 
 
 @dataclass
@@ -17,9 +18,28 @@ class RunParams:
     """Pipeline-level settings (not the front-end's)."""
 
     max_frames: int = 0  # 0 = all frames
-    loop_closure: bool = True  # recorded; loop closure is a separate stage (--no-loop turns it off)
+    loop_closure: bool = True  # the switch of the `loop` stage below (--no-loop turns it off: pure odometry)
     progress: bool = True  # tqdm progress bar on stderr
     evaluate: bool = True  # metrics.json + report when ground truth exists
+    export_map: bool = True  # map.ply: map points in the (corrected) world frame
+    export_colmap: bool = True  # colmap/: COLMAP model of the keyframes and map points
+
+
+@dataclass
+class LoopClosingParams:
+    """Loop closure and the keyframe pose-graph back-end (used when run.loop_closure is on)."""
+
+    detector: LoopConfig = field(default_factory=LoopConfig)  # place recognition + geometric verification
+    # Robust kernel on loop edges only (odometry edges stay quadratic); width in whitened-error units.
+    kernel: str = "dcs"  # none, huber, cauchy, tukey, gm, dcs
+    kernel_width: float = 3.0
+    # Odometry edge information = front-end refinement Hessian x this factor (see loop_closing.py for the
+    # measurement behind the default).
+    odometry_information_scale: float = 0.1
+    solver: str = "gn"  # our Gauss-Newton ('gn', LM fallback on a cost increase) or 'lm'
+    max_iterations: int = 50
+    accept_weight: float = 0.5  # a loop edge counts as accepted when its final kernel weight is at least this
+    map_min_observations: int = 2  # map.ply keeps map points seen by at least this many keyframes
 
 
 @dataclass
@@ -28,6 +48,7 @@ class Config:
 
     frontend: FrontendParams = field(default_factory=FrontendParams)
     run: RunParams = field(default_factory=RunParams)
+    loop: LoopClosingParams = field(default_factory=LoopClosingParams)
 
 
 def config_to_dict(cfg: Any) -> dict:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -14,6 +15,8 @@ from vslam.config import Config, dump_config
 from vslam.datasets.base import Sequence
 from vslam.frontend.map import KeyframeLog
 from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
+from vslam.keyframe_map import KeyframeMap
+from vslam.loop_closing import LoopClosing, odometry_graph
 from vslam.geometry.so3 import rotmat_to_quat
 from vslam.trajectory.core import Trajectory
 
@@ -34,6 +37,8 @@ class RunSummary:
     metrics: dict | None = None
     metrics_sim3: dict | None = None
     trajectory: Trajectory | None = None
+    n_loops: int = 0  # verified loop edges added to the keyframe graph
+    n_loops_accepted: int = 0  # of those, kept by the robust kernel (final weight >= loop.accept_weight)
 
 
 class TrajectoryWriter:
@@ -59,17 +64,47 @@ class TrajectoryWriter:
         self._kitti.close()
         self._tum.close()
 
+    def rewrite(self, timestamps: np.ndarray, poses: np.ndarray) -> None:
+        """Replace both (closed) files by poses (N, 4, 4) at timestamps (N,), atomically (temporary file + rename)."""
+        for path, write in ((self.kitti_path, write_kitti), (self.tum_path, write_tum)):
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "w") as f:
+                write(f, timestamps, poses)
+            os.replace(tmp, path)
+
+
+def write_kitti(f, timestamps: np.ndarray, poses: np.ndarray) -> None:
+    """KITTI rows (3x4 of each T_w_c, 17 significant digits) into the open text file f."""
+    rows = poses[:, :3, :].reshape(len(poses), 12)
+    f.write("".join(" ".join(f"{v:.17g}" for v in r) + "\n" for r in rows))
+
+
+def write_tum(f, timestamps: np.ndarray, poses: np.ndarray) -> None:
+    """TUM rows (t x y z qx qy qz qw) of each T_w_c at timestamps (s) into the open text file f."""
+    for t, T in zip(timestamps, poses):
+        row = np.concatenate([[t], T[:3, 3], rotmat_to_quat(T[:3, :3])])
+        f.write(" ".join(f"{v:.17g}" for v in row) + "\n")
+
 
 def keyframe_graph(log: KeyframeLog):
     """PoseGraph of the keyframes (first one fixed) and their odometry edges (information in [rot, trans] order)."""
-    from vslam.backend import PoseGraph
+    return odometry_graph(log, 1.0)
 
-    graph = PoseGraph()
-    for kf in log.keyframes:
-        graph.add_node(kf.id, kf.pose, fixed=kf.id == 0)
-    for i, j, Z, info in log.odometry_edges():
-        graph.add_edge(i, j, Z, 0.5 * (info + info.T), kind="odometry")
-    return graph
+
+def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
+    """The loop-closing stage from the config, or None when run.loop_closure is off (pure odometry)."""
+    if not cfg.run.loop_closure:
+        return None
+    lp = cfg.loop
+    from vslam.backend.kernels import KERNELS
+    from vslam.errors import VslamError
+
+    if lp.kernel not in KERNELS:
+        raise VslamError(f"config loop.kernel = {lp.kernel!r}: choose one of {', '.join(KERNELS)}")
+    if lp.solver not in ("gn", "lm"):
+        raise VslamError(f"config loop.solver = {lp.solver!r}: choose 'gn' or 'lm'")
+    return LoopClosing(camera, lp.detector, lp.kernel, lp.kernel_width, lp.odometry_information_scale, lp.solver,
+                       lp.max_iterations, lp.accept_weight)
 
 
 def timing_summary(stage_ms: dict[str, list[float]], frame_ms: list[float]) -> dict:
@@ -104,6 +139,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     dump_config(cfg, out / "config.yaml")
     n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
     odometry = StereoOdometry(seq.camera, cfg.frontend)
+    closing = make_loop_closing(cfg, seq.camera)
+    kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     writer = TrajectoryWriter(out)
     stage_ms: dict[str, list[float]] = {s: [] for s in TIMED_STAGES}
     frame_ms: list[float] = []
@@ -121,13 +158,22 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
             frame = seq[i]
             t_load = (time.perf_counter() - t0) * 1e3
             res: FrameResult = odometry.process(i, frame.left, frame.right)
+            pose = res.pose
+            if res.is_keyframe and kmap is not None:
+                kmap.add_keyframe(res.keyframe, frame.left)
+                kmap.collect(odometry.log, odometry.points)
+            if closing is not None:
+                if res.is_keyframe:
+                    closing.add_keyframe(res.keyframe, odometry.log)
+                # The pose in the loop-corrected world, with the corrections known now.
+                pose = closing.add_frame(odometry.log.keyframes[-1], res.pose)
             frame_ms.append((time.perf_counter() - t0) * 1e3)
             stage_ms["load"].append(t_load)
             for s in STAGES:
                 stage_ms[s].append(res.timings.get(s, 0.0))
-            writer.append(frame.timestamp, res.pose)
+            writer.append(frame.timestamp, pose)
             timestamps.append(frame.timestamp)
-            poses.append(res.pose)
+            poses.append(pose)
             if res.status == "lost":
                 lost.append(i)
                 _warn(bar, f"vslam: frame {i}: only {res.n_inliers} inliers of {res.n_matches} matches "
@@ -143,21 +189,40 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         odometry.close()
         if bar is not None:
             bar.close()
-    elapsed = time.perf_counter() - t_start
     n = len(poses)
-
     paths = {"kitti": writer.kitti_path, "tum": writer.tum_path, "config": out / "config.yaml"}
+    if closing is not None and not interrupted and n:
+        closing.finish(odometry.log)
+        if closing.loops:
+            # Every frame again, with the final keyframe corrections (the streamed lines used earlier ones).
+            poses = list(closing.frame_poses())
+            writer.rewrite(np.array(timestamps), np.array(poses))
+    elapsed = time.perf_counter() - t_start
     from vslam.backend import write_g2o
 
     paths["g2o"] = out / "keyframes.g2o"
-    write_g2o(paths["g2o"], keyframe_graph(odometry.log))
+    graph = keyframe_graph(odometry.log) if closing is None else closing.graph(odometry.log)
+    write_g2o(paths["g2o"], graph)
+    if kmap is not None and odometry.log.keyframes and not interrupted:
+        kmap.collect(odometry.log, odometry.points)
+        paths.update(_export_map(kmap, odometry.log, closing, seq, out, cfg))
     timing = timing_summary(stage_ms, frame_ms)
+    if closing is not None:
+        kf_ms = np.asarray(closing.stats.keyframe_ms)
+        timing["loop_closing"] = {
+            "keyframe_median_ms": float(np.median(kf_ms)) if len(kf_ms) else 0.0,
+            "keyframe_mean_ms": float(np.mean(kf_ms)) if len(kf_ms) else 0.0,
+            "keyframe_max_ms": float(np.max(kf_ms)) if len(kf_ms) else 0.0,
+            "optimizations": closing.stats.n_optimizations,
+        }
     paths["timing"] = out / "timing.json"
     paths["timing"].write_text(json.dumps(timing, indent=2) + "\n")
     traj = Trajectory(np.array(timestamps), np.array(poses).reshape(-1, 4, 4))
     summary = RunSummary(
         out, n, len(odometry.log.keyframes), lost, timing["frame"]["median_ms"], n / max(elapsed, 1e-9), paths,
         trajectory=traj,
+        n_loops=0 if closing is None else closing.stats.n_loops,
+        n_loops_accepted=0 if closing is None else closing.stats.n_accepted,
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
@@ -166,6 +231,29 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     if interrupted:
         raise KeyboardInterrupt
     return summary
+
+
+def _export_map(kmap: KeyframeMap, log: KeyframeLog, closing: LoopClosing | None, seq: Sequence, out: Path,
+                cfg: Config) -> dict[str, Path]:
+    """map.ply (map points, corrected world frame, grey colours) and the COLMAP model colmap/ of the keyframes."""
+    def pose_of(kf):
+        return kf.pose if closing is None else closing.keyframe_pose(kf.id, kf.pose)
+
+    points_w, grey, obs = kmap.assemble(log, pose_of)
+    paths: dict[str, Path] = {}
+    if cfg.run.export_map:
+        from vslam.export import write_ply
+
+        paths["map"] = write_ply(out / "map.ply", points_w, np.repeat(grey[:, None], 3, axis=1))
+    if cfg.run.export_colmap:
+        from vslam.export import write_colmap_model
+
+        kf_poses = np.array([pose_of(kf) for kf in log.keyframes]).reshape(-1, 4, 4)
+        names = [f"{kf.frame_index:06d}.png" for kf in log.keyframes]
+        write_colmap_model(out / "colmap", seq.camera, kf_poses, names, points_w, obs,
+                           colors=np.repeat(grey[:, None], 3, axis=1))
+        paths["colmap"] = out / "colmap"
+    return paths
 
 
 def _evaluate(gt: Trajectory, traj: Trajectory, out: Path, summary: RunSummary) -> None:
@@ -190,6 +278,8 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
         "n_lost": n_lost,
         "median_ms": summary.median_ms,
         "fps": summary.fps,
+        "n_loops": summary.n_loops,
+        "n_loops_accepted": summary.n_loops_accepted,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:

@@ -15,7 +15,6 @@ from scipy import sparse
 from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, project_stereo_camera, whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
-from vslam.geometry.so3 import hat
 
 
 @dataclass
@@ -48,17 +47,37 @@ class BundleResult:
     cost_after: float
 
 
-def _linearise(prob: BundleProblem, poses: np.ndarray, points: np.ndarray, camera: StereoCamera, W: np.ndarray):
-    """Whitened residuals (O, 3), pose Jacobians (O, 3, 6) and point Jacobians (O, 3, 3) of all observations, with
-    square-root information W (O, 3, 3)."""
+def inverse_3x3(A: np.ndarray) -> np.ndarray:
+    """Inverses (N, 3, 3) of a stack of 3x3 matrices by the adjugate (one vectorised pass, no LAPACK per matrix)."""
+    r0, r1, r2 = A[:, 0], A[:, 1], A[:, 2]
+    c0, c1, c2 = np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)
+    det = np.einsum("ni,ni->n", r0, c0)
+    return np.stack([c0, c1, c2], axis=2) / det[:, None, None]
+
+
+def _camera_points(prob: BundleProblem, poses: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points (O, 3) of all observations and the rotations R_c_w (O, 3, 3) that produced them."""
     T_c_w = se3_inverse(poses)  # the K keyframes, then gathered per observation
     R = T_c_w[prob.kf, :3, :3]
     X = np.einsum("oij,oj->oi", R, points[prob.pt]) + T_c_w[prob.kf, :3, 3]
-    pred, Jproj = project_stereo_camera(X, camera)
-    r = np.nan_to_num(prob.meas - pred)
-    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w
-    Jc = np.concatenate([Jproj @ hat(X), -Jproj], axis=2)
-    return np.einsum("oij,oj->oi", W, r), W @ Jc, W @ (Jproj @ R)
+    return X, R
+
+
+def _whitened_residuals(prob: BundleProblem, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
+    """Whitened residuals (O, 3) of camera-frame points X (O, 3): W (meas - predicted (u_l, v, u_r))."""
+    z = np.maximum(X[:, 2], 1e-6)
+    u = camera.fx * X[:, 0] / z + camera.cx
+    r = np.nan_to_num(prob.meas - np.stack([u, camera.fy * X[:, 1] / z + camera.cy, u - camera.bf / z], axis=1))
+    return np.einsum("oij,oj->oi", W, r)
+
+
+def _jacobians(X: np.ndarray, R: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
+    """Whitened Jacobians (O, 3, 9): pose [rot, trans] (6 columns) then world point (3 columns)."""
+    _, Jproj = project_stereo_camera(X, camera)
+    WJ = W @ Jproj
+    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w.
+    # Row a of WJ times [X]x is (a x X): a cross product instead of a batched 3x3 product.
+    return np.concatenate([np.cross(WJ, X[:, None, :]), -WJ, WJ @ R], axis=2)
 
 
 def _robust_weights(rw: np.ndarray, stereo: np.ndarray, huber: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -86,68 +105,81 @@ def _aggregator(index: np.ndarray, n: int) -> sparse.csr_matrix:
 
 
 def solve_bundle(
-    prob: BundleProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2, lam: float = 1e-3
+    prob: BundleProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2, lam: float = 1e-3,
+    min_gain: float = 1e-3,
 ) -> BundleResult:
     """Levenberg-Marquardt on the window; after each round, observations with chi2 above the 95 % quantile are
-    dropped (a point keeps its other observations)."""
+    dropped (a point keeps its other observations). A round stops early once an accepted step lowers the cost by
+    less than the fraction `min_gain`."""
     K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
     poses, points = prob.poses.copy(), prob.points.copy()
     inl = np.ones(O, bool)
     free = np.flatnonzero(~prob.fixed)
+    F = len(free)
+    F6 = 6 * F
+    # Free-keyframe slot of each observation (-1: fixed keyframe, no pose unknowns).
+    free_slot = np.full(K, -1)
+    free_slot[free] = np.arange(F)
+    obs_free = free_slot[prob.kf]
+    on_free = obs_free >= 0
     W = whitening(measurement_covariance(prob.sigma, prob.sigma_d, prob.stereo), prob.stereo)
-    rw, Jc, Jp = _linearise(prob, poses, points, camera, W)
+    X, R = _camera_points(prob, poses, points)
+    rw = _whitened_residuals(prob, X, camera, W)
+    J = _jacobians(X, R, camera, W)
     cost_before = _cost(rw, prob.stereo, inl)
     cost = cost_before
-    sum_kf, sum_pt = _aggregator(prob.kf, K), _aggregator(prob.pt, P)
-    K6 = 6 * K
-    for rnd in range(rounds):
+    sum_kf, sum_pt = _aggregator(obs_free[on_free], F), _aggregator(prob.pt, P)
+    eye3, eye6 = np.eye(3), np.eye(6)
+    for _rnd in range(rounds):
         for _ in range(iterations):
             w, _ = _robust_weights(rw, prob.stereo, huber=True)
             w = w * inl
             # One batched product gives all per-observation blocks: [Jc Jp]^T [Jc Jp] and [Jc Jp]^T r.
-            J = np.concatenate([Jc, Jp], axis=2)
             JT = np.swapaxes(J, 1, 2) * w[:, None, None]
             JJ = JT @ J
-            Jr = (JT @ rw[:, :, None])[:, :, 0]
-            Hcc = (sum_kf @ JJ[:, :6, :6].reshape(O, 36)).reshape(K, 6, 6)
-            Hpp = (sum_pt @ JJ[:, 6:, 6:].reshape(O, 9)).reshape(P, 3, 3)
-            bc = sum_kf @ Jr[:, :6]
-            bp = sum_pt @ Jr[:, 6:]
+            Jr = np.einsum("oij,oj->oi", JT, rw)
+            # (scipy's sparse product is fast on C-contiguous operands only, hence the copies of the slices.)
+            Hcc = (sum_kf @ np.ascontiguousarray(JJ[on_free, :6, :6]).reshape(-1, 36)).reshape(F, 6, 6)
+            Hpp = (sum_pt @ np.ascontiguousarray(JJ[:, 6:, 6:]).reshape(O, 9)).reshape(P, 3, 3)
+            bc = (sum_kf @ np.ascontiguousarray(Jr[on_free, :6])).reshape(-1)
+            bp = sum_pt @ np.ascontiguousarray(Jr[:, 6:])
             # Each point has at most one observation per keyframe: Wt[k, :, p, :] = Jc^T Jp of that observation,
-            # laid out (6K, P, 3) so that the Schur products below are plain matrix products without copies.
-            Wt = np.zeros((K, 6, P, 3))
-            Wt[prob.kf, :, prob.pt, :] = JJ[:, :6, 6:]
-            Wt = Wt.reshape(K6, P, 3)
-            Wf = Wt.reshape(K6, 3 * P)
+            # laid out (6F, P, 3) so that the Schur products below are plain matrix products without copies.
+            Wt = np.zeros((F, 6, P, 3))
+            Wt[obs_free[on_free], :, prob.pt[on_free], :] = JJ[on_free, :6, 6:]
+            Wt = Wt.reshape(F6, P, 3)
+            Wf = Wt.reshape(F6, 3 * P)
+            hpp_diag = np.einsum("pii->pi", Hpp)[:, :, None]
+            hcc_diag = np.einsum("kii->ki", Hcc)[:, :, None]
             improved = converged = False
             for _attempt in range(4):
                 # Marquardt damping, plus a tiny absolute term so points whose observations all became
                 # outliers stay invertible (they then do not move).
-                Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-6)
-                Hpp_inv = np.linalg.inv(Hpp_d)
-                Y = (Wt[:, :, None, :] @ Hpp_inv[None])[:, :, 0, :]  # (6K, P, 3)
-                S = -(Y.reshape(K6, 3 * P) @ Wf.T)
-                Hcc_d = Hcc + np.eye(6) * (lam * np.einsum("kii->ki", Hcc)[:, :, None] + 1e-9)
-                for k in range(K):
+                Hpp_inv = inverse_3x3(Hpp + eye3 * (lam * hpp_diag + 1e-6))
+                Y = np.einsum("kpa,pab->kpb", Wt, Hpp_inv, optimize=True).reshape(F6, 3 * P)
+                S = -(Y @ Wf.T)
+                Hcc_d = Hcc + eye6 * (lam * hcc_diag + 1e-9)
+                for k in range(F):  # a handful of 6x6 diagonal blocks
                     S[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] += Hcc_d[k]
-                rhs = bc.reshape(-1) - Y.reshape(K6, 3 * P) @ bp.reshape(-1)
-                fidx = (6 * free[:, None] + np.arange(6)).reshape(-1)
+                rhs = bc - Y @ bp.reshape(-1)
                 try:
-                    dx = np.linalg.solve(S[np.ix_(fidx, fidx)], rhs[fidx])
+                    dx = np.linalg.solve(S, rhs)
                 except np.linalg.LinAlgError:
                     lam *= 10
                     continue
-                dxc = np.zeros(K6)
-                dxc[fidx] = dx
-                dxp = np.einsum("pab,pb->pa", Hpp_inv, bp - (dxc @ Wf).reshape(P, 3))
-                new_poses = poses @ se3_exp(dxc.reshape(K, 6))
+                dxp = np.einsum("pab,pb->pa", Hpp_inv, bp - (dx @ Wf).reshape(P, 3), optimize=True)
+                dxc = np.zeros((K, 6))
+                dxc[free] = dx.reshape(F, 6)
+                new_poses = poses @ se3_exp(dxc)
                 new_points = points + dxp
-                rw_new, Jc_new, Jp_new = _linearise(prob, new_poses, new_points, camera, W)
+                # Trial steps need only the residuals; Jacobians are evaluated once a step is accepted.
+                X_new, R_new = _camera_points(prob, new_poses, new_points)
+                rw_new = _whitened_residuals(prob, X_new, camera, W)
                 new_cost = _cost(rw_new, prob.stereo, inl)
                 if new_cost < cost:
-                    # Converged when an accepted step gains less than 0.1 % of the cost.
-                    converged = cost - new_cost < 1e-3 * cost
-                    poses, points, rw, Jc, Jp, cost = new_poses, new_points, rw_new, Jc_new, Jp_new, new_cost
+                    converged = cost - new_cost < min_gain * cost
+                    poses, points, rw, cost = new_poses, new_points, rw_new, new_cost
+                    J = _jacobians(X_new, R_new, camera, W)
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
@@ -161,6 +193,6 @@ def solve_bundle(
         cost = _cost(rw, prob.stereo, inl)
         if not changed:
             break
-    JpT = np.swapaxes(Jp, 1, 2)
-    Hpp = (sum_pt @ (inl[:, None] * (JpT @ Jp).reshape(O, 9))).reshape(P, 3, 3)
+    Jp = J[:, :, 6:]
+    Hpp = (sum_pt @ (inl[:, None] * (np.swapaxes(Jp, 1, 2) @ Jp).reshape(O, 9))).reshape(P, 3, 3)  # contiguous
     return BundleResult(poses, points, Hpp, inl, cost_before, cost)

@@ -106,6 +106,35 @@ def measurement_covariance(sigma_px: np.ndarray, sigma_d: np.ndarray | float, st
     return S
 
 
+def _inverse_sym3(S: np.ndarray) -> np.ndarray:
+    """Inverses (M, 3, 3) of symmetric 3x3 matrices by the adjugate (vectorised; LAPACK per matrix is slower)."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inv_det = 1.0 / (a * A + b * B + c * C)
+    out = np.empty_like(S)
+    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = A, B, C
+    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = B, D, E
+    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = C, E, F
+    return out * inv_det[:, None, None]
+
+
+def _cholesky_upper3(A: np.ndarray) -> np.ndarray:
+    """Upper-triangular U (M, 3, 3) with U^T U = A for symmetric positive-definite 3x3 matrices A (closed form)."""
+    l00 = np.sqrt(A[:, 0, 0])
+    l10 = A[:, 1, 0] / l00
+    l20 = A[:, 2, 0] / l00
+    l11 = np.sqrt(A[:, 1, 1] - l10 * l10)
+    l21 = (A[:, 2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(A[:, 2, 2] - l20 * l20 - l21 * l21)
+    U = np.zeros_like(A)
+    U[:, 0, 0], U[:, 0, 1], U[:, 0, 2] = l00, l10, l20
+    U[:, 1, 1], U[:, 1, 2] = l11, l21
+    U[:, 2, 2] = l22
+    return U
+
+
 def whitening(
     S: np.ndarray, stereo: np.ndarray, Jp: np.ndarray | None = None, point_cov_c: np.ndarray | None = None
 ) -> np.ndarray:
@@ -118,12 +147,12 @@ def whitening(
     S[~stereo, 2, :] = 0.0
     S[~stereo, :, 2] = 0.0
     S[~stereo, 2, 2] = 1.0
-    info = np.linalg.inv(S)
+    info = _inverse_sym3(S)
     info[~stereo, 2, :] = 0.0
     info[~stereo, :, 2] = 0.0
     # Cholesky of the information (with a unit placeholder for a dropped u_r row, zeroed again below).
     info[~stereo, 2, 2] = 1.0
-    W = np.swapaxes(np.linalg.cholesky(info), 1, 2)
+    W = _cholesky_upper3(info)
     W[~stereo, 2, :] = 0.0
     return W
 

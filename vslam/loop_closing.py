@@ -1,0 +1,159 @@
+"""Loop closing for the pipeline: keyframe pose graph, loop detection, robust Gauss-Newton, per-frame corrections.
+
+The front-end keeps tracking in its own odometry frame. This stage keeps, per keyframe, a corrected pose T_w_kf
+(the optimised pose-graph node), and maps any frame's odometry pose into the corrected world as
+    T_w_f = T_w_kf_corrected · (T_w_kf_odo^-1 · T_w_f_odo),   kf = the frame's reference keyframe,
+with T_w_kf_odo the keyframe's odometry pose when the frame was tracked. Keyframes not yet in an optimisation
+are corrected by the correction C = T_w_kf_corrected · T_w_kf_odo^-1 of the newest optimised keyframe.
+
+Odometry information scale (config loop.odometry_information_scale, default 0.1), measured on the front-end's
+keyframe edges against ground truth, as the mean whitened squared error s = e^T Ω e (6 when calibrated):
+  - sequences/sample (exact synthetic ground truth), 66 edges: mean s = 5.3 (median 4.2): calibrated per edge;
+  - KITTI raw 0001 (OXTS ground truth), 103 edges: mean s = 87 (median 52): rotation and lateral translation
+    errors are ~1.5x the predicted sigmas, forward translation 8x (4.8 cm against 0.6 cm).
+Per-edge errors are also correlated (consecutive keyframes share map points), so drift grows faster than the
+independent-edge information says. 0.1 (sigmas x3.2) matches KITTI and leaves the calibrated loop edges
+(the detector's measured/predicted variance ratio 0.55-1.21) their share on the sample.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vslam.backend import PoseGraph, optimize
+from vslam.backend.kernels import make_kernel
+from vslam.frontend.map import Keyframe, KeyframeLog
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse
+from vslam.loop.detector import LoopConfig, LoopConstraint, LoopDetector
+
+
+def odometry_graph(log: KeyframeLog, information_scale: float = 1.0) -> PoseGraph:
+    """PoseGraph of the keyframes (first one fixed: the gauge) and their odometry edges, information (6x6,
+    [rot, trans]) = symmetrised refinement Hessian x information_scale; poses are the front-end's T_w_kf."""
+    graph = PoseGraph()
+    for kf in log.keyframes:
+        graph.add_node(kf.id, kf.pose, fixed=kf.id == 0)
+    edges = log.odometry_edges()
+    if edges:
+        i, j, Z, info = zip(*edges)
+        info = np.asarray(info)
+        graph.add_edges(np.asarray(i), np.asarray(j), np.asarray(Z),
+                        information_scale * 0.5 * (info + np.swapaxes(info, 1, 2)), kind="odometry")
+    return graph
+
+
+@dataclass
+class LoopClosingStats:
+    """Counts and timings of the loop-closing stage."""
+
+    n_loops: int = 0  # verified loop constraints added to the graph
+    n_accepted: int = 0  # loop edges whose final robust weight is >= accept_weight
+    n_optimizations: int = 0
+    keyframe_ms: list[float] = field(default_factory=list)  # per keyframe: detection + optimisation time
+
+
+class LoopClosing:
+    """Keyframe pose graph with loop edges from LoopDetector, optimised by our Gauss-Newton when loops arrive."""
+
+    def __init__(
+        self, camera: StereoCamera, detector: LoopConfig, kernel: str = "dcs", kernel_width: float = 3.0,
+        odometry_information_scale: float = 0.1, solver: str = "gn", max_iterations: int = 50,
+        accept_weight: float = 0.5,
+    ) -> None:
+        self.camera = camera
+        self.detector = LoopDetector(detector, camera)
+        self.kernel = make_kernel(kernel, kernel_width)
+        self.information_scale = float(odometry_information_scale)
+        self.solver = solver
+        self.max_iterations = int(max_iterations)
+        self.accept_weight = float(accept_weight)
+        self.loops: list[LoopConstraint] = []
+        self.corrected: dict[int, np.ndarray] = {}  # kf id -> optimised T_w_kf
+        self._correction = np.eye(4)  # C of the newest optimised keyframe (world correction of the others)
+        # Per frame: reference kf id, T_w_kf_odo when the frame was tracked, T_kf_odo^-1 T_f_odo.
+        self._frames: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self.stats = LoopClosingStats()
+
+    # ------------------------------------------------------------------ per frame / keyframe
+    def add_keyframe(self, kf: Keyframe, log: KeyframeLog) -> int:
+        """Feed a new keyframe (features, stereo depths) to the detector, add its loop edges and re-optimise the
+        graph when loops were found. Returns the number of loop edges added."""
+        t0 = time.perf_counter()
+        uv = kf.features.uv
+        pts_c = np.full((len(uv), 3), np.nan)
+        ok = kf.stereo.valid & np.isfinite(kf.stereo.depth)
+        pts_c[ok] = self.camera.backproject(uv[ok], kf.stereo.depth[ok])
+        new = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c)
+        self.loops.extend(new)
+        if new:
+            self.optimize(log)
+        self.stats.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
+        return len(new)
+
+    def add_frame(self, ref: Keyframe, T_w_f_odo: np.ndarray) -> np.ndarray:
+        """Record a frame tracked against reference keyframe `ref`; return its pose T_w_f in the corrected world."""
+        rel = se3_inverse(ref.pose) @ T_w_f_odo
+        self._frames.append((ref.id, ref.pose.copy(), rel))
+        return self.keyframe_pose(ref.id, ref.pose) @ rel
+
+    def finish(self, log: KeyframeLog) -> int:
+        """End of the sequence: flush the detector (short sequences), final optimisation when there are loops.
+        Returns the number of loop edges the flush added."""
+        new = self.detector.flush()
+        self.loops.extend(new)
+        if self.loops:
+            self.optimize(log)
+        return len(new)
+
+    # ------------------------------------------------------------------ back-end
+    def graph(self, log: KeyframeLog) -> PoseGraph:
+        """The keyframe pose graph: odometry edges (scaled information), loop edges, current corrected poses."""
+        g = odometry_graph(log, self.information_scale)
+        if self.loops:
+            g.add_edges(
+                np.array([c.i for c in self.loops]), np.array([c.j for c in self.loops]),
+                np.array([c.T_ij for c in self.loops]),
+                np.array([0.5 * (c.information + c.information.T) for c in self.loops]), kind="loop",
+            )
+        g.set_poses(np.array([self.keyframe_pose(kf.id, kf.pose) for kf in log.keyframes]).reshape(-1, 4, 4))
+        return g
+
+    def optimize(self, log: KeyframeLog) -> None:
+        """Optimise the keyframe graph (robust kernel on loop edges, first keyframe fixed) from the current
+        corrected poses; keep the result as the keyframes' corrected poses."""
+        g = self.graph(log)
+        res = optimize(g, solver=self.solver, kernel={"odometry": None, "loop": self.kernel},
+                       max_iterations=self.max_iterations)
+        for kf, T in zip(log.keyframes, res.poses):
+            self.corrected[kf.id] = T
+        newest = log.keyframes[-1]
+        self._correction = res.poses[-1] @ se3_inverse(newest.pose)
+        self.stats.n_optimizations += 1
+        self.stats.n_loops = len(self.loops)
+        self.stats.n_accepted = int(np.sum(self.loop_weights(g.with_poses(res.poses)) >= self.accept_weight))
+
+    def loop_weights(self, graph: PoseGraph) -> np.ndarray:
+        """Final robust weight (E_loop,) of each loop edge at the graph's poses (1 = fully trusted)."""
+        from vslam.backend.gauss_newton import PoseGraphProblem
+
+        problem = PoseGraphProblem(graph, {"odometry": None, "loop": self.kernel})
+        _, s = problem.squared_errors(graph.poses)
+        s = s[problem.is_loop]
+        return np.ones_like(s) if self.kernel is None else self.kernel.weight(s)
+
+    def keyframe_pose(self, kf_id: int, T_w_kf_odo: np.ndarray) -> np.ndarray:
+        """Corrected T_w_kf: the optimised node when the keyframe has been optimised, else C · T_w_kf_odo."""
+        T = self.corrected.get(kf_id)
+        return T.copy() if T is not None else self._correction @ T_w_kf_odo
+
+    # ------------------------------------------------------------------ outputs
+    def frame_poses(self) -> np.ndarray:
+        """Corrected poses T_w_f (N, 4, 4) of every frame added, from the current keyframe corrections."""
+        if not self._frames:
+            return np.zeros((0, 4, 4))
+        base = np.array([self.keyframe_pose(r, T) for r, T, _ in self._frames])
+        return base @ np.array([rel for _, _, rel in self._frames])
