@@ -89,3 +89,13 @@ def test_kitti_disparities_agree_with_sgbm():
     err = s.disparity[s.valid][m] - ref[m]
     assert np.median(np.abs(err)) < 0.3
     assert np.mean(np.abs(err) > 2.0) < 0.05
+
+
+def test_packed_key_order_equals_lexsort():
+    """The fast stable (group, distance) order equals np.lexsort for integer and float distances."""
+    from vslam.frontend.stereo_matching import _group_then_distance_order
+
+    rng = np.random.default_rng(3)
+    g = rng.integers(0, 300, 5000)
+    for d in (rng.integers(0, 256, 5000).astype(np.int32), rng.random(5000)):
+        np.testing.assert_array_equal(_group_then_distance_order(g, d), np.lexsort((d, g)))

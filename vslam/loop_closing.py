@@ -6,14 +6,15 @@ The front-end keeps tracking in its own odometry frame. This stage keeps, per ke
 with T_w_kf_odo the keyframe's odometry pose when the frame was tracked. Keyframes not yet in an optimisation
 are corrected by the correction C = T_w_kf_corrected · T_w_kf_odo^-1 of the newest optimised keyframe.
 
-Odometry information scale (config loop.odometry_information_scale, default 0.1), measured on the front-end's
-keyframe edges against ground truth, as the mean whitened squared error s = e^T Ω e (6 when calibrated):
-  - sequences/sample (exact synthetic ground truth), 66 edges: mean s = 5.3 (median 4.2): calibrated per edge;
-  - KITTI raw 0001 (OXTS ground truth), 103 edges: mean s = 87 (median 52): rotation and lateral translation
-    errors are ~1.5x the predicted sigmas, forward translation 8x (4.8 cm against 0.6 cm).
-Per-edge errors are also correlated (consecutive keyframes share map points), so drift grows faster than the
-independent-edge information says. 0.1 (sigmas x3.2) matches KITTI and leaves the calibrated loop edges
-(the detector's measured/predicted variance ratio 0.55-1.21) their share on the sample.
+Odometry information scale (config loop.odometry_information_scale, default 0.1). Measured against ground truth
+as the mean whitened squared error s = e^T Σ^-1 e (6 when calibrated) of the odometry chain over L keyframes,
+Σ the chain covariance propagated from the per-edge information (scale 1):
+  - sequences/sample (exact synthetic ground truth): per edge (L=1) 5.3; L=5, 10, 20, 40: 10.6, 11.1, 8.4, 3.8;
+  - KITTI raw 0001 (OXTS ground truth): L=1 87; L=5, 10, 20, 40, 60: 41, 47, 78, 121, 137, i.e. a calibrated
+    scale 6/s of 0.15 down to 0.044 (errors are correlated along the chain: neighbouring keyframes share points).
+0.1 sits in KITTI's range; on the sample (where 1.0 is nearly calibrated) 1.0, 0.1 and 0.01 give the same APE
+(0.053, 0.053, 0.055 m), so the softer odometry costs nothing there and keeps loop edges (whose information
+the detector calibrated: measured/predicted variance ratio 0.55-1.21) from being outweighed on real drives.
 """
 
 from __future__ import annotations
@@ -98,6 +99,8 @@ class LoopClosing:
         """Record a frame tracked against reference keyframe `ref`; return its pose T_w_f in the corrected world."""
         rel = se3_inverse(ref.pose) @ T_w_f_odo
         self._frames.append((ref.id, ref.pose.copy(), rel))
+        if not self.corrected:
+            return T_w_f_odo.copy()  # no loop yet: exactly the odometry pose (no round-off either)
         return self.keyframe_pose(ref.id, ref.pose) @ rel
 
     def finish(self, log: KeyframeLog) -> int:
@@ -126,8 +129,18 @@ class LoopClosing:
         """Optimise the keyframe graph (robust kernel on loop edges, first keyframe fixed) from the current
         corrected poses; keep the result as the keyframes' corrected poses."""
         g = self.graph(log)
-        res = optimize(g, solver=self.solver, kernel={"odometry": None, "loop": self.kernel},
-                       max_iterations=self.max_iterations)
+        kernels = {"odometry": None, "loop": self.kernel}
+        res = optimize(g, solver=self.solver, kernel=kernels, max_iterations=self.max_iterations)
+        if self.kernel is not None:
+            # A redescending kernel started where a true loop's residual is large (the drift) barely weighs it
+            # and stops in the local minimum "loop ignored". A second start from the plain least-squares solution
+            # (every loop trusted) reaches the corrected one; the lower robust cost of the two wins, so a false
+            # loop still ends up ignored.
+            trusted = optimize(g, solver=self.solver, max_iterations=self.max_iterations)
+            res_b = optimize(g, solver=self.solver, kernel=kernels, max_iterations=self.max_iterations,
+                             initial_poses=trusted.poses)
+            if res_b.final_cost < res.final_cost:
+                res = res_b
         for kf, T in zip(log.keyframes, res.poses):
             self.corrected[kf.id] = T
         newest = log.keyframes[-1]
@@ -144,6 +157,18 @@ class LoopClosing:
         _, s = problem.squared_errors(graph.poses)
         s = s[problem.is_loop]
         return np.ones_like(s) if self.kernel is None else self.kernel.weight(s)
+
+    def loop_report(self, log: KeyframeLog) -> list[dict]:
+        """Per loop edge: keyframe ids i (older) and j, their frame indices, inliers, BoW score, final weight."""
+        if not self.loops:
+            return []
+        frame = {kf.id: kf.frame_index for kf in log.keyframes}
+        weights = self.loop_weights(self.graph(log))
+        return [
+            {"kf_i": c.i, "kf_j": c.j, "frame_i": frame[c.i], "frame_j": frame[c.j], "inliers": int(c.inliers),
+             "score": round(float(c.score), 4), "weight": round(float(w), 4)}
+            for c, w in zip(self.loops, weights)
+        ]
 
     def keyframe_pose(self, kf_id: int, T_w_kf_odo: np.ndarray) -> np.ndarray:
         """Corrected T_w_kf: the optimised node when the keyframe has been optimised, else C · T_w_kf_odo."""

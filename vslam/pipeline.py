@@ -39,6 +39,7 @@ class RunSummary:
     trajectory: Trajectory | None = None
     n_loops: int = 0  # verified loop edges added to the keyframe graph
     n_loops_accepted: int = 0  # of those, kept by the robust kernel (final weight >= loop.accept_weight)
+    loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
 
 
 class TrajectoryWriter:
@@ -123,6 +124,15 @@ def timing_summary(stage_ms: dict[str, list[float]], frame_ms: list[float]) -> d
     }
 
 
+def _keyframe_stats(values: list[float]) -> dict:
+    """Median, mean and max milliseconds per keyframe of a per-keyframe stage."""
+    a = np.asarray(values, dtype=np.float64)
+    if len(a) == 0:
+        return {"keyframe_median_ms": 0.0, "keyframe_mean_ms": 0.0, "keyframe_max_ms": 0.0}
+    return {"keyframe_median_ms": float(np.median(a)), "keyframe_mean_ms": float(np.mean(a)),
+            "keyframe_max_ms": float(np.max(a))}
+
+
 def _warn(bar, message: str) -> None:
     """Print a warning on stderr without breaking the progress bar."""
     if bar is not None:
@@ -132,7 +142,8 @@ def _warn(bar, message: str) -> None:
 
 
 def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) -> RunSummary:
-    """Run the stereo front-end over `seq`, writing trajectories, keyframe graph, timing, config and metrics."""
+    """Run the stereo front-end over `seq` with loop closure on its keyframes (unless run.loop_closure is off),
+    writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config and metrics."""
     cfg = cfg or Config()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -144,6 +155,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     writer = TrajectoryWriter(out)
     stage_ms: dict[str, list[float]] = {s: [] for s in TIMED_STAGES}
     frame_ms: list[float] = []
+    map_ms: list[float] = []  # per keyframe: collecting its map points for the exports
     timestamps, poses, lost = [], [], []
     bar = None
     if cfg.run.progress:
@@ -160,8 +172,10 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
             res: FrameResult = odometry.process(i, frame.left, frame.right)
             pose = res.pose
             if res.is_keyframe and kmap is not None:
+                t_map = time.perf_counter()
                 kmap.add_keyframe(res.keyframe, frame.left)
                 kmap.collect(odometry.log, odometry.points)
+                map_ms.append((time.perf_counter() - t_map) * 1e3)
             if closing is not None:
                 if res.is_keyframe:
                     closing.add_keyframe(res.keyframe, odometry.log)
@@ -180,7 +194,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
                            f"({res.search} search); pose from the constant-velocity model")
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(kf=len(odometry.log.keyframes), inl=res.n_inliers, lost=len(lost), refresh=False)
+                bar.set_postfix(kf=len(odometry.log.keyframes), inl=res.n_inliers, lost=len(lost),
+                                loops=0 if closing is None else len(closing.loops), refresh=False)
     except KeyboardInterrupt:
         # Keep what was done: the remaining outputs are written for the frames processed, then re-raised.
         interrupted = True
@@ -207,14 +222,12 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         kmap.collect(odometry.log, odometry.points)
         paths.update(_export_map(kmap, odometry.log, closing, seq, out, cfg))
     timing = timing_summary(stage_ms, frame_ms)
+    # Per-keyframe stages outside the front-end (their time is inside the frame times above).
     if closing is not None:
-        kf_ms = np.asarray(closing.stats.keyframe_ms)
-        timing["loop_closing"] = {
-            "keyframe_median_ms": float(np.median(kf_ms)) if len(kf_ms) else 0.0,
-            "keyframe_mean_ms": float(np.mean(kf_ms)) if len(kf_ms) else 0.0,
-            "keyframe_max_ms": float(np.max(kf_ms)) if len(kf_ms) else 0.0,
-            "optimizations": closing.stats.n_optimizations,
-        }
+        timing["loop_closing"] = dict(_keyframe_stats(closing.stats.keyframe_ms),
+                                      optimizations=closing.stats.n_optimizations)
+    if kmap is not None:
+        timing["map_collection"] = _keyframe_stats(map_ms)
     paths["timing"] = out / "timing.json"
     paths["timing"].write_text(json.dumps(timing, indent=2) + "\n")
     traj = Trajectory(np.array(timestamps), np.array(poses).reshape(-1, 4, 4))
@@ -223,6 +236,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         trajectory=traj,
         n_loops=0 if closing is None else closing.stats.n_loops,
         n_loops_accepted=0 if closing is None else closing.stats.n_accepted,
+        loops=[] if closing is None else closing.loop_report(odometry.log),
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
@@ -280,6 +294,7 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
         "fps": summary.fps,
         "n_loops": summary.n_loops,
         "n_loops_accepted": summary.n_loops_accepted,
+        "loops": summary.loops,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:

@@ -12,14 +12,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     """Register `vslam run`."""
     p = subparsers.add_parser(
         "run",
-        help="run the stereo SLAM front-end on a sequence",
+        help="run stereo SLAM (front-end, loop closure, pose graph) on a sequence",
         description="Run the stereo front-end (ORB features, stereo matching, map-point tracking, PnP RANSAC, "
-        "robust stereo refinement, keyframes, windowed bundle adjustment) over SEQUENCE and write into OUT: "
-        "trajectory.kitti.txt and "
-        "trajectory.tum (one pose T_w_c per frame, written as it goes), keyframes.g2o (keyframe poses and odometry "
-        "edges with information from the refinement Hessian), timing.json (median/mean ms per frame and per stage), "
-        "config.yaml (the full configuration used), summary.json (frames, keyframes, frames reported lost), and, "
-        "when ground truth exists, metrics.json, metrics_sim3.json and a report from the evaluator.",
+        "robust stereo refinement, keyframes, windowed bundle adjustment) over SEQUENCE, with loop closure on the "
+        "keyframes (bag-of-words place recognition, geometric verification, keyframe pose graph optimised by "
+        "Gauss-Newton with a robust kernel on loop edges) unless --no-loop, and write into OUT: "
+        "trajectory.kitti.txt and trajectory.tum (one pose T_w_c per frame, written as it goes with the loop "
+        "corrections known then, rewritten at the end with the final ones), keyframes.g2o (optimised keyframe "
+        "poses, odometry edges with information from the refinement Hessian x loop.odometry_information_scale, "
+        "loop edges), map.ply (map points in the world frame), colmap/ (COLMAP model of the keyframes), "
+        "timing.json (median/mean ms per frame and per stage), config.yaml (the full configuration used), "
+        "summary.json (frames, keyframes, frames reported lost, loops), and, when ground truth exists, "
+        "metrics.json, metrics_sim3.json and a report from the evaluator.",
     )
     p.add_argument("sequence", metavar="SEQUENCE", help="sequence folder (KITTI odometry/raw drive, EuRoC, or a "
                    "folder with left/, right/ and calib.yaml)")
@@ -68,6 +72,8 @@ def main(args: argparse.Namespace) -> int:
     s = run_pipeline(seq, args.output, cfg)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
+    if cfg.run.loop_closure:
+        print(f"{s.n_loops} loop edges, {s.n_loops_accepted} kept by the robust kernel")
     if s.lost_frames:
         print(f"lost frames (constant-velocity pose used): {s.lost_frames}")
     if s.metrics is not None:

@@ -56,7 +56,9 @@ def bucket_select(
     cy = np.clip((uv[:, 1] // cell).astype(np.int64), 0, n_rows - 1)
     cell_id = cy * n_cols + cx
     # Sort by cell, then by decreasing response; rank = position inside the cell.
-    order = np.lexsort((-response, cell_id))
+    # (two stable argsorts: the same order as np.lexsort((-response, cell_id)), several times faster)
+    order = np.argsort(-response, kind="stable")
+    order = order[np.argsort(cell_id[order], kind="stable")]
     sorted_cells = cell_id[order]
     first = np.searchsorted(sorted_cells, sorted_cells, side="left")
     rank = np.empty(len(uv), np.int64)
@@ -101,17 +103,19 @@ class OrbExtractor:
             return Features.empty()
         h, w = image.shape[:2]
         p = self.params
-        # One pass over cv2.KeyPoint objects is unavoidable (OpenCV returns Python objects).
-        attrs = np.array([(k.pt[0], k.pt[1], k.response) for k in kps], dtype=np.float64)
-        idx = bucket_select(attrs[:, :2], attrs[:, 2], w, h, p.cell_size, p.n_features, p.fast_threshold)
+        # Positions come out in one C++ call; the other attributes need one pass over the cv2.KeyPoint objects
+        # per attribute (generator into np.fromiter: no intermediate tuples).
+        uv = cv2.KeyPoint_convert(kps).astype(np.float64)
+        response = np.fromiter((k.response for k in kps), np.float64, len(kps))
+        idx = bucket_select(uv, response, w, h, p.cell_size, p.n_features, p.fast_threshold)
         kept, desc = self._orb.compute(image, [kps[i] for i in idx])
         if not kept or desc is None:
             return Features.empty()
-        a = np.array([(k.pt[0], k.pt[1], k.octave, k.angle, k.response) for k in kept], dtype=np.float64)
+        n = len(kept)
         return Features(
-            uv=a[:, :2].copy(),
-            octave=a[:, 2].astype(np.int32),
-            angle=a[:, 3].copy(),
-            response=a[:, 4].copy(),
+            uv=cv2.KeyPoint_convert(kept).astype(np.float64),
+            octave=np.fromiter((k.octave for k in kept), np.int32, n),
+            angle=np.fromiter((k.angle for k in kept), np.float64, n),
+            response=np.fromiter((k.response for k in kept), np.float64, n),
             desc=np.ascontiguousarray(desc),
         )

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import sparse
 
-from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, project_stereo_camera, whitening
+from vslam.frontend.batched_3x3 import inverse_sym_3x3
+from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
@@ -47,37 +48,50 @@ class BundleResult:
     cost_after: float
 
 
-def inverse_3x3(A: np.ndarray) -> np.ndarray:
-    """Inverses (N, 3, 3) of a stack of 3x3 matrices by the adjugate (one vectorised pass, no LAPACK per matrix)."""
-    r0, r1, r2 = A[:, 0], A[:, 1], A[:, 2]
-    c0, c1, c2 = np.cross(r1, r2), np.cross(r2, r0), np.cross(r0, r1)
-    det = np.einsum("ni,ni->n", r0, c0)
-    return np.stack([c0, c1, c2], axis=2) / det[:, None, None]
+def _camera_points(
+    blocks: list[slice], poses: np.ndarray, points_obs: np.ndarray
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Camera-frame points (O, 3) of observations sorted by keyframe (`blocks[k]` is keyframe k's run), from the
+    observed world points (O, 3); and the rotations R_c_w (K, 3, 3)."""
+    T_c_w = se3_inverse(poses)
+    X = np.empty_like(points_obs)
+    for k, sl in enumerate(blocks):  # K keyframes: one small matrix product each
+        X[sl] = points_obs[sl] @ T_c_w[k, :3, :3].T + T_c_w[k, :3, 3]
+    return X, T_c_w[:, :3, :3]
 
 
-def _camera_points(prob: BundleProblem, poses: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points (O, 3) of all observations and the rotations R_c_w (O, 3, 3) that produced them."""
-    T_c_w = se3_inverse(poses)  # the K keyframes, then gathered per observation
-    R = T_c_w[prob.kf, :3, :3]
-    X = np.einsum("oij,oj->oi", R, points[prob.pt]) + T_c_w[prob.kf, :3, 3]
-    return X, R
-
-
-def _whitened_residuals(prob: BundleProblem, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
+def _whitened_residuals(meas: np.ndarray, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
     """Whitened residuals (O, 3) of camera-frame points X (O, 3): W (meas - predicted (u_l, v, u_r))."""
     z = np.maximum(X[:, 2], 1e-6)
     u = camera.fx * X[:, 0] / z + camera.cx
-    r = np.nan_to_num(prob.meas - np.stack([u, camera.fy * X[:, 1] / z + camera.cy, u - camera.bf / z], axis=1))
+    r = np.nan_to_num(meas - np.stack([u, camera.fy * X[:, 1] / z + camera.cy, u - camera.bf / z], axis=1))
     return np.einsum("oij,oj->oi", W, r)
 
 
-def _jacobians(X: np.ndarray, R: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
-    """Whitened Jacobians (O, 3, 9): pose [rot, trans] (6 columns) then world point (3 columns)."""
-    _, Jproj = project_stereo_camera(X, camera)
-    WJ = W @ Jproj
+def _jacobians(
+    X: np.ndarray, R: np.ndarray, blocks: list[slice], camera: StereoCamera, W: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened Jacobians of observations sorted by keyframe: pose [rot, trans] (O, 3, 6), world point (O, 3, 3)."""
+    # W @ Jproj with the projection Jacobian's six non-zeros written out (columns of d(u_l, v, u_r)/dX_c):
+    # d/dx = (fx/z, 0, fx/z), d/dy = (0, fy/z, 0), d/dz = -(fx x, fy y, fx x - bf) / z^2.
+    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
+    fxz, fyz = (camera.fx * iz)[:, None], (camera.fy * iz)[:, None]
+    WJ = np.empty_like(W)
+    WJ[:, :, 0] = (W[:, :, 0] + W[:, :, 2]) * fxz
+    WJ[:, :, 1] = W[:, :, 1] * fyz
+    WJ[:, :, 2] = (W[:, :, 2] * (camera.bf * iz)[:, None] - WJ[:, :, 0] * X[:, None, 0] - WJ[:, :, 1] * X[:, None, 1]) * iz[:, None]
     # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w.
     # Row a of WJ times [X]x is (a x X): a cross product instead of a batched 3x3 product.
-    return np.concatenate([np.cross(WJ, X[:, None, :]), -WJ, WJ @ R], axis=2)
+    Jc = np.empty((len(X), 3, 6))
+    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
+    Jc[:, :, 0] = WJ[:, :, 1] * z - WJ[:, :, 2] * y
+    Jc[:, :, 1] = WJ[:, :, 2] * x - WJ[:, :, 0] * z
+    Jc[:, :, 2] = WJ[:, :, 0] * y - WJ[:, :, 1] * x
+    Jc[:, :, 3:] = -WJ
+    Jp = np.empty_like(WJ)
+    for k, sl in enumerate(blocks):
+        Jp[sl] = WJ[sl] @ R[k]
+    return Jc, Jp
 
 
 def _robust_weights(rw: np.ndarray, stereo: np.ndarray, huber: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -113,6 +127,16 @@ def solve_bundle(
     less than the fraction `min_gain`."""
     K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
     poses, points = prob.poses.copy(), prob.points.copy()
+    # Observations sorted by keyframe, those of free keyframes first: each keyframe's are one contiguous run
+    # (plain products per keyframe) and the pose unknowns touch only the leading n_free observations.
+    key = prob.fixed[prob.kf] * K + prob.kf
+    order = np.argsort(key, kind="stable")
+    kf, pt, meas, stereo = prob.kf[order], prob.pt[order], prob.meas[order], prob.stereo[order]
+    key_sorted = key[order]
+    kf_key = prob.fixed * K + np.arange(K)
+    lo, hi = np.searchsorted(key_sorted, kf_key, "left"), np.searchsorted(key_sorted, kf_key, "right")
+    blocks = [slice(lo[k], hi[k]) for k in range(K)]
+    n_free = int(np.searchsorted(key_sorted, K, "left"))
     inl = np.ones(O, bool)
     free = np.flatnonzero(~prob.fixed)
     F = len(free)
@@ -120,42 +144,47 @@ def solve_bundle(
     # Free-keyframe slot of each observation (-1: fixed keyframe, no pose unknowns).
     free_slot = np.full(K, -1)
     free_slot[free] = np.arange(F)
-    obs_free = free_slot[prob.kf]
+    obs_free = free_slot[kf]
     on_free = obs_free >= 0
-    W = whitening(measurement_covariance(prob.sigma, prob.sigma_d, prob.stereo), prob.stereo)
-    X, R = _camera_points(prob, poses, points)
-    rw = _whitened_residuals(prob, X, camera, W)
-    J = _jacobians(X, R, camera, W)
-    cost_before = _cost(rw, prob.stereo, inl)
+    free_blocks = [blocks[k] for k in free]
+    # Flat positions in the (F, 6, P, 3) Schur block layout of each free observation's 6x3 block Jc^T Jp.
+    i6, j3 = np.arange(6)[None, :, None], np.arange(3)[None, None, :]
+    wt_flat = (((obs_free[on_free, None, None] * 6 + i6) * P + pt[on_free, None, None]) * 3 + j3).reshape(-1)
+    W = whitening(measurement_covariance(prob.sigma[order], prob.sigma_d, stereo), stereo)
+    X, R = _camera_points(blocks, poses, points[pt])
+    rw = _whitened_residuals(meas, X, camera, W)
+    Jc, Jp = _jacobians(X, R, blocks, camera, W)
+    cost_before = _cost(rw, stereo, inl)
     cost = cost_before
-    sum_kf, sum_pt = _aggregator(obs_free[on_free], F), _aggregator(prob.pt, P)
+    sum_pt = _aggregator(pt, P)
     eye3, eye6 = np.eye(3), np.eye(6)
     for _rnd in range(rounds):
         for _ in range(iterations):
-            w, _ = _robust_weights(rw, prob.stereo, huber=True)
+            w, _ = _robust_weights(rw, stereo, huber=True)
             w = w * inl
-            # One batched product gives all per-observation blocks: [Jc Jp]^T [Jc Jp] and [Jc Jp]^T r.
-            JT = np.swapaxes(J, 1, 2) * w[:, None, None]
-            JJ = JT @ J
-            Jr = np.einsum("oij,oj->oi", JT, rw)
-            # (scipy's sparse product is fast on C-contiguous operands only, hence the copies of the slices.)
-            Hcc = (sum_kf @ np.ascontiguousarray(JJ[on_free, :6, :6]).reshape(-1, 36)).reshape(F, 6, 6)
-            Hpp = (sum_pt @ np.ascontiguousarray(JJ[:, 6:, 6:]).reshape(O, 9)).reshape(P, 3, 3)
-            bc = (sum_kf @ np.ascontiguousarray(Jr[on_free, :6])).reshape(-1)
-            bp = sum_pt @ np.ascontiguousarray(Jr[:, 6:])
+            # Per-observation normal-equation blocks, each product C-contiguous (scipy's sparse sums need that).
+            JcT = np.swapaxes(Jc[:n_free], 1, 2) * w[:n_free, None, None]
+            JpT = np.swapaxes(Jp, 1, 2) * w[:, None, None]
+            Hcc_o = JcT @ Jc[:n_free]
+            bc_o = np.einsum("oij,oj->oi", JcT, rw[:n_free])
+            Hcc = np.array([Hcc_o[sl].sum(axis=0) for sl in free_blocks]).reshape(F, 6, 6)
+            bc = np.array([bc_o[sl].sum(axis=0) for sl in free_blocks]).reshape(-1)
+            Hcp = JcT @ Jp[:n_free]
+            Hpp = (sum_pt @ (JpT @ Jp).reshape(O, 9)).reshape(P, 3, 3)
+            bp = sum_pt @ np.einsum("oij,oj->oi", JpT, rw)
             # Each point has at most one observation per keyframe: Wt[k, :, p, :] = Jc^T Jp of that observation,
-            # laid out (6F, P, 3) so that the Schur products below are plain matrix products without copies.
-            Wt = np.zeros((F, 6, P, 3))
-            Wt[obs_free[on_free], :, prob.pt[on_free], :] = JJ[on_free, :6, 6:]
-            Wt = Wt.reshape(F6, P, 3)
-            Wf = Wt.reshape(F6, 3 * P)
+            # laid out (6F, P, 3) so that the Schur products below are plain matrix products.
+            Wf = np.zeros(F6 * 3 * P)
+            Wf[wt_flat] = Hcp.reshape(-1)
+            Wf = Wf.reshape(F6, 3 * P)
+            Wt = Wf.reshape(F6, P, 3)
             hpp_diag = np.einsum("pii->pi", Hpp)[:, :, None]
             hcc_diag = np.einsum("kii->ki", Hcc)[:, :, None]
             improved = converged = False
             for _attempt in range(4):
                 # Marquardt damping, plus a tiny absolute term so points whose observations all became
                 # outliers stay invertible (they then do not move).
-                Hpp_inv = inverse_3x3(Hpp + eye3 * (lam * hpp_diag + 1e-6))
+                Hpp_inv = inverse_sym_3x3(Hpp + eye3 * (lam * hpp_diag + 1e-6))
                 Y = np.einsum("kpa,pab->kpb", Wt, Hpp_inv, optimize=True).reshape(F6, 3 * P)
                 S = -(Y @ Wf.T)
                 Hcc_d = Hcc + eye6 * (lam * hcc_diag + 1e-9)
@@ -173,26 +202,27 @@ def solve_bundle(
                 new_poses = poses @ se3_exp(dxc)
                 new_points = points + dxp
                 # Trial steps need only the residuals; Jacobians are evaluated once a step is accepted.
-                X_new, R_new = _camera_points(prob, new_poses, new_points)
-                rw_new = _whitened_residuals(prob, X_new, camera, W)
-                new_cost = _cost(rw_new, prob.stereo, inl)
+                X_new, R_new = _camera_points(blocks, new_poses, new_points[pt])
+                rw_new = _whitened_residuals(meas, X_new, camera, W)
+                new_cost = _cost(rw_new, stereo, inl)
                 if new_cost < cost:
                     converged = cost - new_cost < min_gain * cost
                     poses, points, rw, cost = new_poses, new_points, rw_new, new_cost
-                    J = _jacobians(X_new, R_new, camera, W)
+                    Jc, Jp = _jacobians(X_new, R_new, blocks, camera, W)
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
                 lam *= 10.0
             if not improved or converged:
                 break
-        _, chi2 = _robust_weights(rw, prob.stereo, huber=False)
-        new_inl = chi2 <= np.where(prob.stereo, CHI2_STEREO, CHI2_MONO)
+        _, chi2 = _robust_weights(rw, stereo, huber=False)
+        new_inl = chi2 <= np.where(stereo, CHI2_STEREO, CHI2_MONO)
         changed = bool(np.any(new_inl != inl))
         inl = new_inl
-        cost = _cost(rw, prob.stereo, inl)
+        cost = _cost(rw, stereo, inl)
         if not changed:
             break
-    Jp = J[:, :, 6:]
-    Hpp = (sum_pt @ (inl[:, None] * (np.swapaxes(Jp, 1, 2) @ Jp).reshape(O, 9))).reshape(P, 3, 3)  # contiguous
-    return BundleResult(poses, points, Hpp, inl, cost_before, cost)
+    Hpp = (sum_pt @ (inl[:, None] * (np.swapaxes(Jp, 1, 2) @ Jp).reshape(O, 9))).reshape(P, 3, 3)
+    inliers = np.empty(O, bool)
+    inliers[order] = inl
+    return BundleResult(poses, points, Hpp, inliers, cost_before, cost)

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from vslam.frontend.batched_3x3 import inverse_sym_3x3
 from vslam.frontend.features import Features
 from vslam.frontend.stereo_matching import StereoDepth
 from vslam.geometry.camera import StereoCamera
@@ -90,7 +91,7 @@ class MapPoints:
         self._grow(m)
         ids = np.arange(self.n, self.n + m)
         self.pos[ids] = pos
-        self.info[ids] = np.linalg.inv(cov)
+        self.info[ids] = inverse_sym_3x3(cov)
         self.desc[ids] = desc
         self.angle[ids] = angle
         self.octave[ids] = octave
@@ -107,10 +108,10 @@ class MapPoints:
 
     def fuse(self, ids: np.ndarray, pos: np.ndarray, cov: np.ndarray) -> None:
         """Fuse new position measurements (world, m) with covariances into points `ids` (information form)."""
-        info_new = np.linalg.inv(cov)
+        info_new = inverse_sym_3x3(cov)
         info_sum = self.info[ids] + info_new
         rhs = np.einsum("nij,nj->ni", self.info[ids], self.pos[ids]) + np.einsum("nij,nj->ni", info_new, pos)
-        self.pos[ids] = np.linalg.solve(info_sum, rhs[..., None])[..., 0]
+        self.pos[ids] = np.einsum("nij,nj->ni", inverse_sym_3x3(info_sum), rhs)
         self.info[ids] = info_sum
 
     def compact(self, keep: np.ndarray) -> np.ndarray:
@@ -128,7 +129,7 @@ class MapPoints:
 
     def covariance(self, ids: np.ndarray) -> np.ndarray:
         """Position covariances (M, 3, 3) in m^2 of points `ids`."""
-        return np.linalg.inv(self.info[ids])
+        return inverse_sym_3x3(self.info[ids])
 
     def local_ids(self, newest_kf: int, window: int) -> np.ndarray:
         """Ids of live points observed by one of the last `window` keyframes."""

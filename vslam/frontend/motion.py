@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from vslam.frontend.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
 from vslam.frontend.params import MotionParams
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
@@ -106,35 +107,6 @@ def measurement_covariance(sigma_px: np.ndarray, sigma_d: np.ndarray | float, st
     return S
 
 
-def _inverse_sym3(S: np.ndarray) -> np.ndarray:
-    """Inverses (M, 3, 3) of symmetric 3x3 matrices by the adjugate (vectorised; LAPACK per matrix is slower)."""
-    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
-    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
-    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
-    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
-    inv_det = 1.0 / (a * A + b * B + c * C)
-    out = np.empty_like(S)
-    out[:, 0, 0], out[:, 0, 1], out[:, 0, 2] = A, B, C
-    out[:, 1, 0], out[:, 1, 1], out[:, 1, 2] = B, D, E
-    out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = C, E, F
-    return out * inv_det[:, None, None]
-
-
-def _cholesky_upper3(A: np.ndarray) -> np.ndarray:
-    """Upper-triangular U (M, 3, 3) with U^T U = A for symmetric positive-definite 3x3 matrices A (closed form)."""
-    l00 = np.sqrt(A[:, 0, 0])
-    l10 = A[:, 1, 0] / l00
-    l20 = A[:, 2, 0] / l00
-    l11 = np.sqrt(A[:, 1, 1] - l10 * l10)
-    l21 = (A[:, 2, 1] - l20 * l10) / l11
-    l22 = np.sqrt(A[:, 2, 2] - l20 * l20 - l21 * l21)
-    U = np.zeros_like(A)
-    U[:, 0, 0], U[:, 0, 1], U[:, 0, 2] = l00, l10, l20
-    U[:, 1, 1], U[:, 1, 2] = l11, l21
-    U[:, 2, 2] = l22
-    return U
-
-
 def whitening(
     S: np.ndarray, stereo: np.ndarray, Jp: np.ndarray | None = None, point_cov_c: np.ndarray | None = None
 ) -> np.ndarray:
@@ -147,14 +119,26 @@ def whitening(
     S[~stereo, 2, :] = 0.0
     S[~stereo, :, 2] = 0.0
     S[~stereo, 2, 2] = 1.0
-    info = _inverse_sym3(S)
+    info = inverse_sym_3x3(S)
     info[~stereo, 2, :] = 0.0
     info[~stereo, :, 2] = 0.0
     # Cholesky of the information (with a unit placeholder for a dropped u_r row, zeroed again below).
     info[~stereo, 2, 2] = 1.0
-    W = _cholesky_upper3(info)
+    W = cholesky_upper_3x3(info)
     W[~stereo, 2, :] = 0.0
     return W
+
+
+def _whitened_pose_jacobian(WJp: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Whitened Jacobians (M, 3, 6) w.r.t. [rot, trans] from W Jp (M, 3, 3) and camera-frame points X (M, 3):
+    W Jp [ [X]x, -I ], where row a of W Jp times [X]x is the cross product a x X."""
+    J = np.empty((len(X), 3, 6))
+    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
+    J[:, :, 0] = WJp[:, :, 1] * z - WJp[:, :, 2] * y
+    J[:, :, 1] = WJp[:, :, 2] * x - WJp[:, :, 0] * z
+    J[:, :, 2] = WJp[:, :, 0] * y - WJp[:, :, 1] * x
+    J[:, :, 3:] = -WJp
+    return J
 
 
 def refine_pose(
@@ -178,15 +162,15 @@ def refine_pose(
     for rnd in range(params.refine_rounds):
         robust = rnd < params.refine_rounds - 1
         for it in range(params.refine_iterations):
-            r, J, Jp, X = stereo_residuals(T, pos_w, meas, camera)
+            pred, Jp, X = stereo_projection(T, pos_w, camera)
             if it == 0:
                 cov_c = None
                 if point_cov_w is not None:
                     R_cw = T[:3, :3].T
                     cov_c = R_cw @ point_cov_w @ R_cw.T
                 W = whitening(S_meas, stereo, Jp, cov_c)
-            rw = np.einsum("nij,nj->ni", W, r)
-            Jw = W @ J
+            rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))
+            Jw = _whitened_pose_jacobian(W @ Jp, X)
             e = np.sqrt(np.sum(rw * rw, axis=1))
             w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
             if inl.sum() < 3:
@@ -202,12 +186,12 @@ def refine_pose(
             T = T @ se3_exp(delta)
             if np.linalg.norm(delta) < 1e-7:  # 0.1 urad / 0.1 um: converged
                 break
-        r, _, _, X = stereo_residuals(T, pos_w, meas, camera)
-        rw = np.einsum("nij,nj->ni", W, r)
+        pred, _, X = stereo_projection(T, pos_w, camera)
+        rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))
         chi2 = np.sum(rw * rw, axis=1)
         inl = (chi2 <= chi2_thr) & (X[:, 2] > 0)
-    r, J, _, _ = stereo_residuals(T, pos_w, meas, camera)
-    Jw = W @ J
+    _, Jp, X = stereo_projection(T, pos_w, camera)
+    Jw = _whitened_pose_jacobian(W @ Jp, X)
     Jf = Jw[inl].reshape(-1, 6)
     H = Jf.T @ Jf
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")

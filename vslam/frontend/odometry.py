@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from vslam.frontend.batched_3x3 import condition_number_spd_3x3
 from vslam.frontend.features import Features, OrbExtractor
 from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
@@ -361,7 +362,8 @@ class StereoOdometry:
 
     def _solve_bundle(self, job: "_BundleJob") -> None:
         """Solve a prepared bundle adjustment and apply it when it lowered the cost."""
-        res = solve_bundle(job.problem, self.camera, iterations=self.params.map.ba_iterations)
+        mp = self.params.map
+        res = solve_bundle(job.problem, self.camera, iterations=mp.ba_iterations, min_gain=mp.ba_min_gain)
         if res.cost_after < res.cost_before:
             self._apply_bundle(job, res)
 
@@ -374,7 +376,7 @@ class StereoOdometry:
             kf.point_ids[job.feat[bad]] = -1
         alive = pts.alive[job.point_ids]
         pts.pos[job.point_ids[alive]] = res.points[alive]
-        well = alive & (np.linalg.cond(res.point_info) < 1e12)
+        well = alive & (condition_number_spd_3x3(res.point_info) < 1e12)
         pts.info[job.point_ids[well]] = res.point_info[well]
 
     def close(self) -> None:

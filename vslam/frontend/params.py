@@ -85,6 +85,8 @@ class MapParams:
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
     ba_keyframes: int = 5  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
+    ba_min_gain: float = 0.01  # a round stops once an accepted step lowers the cost by less than this fraction
+    # (1 % gives the accuracy of 0.1 % on KITTI raw 0001 and S2 with about a third fewer iterations)
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
 

@@ -38,6 +38,17 @@ def band_pairs(v_query: np.ndarray, half_band: np.ndarray, v_train: np.ndarray) 
     return q, order[start + np.arange(len(q))]
 
 
+def _group_then_distance_order(group: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Stable order by group, then by distance: np.lexsort((dist, group)), but for non-negative integer
+    distances below 2^20 one stable argsort of a packed int64 key (about five times faster)."""
+    if (
+        len(group) and np.issubdtype(dist.dtype, np.integer) and np.issubdtype(group.dtype, np.integer)
+        and dist.min() >= 0 and dist.max() < (1 << 20) and group.min() >= 0 and group.max() < (1 << 42)
+    ):
+        return np.argsort((group.astype(np.int64) << 20) | dist.astype(np.int64), kind="stable")
+    return np.lexsort((dist, group))
+
+
 def best_two_sparse(q: np.ndarray, t: np.ndarray, dist: np.ndarray, n: int) -> tuple[np.ndarray, ...]:
     """Per query 0..n-1: the train index with the smallest distance (-1 if none), that distance and the second
     smallest (NO_MATCH_DISTANCE when missing), from flat candidate pairs."""
@@ -46,7 +57,7 @@ def best_two_sparse(q: np.ndarray, t: np.ndarray, dist: np.ndarray, n: int) -> t
     second = np.full(n, NO_MATCH_DISTANCE, np.int64)
     if len(q) == 0:
         return best_t, best, second
-    order = np.lexsort((dist, q))
+    order = _group_then_distance_order(q, dist)
     qs, ds, ts = q[order], dist[order], t[order]
     first = np.ones(len(qs), bool)
     first[1:] = qs[1:] != qs[:-1]
@@ -71,7 +82,7 @@ def best_two(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
     """Boolean mask keeping, for every train index used more than once, only its smallest-distance pair."""
-    order = np.lexsort((dist, train_idx))
+    order = _group_then_distance_order(train_idx, dist)
     keep_sorted = np.ones(len(order), bool)
     keep_sorted[1:] = train_idx[order][1:] != train_idx[order][:-1]
     keep = np.zeros(len(order), bool)
