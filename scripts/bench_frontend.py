@@ -5,6 +5,9 @@ reference figures measured on a 2-core machine (../shared/data/README.md), as ra
     .venv/bin/python scripts/bench_frontend.py [SEQUENCE] [--frames N] [--config FILE]
 
 Figures are indicative when other processes load the machine (the load average is printed with them).
+Stages overlap: the right image's ORB and the stereo matching run in a worker thread while the main thread extracts
+the left image and tracks the map, so "orb" is the left extraction and "stereo" the wait for the worker; the
+stage medians do not add up to the frame median.
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"vslam front-end on {n} frames of {w}x{h} ({Path(args.sequence).name}), images preloaded "
           f"(loading took {load_ms:.1f} ms/frame, not counted)")
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} (figures are indicative under load)")
+    print("(right ORB + stereo run in a worker thread: 'orb' = left image, 'stereo' = wait for the worker)")
     print(f"{'stage':<10}{'median ms':>10}{'mean ms':>10}")
     for s in STAGES:
         a = np.asarray(stage_ms[s])

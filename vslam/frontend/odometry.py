@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -90,14 +90,17 @@ class StereoOdometry:
     def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
         """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images)."""
         timer = _Timer()
-        # The right image is extracted in a worker thread: OpenCV releases the GIL, so both cores work.
+        # The right image is extracted in a worker thread (OpenCV releases the GIL, so both cores work), which then
+        # matches the stereo pair while this thread tracks the map in the left image: tracking and PnP RANSAC need
+        # only left features, the refinement waits for the depths. "orb" times the left extraction, "stereo" the
+        # wait for the worker (right extraction and stereo matching beyond what overlapped).
         fut_r = self._pool.submit(self.extractor.extract, right)
         feats = self.extractor.extract(left)
-        feats_r = fut_r.result()
         timer.lap("orb")
-        depth = match_stereo(feats, feats_r, left, right, self.camera, self.params.stereo, self.scales)
-        timer.lap("stereo")
+        fut_depth = self._pool.submit(self._match_stereo, feats, fut_r, left, right)
         if not self.log.keyframes:
+            depth = fut_depth.result()
+            timer.lap("stereo")
             res = FrameResult(index, self.pose.copy(), "init", len(feats), int(depth.valid.sum()))
             self._make_keyframe(index, self.pose, feats, depth, np.zeros(0, np.int64), np.zeros(0, np.int64), None)
             res.is_keyframe = True
@@ -110,9 +113,8 @@ class StereoOdometry:
         # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
         cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
         ids, feat_idx, search = self._associate(T_pred, feats, timer)
+        est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, fut_depth, timer)
         res = FrameResult(index, T_pred, "ok", len(feats), int(depth.valid.sum()), len(ids), search=search)
-
-        est = self._estimate_motion(T_pred, ids, feat_idx, feats, depth, timer)
         if est is not None and self.params.tracking.second_pass_radius > 0:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, timer)
         mp = self.params.motion
@@ -190,23 +192,30 @@ class StereoOdometry:
         sigma = self.params.motion.pixel_sigma * self.scales[feats.octave[fi]]
         return meas, stereo, sigma
 
+    def _match_stereo(self, feats: Features, fut_right: Future, left: np.ndarray, right: np.ndarray) -> StereoDepth:
+        """Stereo depths of the left features once the right image's features are ready (worker thread)."""
+        return match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
+
     def _estimate_motion(
-        self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
+        self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, fut_depth: Future,
         timer: _Timer,
-    ) -> PoseEstimate | None:
-        """PnP RANSAC on the matches, then the robust stereo refinement; None when RANSAC fails."""
+    ) -> tuple[PoseEstimate | None, StereoDepth]:
+        """PnP RANSAC on the matches, then (with the stereo depths, awaited here) the robust stereo refinement;
+        the estimate is None when RANSAC fails."""
         mp = self.params.motion
         pos = self.points.pos[ids]
         T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp)
         timer.lap("ransac")
+        depth = fut_depth.result()
+        timer.lap("stereo")
         if T0 is None or inl.sum() < mp.min_inliers:
             timer.lap("refine")
-            return None
+            return None, depth
         meas, stereo, sigma = self._measurements(feats, depth, fi)
         est = refine_pose(T0, pos, meas, stereo, sigma, self.params.stereo.disparity_sigma_px, self.camera, mp,
                           self.points.covariance(ids), inl)
         timer.lap("refine")
-        return est
+        return est, depth
 
     def _second_pass(
         self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth, timer: _Timer

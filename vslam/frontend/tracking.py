@@ -73,9 +73,15 @@ def match_by_projection(
     tree = tree or cKDTree(features.uv)
     r = radius * scales[octave_pred]
     k = min(k, len(features))
-    dist_px, cand = tree.query(uv_pred, k=k, distance_upper_bound=float(r.max()), p=np.inf)
-    cand = np.asarray(cand).reshape(len(uv_pred), k)
-    dist_px = np.asarray(dist_px).reshape(len(uv_pred), k)
+    dist_px = np.empty((len(uv_pred), k))
+    cand = np.empty((len(uv_pred), k), np.int64)
+    # One query per predicted octave with that octave's radius as the bound: most points are at low octaves, and
+    # a bound of the largest radius (x1.2^7) makes the tree search several times slower for the same result.
+    for o in np.unique(octave_pred):
+        sel = np.flatnonzero(octave_pred == o)
+        d_o, c_o = tree.query(uv_pred[sel], k=k, distance_upper_bound=float(radius * scales[o]), p=np.inf)
+        dist_px[sel] = np.asarray(d_o).reshape(len(sel), k)
+        cand[sel] = np.asarray(c_o).reshape(len(sel), k)
     ok = dist_px <= r[:, None]
     cand = np.where(ok, cand, 0)
     ok &= np.abs(features.octave[cand] - octave_pred[:, None]) <= 1

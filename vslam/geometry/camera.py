@@ -42,6 +42,10 @@ class StereoCamera:
         ur = uv[..., 0] - self.bf / p[..., 2]
         return np.concatenate([uv, ur[..., None]], axis=-1)
 
+    def stereo_jacobian(self, p_c: np.ndarray) -> np.ndarray:
+        """Jacobians (N, 3, 3) of (u_left, v, u_right) px with respect to points (N, 3) in the left frame, metres."""
+        return stereo_jacobian(p_c, self.fx, self.fy, self.bf)
+
     def backproject(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """Points (N, 3) in the left camera frame (metres) from pixels (N, 2) and depths z (N,) in metres."""
         uv = np.asarray(uv, dtype=np.float64)
@@ -59,3 +63,18 @@ class StereoCamera:
     def to_dict(self) -> dict:
         """Plain dict of the parameters (for JSON/YAML)."""
         return asdict(self)
+
+
+def stereo_jacobian(p_c: np.ndarray, fx: float, fy: float, bf: float) -> np.ndarray:
+    """d(u_left, v, u_right)/d(x, y, z) (N, 3, 3) at left-frame points (N, 3) in metres; bf = fx * baseline."""
+    p = np.asarray(p_c, dtype=np.float64)
+    x, y = p[:, 0], p[:, 1]
+    iz = 1.0 / p[:, 2]
+    J = np.zeros((len(p), 3, 3))
+    J[:, 0, 0] = fx * iz
+    J[:, 0, 2] = -fx * x * iz * iz
+    J[:, 1, 1] = fy * iz
+    J[:, 1, 2] = -fy * y * iz * iz
+    J[:, 2, 0] = fx * iz
+    J[:, 2, 2] = -(fx * x - bf) * iz * iz
+    return J

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vslam.geometry.camera import stereo_jacobian as camera_stereo_jacobian
 from vslam.geometry.se3 import se3_exp
 from vslam.geometry.so3 import hat
 
@@ -25,17 +26,7 @@ def stereo_project(p: np.ndarray, K: np.ndarray, baseline: float) -> np.ndarray:
 
 def stereo_jacobian(p: np.ndarray, K: np.ndarray, baseline: float) -> np.ndarray:
     """d(u_left, v, u_right)/d(x, y, z) at points p (N, 3): shape (N, 3, 3)."""
-    fx, fy = K[0, 0], K[1, 1]
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    iz = 1.0 / z
-    J = np.zeros((len(p), 3, 3))
-    J[:, 0, 0] = fx * iz
-    J[:, 0, 2] = -fx * x * iz * iz
-    J[:, 1, 1] = fy * iz
-    J[:, 1, 2] = -fy * y * iz * iz
-    J[:, 2, 0] = fx * iz
-    J[:, 2, 2] = -fx * (x - baseline) * iz * iz
-    return J
+    return camera_stereo_jacobian(p, K[0, 0], K[1, 1], K[0, 0] * baseline)
 
 
 def stereo_measurements(uv: np.ndarray, points_c: np.ndarray, K: np.ndarray, baseline: float):
