@@ -19,6 +19,7 @@ from vslam.keyframe_map import KeyframeMap
 from vslam.loop_closing import LoopClosing, odometry_graph
 from vslam.geometry.so3 import rotmat_to_quat
 from vslam.trajectory.core import Trajectory
+from vslam.trajectory.io import write_trajectory
 
 TIMED_STAGES = ("load",) + STAGES
 
@@ -67,24 +68,11 @@ class TrajectoryWriter:
 
     def rewrite(self, timestamps: np.ndarray, poses: np.ndarray) -> None:
         """Replace both (closed) files by poses (N, 4, 4) at timestamps (N,), atomically (temporary file + rename)."""
-        for path, write in ((self.kitti_path, write_kitti), (self.tum_path, write_tum)):
+        traj = Trajectory(timestamps, poses)
+        for path, fmt in ((self.kitti_path, "kitti"), (self.tum_path, "tum")):
             tmp = path.with_name(path.name + ".tmp")
-            with open(tmp, "w") as f:
-                write(f, timestamps, poses)
+            write_trajectory(tmp, traj, fmt)
             os.replace(tmp, path)
-
-
-def write_kitti(f, timestamps: np.ndarray, poses: np.ndarray) -> None:
-    """KITTI rows (3x4 of each T_w_c, 17 significant digits) into the open text file f."""
-    rows = poses[:, :3, :].reshape(len(poses), 12)
-    f.write("".join(" ".join(f"{v:.17g}" for v in r) + "\n" for r in rows))
-
-
-def write_tum(f, timestamps: np.ndarray, poses: np.ndarray) -> None:
-    """TUM rows (t x y z qx qy qz qw) of each T_w_c at timestamps (s) into the open text file f."""
-    for t, T in zip(timestamps, poses):
-        row = np.concatenate([[t], T[:3, 3], rotmat_to_quat(T[:3, :3])])
-        f.write(" ".join(f"{v:.17g}" for v in row) + "\n")
 
 
 def keyframe_graph(log: KeyframeLog):

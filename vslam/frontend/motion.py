@@ -70,18 +70,9 @@ def stereo_projection(T_w_c: np.ndarray, pos_w: np.ndarray, camera: StereoCamera
 
 def project_stereo_camera(X: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
     """Predicted (u_left, v, u_right) px (M, 3) of camera-frame points (M, 3) and the Jacobians (M, 3, 3)."""
-    x, y, z = X[:, 0], X[:, 1], np.maximum(X[:, 2], 1e-6)
-    iz = 1.0 / z
-    fx, fy, bf = camera.fx, camera.fy, camera.bf
-    pred = np.stack([fx * x * iz + camera.cx, fy * y * iz + camera.cy, fx * x * iz + camera.cx - bf * iz], axis=1)
-    Jp = np.zeros((len(X), 3, 3))
-    Jp[:, 0, 0] = fx * iz
-    Jp[:, 0, 2] = -fx * x * iz * iz
-    Jp[:, 1, 1] = fy * iz
-    Jp[:, 1, 2] = -fy * y * iz * iz
-    Jp[:, 2, 0] = fx * iz
-    Jp[:, 2, 2] = -(fx * x - bf) * iz * iz
-    return pred, Jp
+    Xc = X.copy()
+    Xc[:, 2] = np.maximum(X[:, 2], 1e-6)  # points behind the camera: finite values, rejected by the caller
+    return camera.project_stereo(Xc), camera.stereo_jacobian(Xc)
 
 
 def stereo_residuals(
