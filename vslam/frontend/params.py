@@ -83,7 +83,11 @@ class MapParams:
     cull_min_found_ratio: float = 0.25  # cull points found in < 25 % of the frames they should have been seen in
     cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
-    ba_keyframes: int = 5  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
+    ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
+    # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
+    # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost
+    # more accuracy: KITTI has only ~300 stereo points nearer than 40 baselines per frame, so the close-point rule
+    # fires on every frame; switching it off or waiting 2 frames between keyframes gives S2 0.89-1.3 m.)
     ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
     ba_min_gain: float = 0.01  # a round stops once an accepted step lowers the cost by less than this fraction
     # (1 % gives the accuracy of 0.1 % on KITTI raw 0001 and S2 with about a third fewer iterations)
