@@ -150,3 +150,33 @@ def read_times(path: Path, n_frames: int) -> np.ndarray:
             "give one timestamp per frame (or delete the file to use nominal times)"
         )
     return np.array(values, dtype=np.float64)
+
+
+class ImagePairSequence(Sequence):
+    """A Sequence read from sorted left/right image files with timestamps, rectified on load when it has a rectifier.
+
+    Subclasses set `_left`, `_right` (equal-length lists of paths), `_times` (N,) seconds, `_shape` (H, W) of the
+    images on disk, and `_rectifier` (an object with remap(image, side, name), or None for rectified input).
+    """
+
+    _left: list[Path]
+    _right: list[Path]
+    _times: np.ndarray
+    _shape: tuple[int, int] | None = None
+    _rectifier = None
+
+    def __len__(self) -> int:
+        return len(self._left)
+
+    def timestamps(self) -> np.ndarray:
+        """Frame timestamps (N,) in seconds, on the clock the format's module docstring names."""
+        return self._times.copy()
+
+    def load(self, index: int) -> StereoFrame:
+        """Read frame `index` as uint8 grey, rectified when the sequence has a rectifier."""
+        left = read_grey(self._left[index], self._shape)
+        right = read_grey(self._right[index], self._shape)
+        if self._rectifier is not None:
+            left = self._rectifier.remap(left, 0, str(self._left[index]))
+            right = self._rectifier.remap(right, 1, str(self._right[index]))
+        return StereoFrame(index, float(self._times[index]), left, right)

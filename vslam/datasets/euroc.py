@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.datasets.base import Sequence, StereoFrame, read_grey, read_yaml, require_dir, require_file
+from vslam.datasets.base import ImagePairSequence, read_yaml, require_dir, require_file
 from vslam.datasets.ground_truth import ground_truth_for_frames
 from vslam.datasets.rectify import StereoRectifier, stereo_rectify
 from vslam.errors import VslamError
@@ -87,7 +87,7 @@ def _find_mav0(path: Path) -> Path:
     raise VslamError(f"{path}: not a EuRoC sequence (no mav0/ or cam0/ folder); check the path")
 
 
-class Euroc(Sequence):
+class Euroc(ImagePairSequence):
     """A EuRoC MAV sequence folder (holding mav0/) or its mav0/ folder; raw images rectified on load."""
 
     format = "euroc"
@@ -141,16 +141,3 @@ class Euroc(Sequence):
             poses = traj.poses @ (T_B_c0 @ T_c0_rect if fmt == "euroc" else T_c0_rect)
             self.ground_truth = Trajectory(traj.timestamps, poses)
             self.ground_truth_frames = frames
-
-    def __len__(self) -> int:
-        return len(self._left)
-
-    def timestamps(self) -> np.ndarray:
-        """Frame timestamps (N,) in absolute seconds (the data.csv nanoseconds * 1e-9)."""
-        return self._times.copy()
-
-    def load(self, index: int) -> StereoFrame:
-        """Read frame `index`, undistorted and rectified, uint8 grey."""
-        left = self._rectifier.remap(read_grey(self._left[index], self._shape), 0, str(self._left[index]))
-        right = self._rectifier.remap(read_grey(self._right[index], self._shape), 1, str(self._right[index]))
-        return StereoFrame(index, float(self._times[index]), left, right)

@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vslam.datasets.base import (
-    Sequence,
-    StereoFrame,
+    ImagePairSequence,
     check_pair_counts,
     list_images,
     read_grey,
@@ -53,7 +52,7 @@ def camera_from_rectification(rect: StereoRectification, size: tuple[int, int], 
     return StereoCamera(float(P1[0, 0]), float(P1[1, 1]), float(P1[0, 2]), float(P1[1, 2]), baseline, size[0], size[1])
 
 
-class StereoFolder(Sequence):
+class StereoFolder(ImagePairSequence):
     """A folder with left/, right/ and calib.yaml (see the module docstring); rectified on load when needed."""
 
     format = "folder"
@@ -101,19 +100,3 @@ class StereoFolder(Sequence):
             T_c_rect = np.eye(4)
             T_c_rect[:3, :3] = rect.R1.T
             self.ground_truth = Trajectory(traj.timestamps, traj.poses @ T_c_rect)
-
-    def __len__(self) -> int:
-        return len(self._left)
-
-    def timestamps(self) -> np.ndarray:
-        """Frame timestamps (N,) in seconds (times.txt, or nominal 10 Hz)."""
-        return self._times.copy()
-
-    def load(self, index: int) -> StereoFrame:
-        """Read frame `index` as uint8 grey, undistorted and rectified when the calibration says so."""
-        left = read_grey(self._left[index], self._shape)
-        right = read_grey(self._right[index], self._shape)
-        if self._rectifier is not None:
-            left = self._rectifier.remap(left, 0, str(self._left[index]))
-            right = self._rectifier.remap(right, 1, str(self._right[index]))
-        return StereoFrame(index, float(self._times[index]), left, right)

@@ -14,8 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from vslam.datasets.base import (
-    Sequence,
-    StereoFrame,
+    ImagePairSequence,
     check_pair_counts,
     list_images,
     read_grey,
@@ -92,7 +91,7 @@ def _find_sequence_dir(path: Path) -> Path:
     raise VslamError(f"{path}: not a KITTI odometry sequence (no calib.txt, image_0/ or sequences/); check the path")
 
 
-class KittiOdometry(Sequence):
+class KittiOdometry(ImagePairSequence):
     """A KITTI odometry sequence; `path` is the sequence folder or a root with a single sequences/NN."""
 
     format = "kitti_odometry"
@@ -153,16 +152,3 @@ class KittiOdometry(Sequence):
             T_inv = np.linalg.inv(T)
             traj = Trajectory(traj.timestamps, T @ traj.poses @ T_inv)
         return traj
-
-    def __len__(self) -> int:
-        return len(self._left)
-
-    def timestamps(self) -> np.ndarray:
-        """Frame timestamps (N,) in seconds (times.txt, or nominal 10 Hz)."""
-        return self._times.copy()
-
-    def load(self, index: int) -> StereoFrame:
-        """Read frame `index` as uint8 grey (already rectified in this layout)."""
-        left = read_grey(self._left[index], self._shape)
-        right = read_grey(self._right[index], self._shape)
-        return StereoFrame(index, float(self._times[index]), left, right)

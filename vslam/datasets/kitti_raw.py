@@ -16,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vslam.datasets.base import (
-    Sequence,
-    StereoFrame,
+    ImagePairSequence,
     check_pair_counts,
     list_images,
     read_grey,
@@ -56,7 +55,7 @@ def calib_vector(calib: dict[str, np.ndarray], key: str, size: int, path: Path) 
     return v
 
 
-class KittiRaw(Sequence):
+class KittiRaw(ImagePairSequence):
     """A KITTI raw drive folder (`_sync` rectified or `_extract` raw); calib_cam_to_cam.txt in its parent."""
 
     format = "kitti_raw"
@@ -87,14 +86,14 @@ class KittiRaw(Sequence):
         raw_size = (int(s00[0]), int(s00[1])) if s00 is not None and s00.size == 2 else None
         self._rectifier: StereoRectifier | None = None
         if (w, h) == (w_rect, h_rect) and not self.path.name.endswith("_extract"):
-            self._raw_shape = (h, w)
+            self._shape = (h, w)
         elif raw_size is not None and (w, h) == raw_size:
             K = [calib_vector(calib, f"K_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
             D = [calib_vector(calib, f"D_0{i}", 5, calib_path) for i in (0, 1)]
             R = [calib_vector(calib, f"R_rect_0{i}", 9, calib_path).reshape(3, 3) for i in (0, 1)]
             rect = StereoRectification(R[0], R[1], P_left, P_right)
             self._rectifier = StereoRectifier(K[0], D[0], K[1], D[1], rect, (w, h), (w_rect, h_rect), str(calib_path))
-            self._raw_shape = (h, w)
+            self._shape = (h, w)
         else:
             raise VslamError(
                 f"{self._left[0]}: image is {w}x{h}, but {calib_path} gives S_rect_00 {w_rect}x{h_rect} (rectified) "
@@ -106,19 +105,3 @@ class KittiRaw(Sequence):
         self._times, self.time_origin = read_kitti_raw_timestamps(self.path / "image_00" / "timestamps.txt", len(self._left))
         if gt is not None:
             self.ground_truth, self.ground_truth_frames, _ = ground_truth_for_frames(gt, self._times)
-
-    def __len__(self) -> int:
-        return len(self._left)
-
-    def timestamps(self) -> np.ndarray:
-        """Frame timestamps (N,) in seconds since the drive's first frame."""
-        return self._times.copy()
-
-    def load(self, index: int) -> StereoFrame:
-        """Read frame `index` as uint8 grey, rectified with the date's calibration when the images are raw."""
-        left = read_grey(self._left[index], self._raw_shape)
-        right = read_grey(self._right[index], self._raw_shape)
-        if self._rectifier is not None:
-            left = self._rectifier.remap(left, 0, str(self._left[index]))
-            right = self._rectifier.remap(right, 1, str(self._right[index]))
-        return StereoFrame(index, float(self._times[index]), left, right)
