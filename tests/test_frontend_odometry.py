@@ -33,3 +33,38 @@ def test_static_euroc_frames_and_lost_frame_reporting():
     again = vo.process(7, seq[7].left, seq[7].right)
     assert again.status == "ok"
     vo.close()
+
+
+
+def _track(seq, n: int, ba_async: bool) -> np.ndarray:
+    params = FrontendParams()
+    params.map.ba_async = ba_async
+    vo = StereoOdometry(seq.camera, params)
+    poses = np.array([vo.process(i, seq[i].left, seq[i].right).pose for i in range(n)])
+    vo.close()
+    return poses
+
+
+def test_local_mapping_thread_tracks_kitti_and_keeps_poses_rigid():
+    """The bundle adjustment in the local-mapping thread (applied one frame later) tracks KITTI raw 0001 as well
+    as the synchronous one, gives the same result on every run whatever the thread timing, and keeps every
+    rotation orthonormal: poses re-expressed through adjusted keyframes must not compound rounding (before that
+    was handled, R R^T - I doubled at every keyframe and reached 1e-3 by frame 46, then tracking broke)."""
+    from vslam.datasets import open_sequence
+    from vslam.evaluation import evaluate
+    from vslam.trajectory.core import Trajectory
+
+    seq = open_sequence(data_path("kitti_raw", "2011_09_26", "2011_09_26_drive_0001_sync"),
+                        gt=data_path("kitti_raw", "ground_truth", "2011_09_26_drive_0001_sync.txt"))
+    n = 60
+    gt = seq.ground_truth.subset(np.arange(n))
+    errors = {}
+    for ba_async in (False, True):
+        poses = _track(seq, n, ba_async)
+        errors[ba_async] = evaluate(gt, Trajectory(gt.timestamps, poses), align="se3")["ape"]["rmse"]
+        R = poses[:, :3, :3]
+        assert np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max() < 1e-9
+    np.testing.assert_array_equal(_track(seq, n, True), poses)
+    # 60 frames, ~65 m: both schedules within the clip's 0.10 m target (gt noise is a few cm).
+    assert errors[True] < 0.10 and errors[False] < 0.10, errors
+    assert abs(errors[True] - errors[False]) < 0.03, errors

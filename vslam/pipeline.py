@@ -6,6 +6,7 @@ import json
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -152,10 +153,15 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         bar = tqdm(total=n, unit="frame", desc="vslam run", file=sys.stderr, dynamic_ncols=True)
     t_start = time.perf_counter()
     interrupted = False
+    # The next stereo pair is read and decoded in a loader thread while this one is processed (image decoding
+    # releases the GIL); "load" is then the time spent waiting for it.
+    loader = ThreadPoolExecutor(max_workers=1)
+    next_frame = loader.submit(seq.__getitem__, 0) if n else None
     try:
         for i in range(n):
             t0 = time.perf_counter()
-            frame = seq[i]
+            frame = next_frame.result()
+            next_frame = loader.submit(seq.__getitem__, i + 1) if i + 1 < n else None
             t_load = (time.perf_counter() - t0) * 1e3
             res: FrameResult = odometry.process(i, frame.left, frame.right)
             pose = res.pose
@@ -188,6 +194,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         # Keep what was done: the remaining outputs are written for the frames processed, then re-raised.
         interrupted = True
     finally:
+        loader.shutdown(wait=True, cancel_futures=True)
         writer.close()
         odometry.close()
         if bar is not None:

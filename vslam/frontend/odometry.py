@@ -20,6 +20,7 @@ from vslam.frontend.stereo_matching import StereoDepth, match_stereo
 from vslam.frontend.tracking import match_brute_force, match_by_projection, project_points
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse, se3_log
+from vslam.geometry.so3 import project_to_so3
 
 # "ba": the windowed bundle adjustment at keyframes.
 STAGES = ("orb", "stereo", "track", "ransac", "refine", "map", "ba")
@@ -42,6 +43,14 @@ class FrameResult:
     keyframe: Keyframe | None = None  # the keyframe made from this frame (features, depths, map-point ids)
     hessian: np.ndarray | None = None
     timings: dict[str, float] = field(default_factory=dict)
+
+
+def _rigid(T: np.ndarray) -> np.ndarray:
+    """T (4, 4) with its rotation projected back onto SO(3): poses re-expressed through a keyframe whose rotation
+    carries rounding would otherwise pass the error on, doubling it at every bundle adjustment."""
+    out = T.copy()
+    out[:3, :3] = project_to_so3(T[:3, :3])
+    return out
 
 
 class _Timer:
@@ -85,6 +94,11 @@ class StereoOdometry:
         self.frames_since_kf = 0
         self.n_lost = 0
         self._pool = ThreadPoolExecutor(max_workers=1)
+        # Local mapping: the windowed bundle adjustment of keyframe k runs in its own thread while frame k+1 is
+        # tracked, and is applied at one fixed point of frame k+1 (after its motion estimate, before its keyframe
+        # decision), so runs stay deterministic whatever the thread timing.
+        self._ba_pool = ThreadPoolExecutor(max_workers=1) if self.params.map.ba_async else None
+        self._ba_pending: tuple[_BundleJob, Future] | None = None
 
     # ---------------------------------------------------------------- per frame
     def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
@@ -131,6 +145,10 @@ class StereoOdometry:
             inl_ids, inl_feat = ids[est.inliers], feat_idx[est.inliers]
         res.pose = pose
 
+        if self._ba_pending is not None:
+            pose = self._finish_bundle(pose)
+            res.pose = pose
+            timer.lap("ba")
         # Map bookkeeping: found counters, keyframe decision, new points, culling.
         self.points.n_found[inl_ids] += 1
         self.frames_since_kf += 1
@@ -145,7 +163,9 @@ class StereoOdometry:
             if mapp.ba_keyframes >= 2 and res.status == "ok" and n_kf % max(1, mapp.ba_every) == 0:
                 timer.lap("map")
                 job = self._prepare_bundle()
-                if job is not None:
+                if job is not None and self._ba_pool is not None:
+                    self._ba_pending = (job, self._ba_pool.submit(self._run_bundle, job))
+                elif job is not None:
                     self._solve_bundle(job)
                     pose = self.log.keyframes[-1].pose.copy()  # the adjusted pose of this keyframe
                     res.pose = pose
@@ -369,17 +389,46 @@ class StereoOdometry:
                              np.array([kf.pose for kf in window]), pts.pos[uniq].copy(), fixed)
         return _BundleJob(prob, window, kf_slot, feat, uniq)
 
+    def _run_bundle(self, job: "_BundleJob") -> BundleResult:
+        """Solve a prepared bundle adjustment (reads only the job: safe in the local-mapping thread)."""
+        mp = self.params.map
+        return solve_bundle(job.problem, self.camera, iterations=mp.ba_iterations, min_gain=mp.ba_min_gain)
+
     def _solve_bundle(self, job: "_BundleJob") -> None:
         """Solve a prepared bundle adjustment and apply it when it lowered the cost."""
-        mp = self.params.map
-        res = solve_bundle(job.problem, self.camera, iterations=mp.ba_iterations, min_gain=mp.ba_min_gain)
+        res = self._run_bundle(job)
         if res.cost_after < res.cost_before:
             self._apply_bundle(job, res)
+
+    def _finish_bundle(self, pose: np.ndarray) -> np.ndarray:
+        """Wait for the pending bundle adjustment, apply it, and move the poses tracked since its newest keyframe
+        (the last pose, the given current pose T_w_c) with that keyframe's correction; returns the moved pose."""
+        job, fut = self._ba_pending
+        self._ba_pending = None
+        res = fut.result()
+        if not res.cost_after < res.cost_before:
+            return pose
+        newest = job.window[-1]
+        # Relative to the keyframe (composing a world correction C = T_new T_old^-1 onto poses again and again
+        # would compound the rounding of R^-1 = R^T).
+        last_rel = se3_inverse(newest.pose) @ self.pose
+        rel = se3_inverse(newest.pose) @ pose
+        self._apply_bundle(job, res)
+        self.pose = _rigid(newest.pose @ last_rel)
+        return _rigid(newest.pose @ rel)
 
     def _apply_bundle(self, job: "_BundleJob", res: BundleResult) -> None:
         """Write the adjusted keyframe poses and points back and drop outlier observations."""
         pts = self.points
+        sl = slice(0, pts.n)
         for slot, kf in enumerate(job.window):
+            # Points only this keyframe has seen are not in the adjustment (they need two views): they move
+            # rigidly with it, so they stay where its new pose and its stereo measurement put them.
+            C = res.poses[slot] @ se3_inverse(kf.pose)
+            own = np.flatnonzero(pts.alive[sl] & (pts.first_kf[sl] == kf.id) & (pts.last_kf[sl] == kf.id))
+            if len(own):
+                pts.pos[own] = pts.pos[own] @ C[:3, :3].T + C[:3, 3]
+                pts.info[own] = C[:3, :3] @ pts.info[own] @ C[:3, :3].T
             kf.pose = res.poses[slot]
             bad = (job.kf_slot == slot) & ~res.inliers
             kf.point_ids[job.feat[bad]] = -1
@@ -389,5 +438,9 @@ class StereoOdometry:
         pts.info[job.point_ids[well]] = res.point_info[well]
 
     def close(self) -> None:
-        """Stop the worker thread."""
+        """Apply a pending bundle adjustment and stop the worker threads."""
+        if self._ba_pending is not None:
+            self._finish_bundle(self.pose)
         self._pool.shutdown(wait=True)
+        if self._ba_pool is not None:
+            self._ba_pool.shutdown(wait=True)
