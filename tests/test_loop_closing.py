@@ -43,15 +43,16 @@ def _ape(summary) -> float:
 @pytest.mark.slow
 def test_loops_only_at_the_true_revisit(runs):
     """Every loop edge joins an end-of-loop frame (>= 150) to a start frame (<= 20) that ground truth puts within
-    5 m, and its relative pose agrees with ground truth (< 0.15 m, < 0.5 deg): no false loop anywhere else.
-    (Ground-truth distance < 2 m would reject correct ones: frame 178 sees frame 0's facades from 4.2 m behind.)"""
+    6 m, and its relative pose agrees with ground truth (< 0.15 m, < 0.5 deg): no false loop anywhere else.
+    (Ground-truth distance < 2 m would reject correct ones: frame 178 sees frame 0's facades from 4.2 m behind,
+    frame 180 frame 3's from 5.1 m.)"""
     seq, s, _ = runs
     gt = seq.ground_truth.poses
     assert s.n_loops == len(s.loops) >= 3
     for loop in s.loops:
         fi, fj = loop["frame_i"], loop["frame_j"]
         assert fi <= 20 and fj >= 150, loop
-        assert np.linalg.norm(gt[fi][:3, 3] - gt[fj][:3, 3]) < 5.0, loop
+        assert np.linalg.norm(gt[fi][:3, 3] - gt[fj][:3, 3]) < 6.0, loop
     assert s.n_loops_accepted == s.n_loops
     # The stored edges against ground truth, from the written graph.
     from vslam.backend import read_g2o

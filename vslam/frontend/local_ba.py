@@ -165,10 +165,14 @@ def solve_bundle(
             # Per-observation normal-equation blocks, each product C-contiguous (scipy's sparse sums need that).
             JcT = np.swapaxes(Jc[:n_free], 1, 2) * w[:n_free, None, None]
             JpT = np.swapaxes(Jp, 1, 2) * w[:, None, None]
-            Hcc_o = JcT @ Jc[:n_free]
-            bc_o = np.einsum("oij,oj->oi", JcT, rw[:n_free])
-            Hcc = np.array([Hcc_o[sl].sum(axis=0) for sl in free_blocks]).reshape(F, 6, 6)
-            bc = np.array([bc_o[sl].sum(axis=0) for sl in free_blocks]).reshape(-1)
+            # A keyframe's 6x6 block and gradient are one (6, 3n) x (3n, 6) product over its observations.
+            Hcc = np.empty((F, 6, 6))
+            bc = np.empty((F, 6))
+            for k, sl in enumerate(free_blocks):
+                A = JcT[sl].transpose(1, 0, 2).reshape(6, -1)
+                Hcc[k] = A @ Jc[sl].reshape(-1, 6)
+                bc[k] = A @ rw[sl].reshape(-1)
+            bc = bc.reshape(-1)
             Hcp = JcT @ Jp[:n_free]
             Hpp = (sum_pt @ (JpT @ Jp).reshape(O, 9)).reshape(P, 3, 3)
             bp = sum_pt @ np.einsum("oij,oj->oi", JpT, rw)

@@ -14,7 +14,9 @@ class FeatureParams:
     scale_factor: float = 1.2
     n_levels: int = 8
     fast_threshold: int = 20  # strong corners, preferred in every cell
-    fast_threshold_low: int = 7  # accepted only where a cell has too few strong corners
+    fast_threshold_low: int = 14  # accepted only where a cell has too few strong corners
+    # (14 instead of 7: ORB detection ~5 ms/image cheaper; APE raw 0001 0.059 -> 0.060 m, S2 0.825 -> 0.813 m,
+    # sample 0.054 -> 0.055 m, EuRoC static max displacement 2.0 -> 2.1 mm)
     cell_size: int = 48  # grid cell edge in pixels (level-0)
     edge_threshold: int = 19
     patch_size: int = 31
