@@ -175,7 +175,9 @@ def refine_pose(
             except np.linalg.LinAlgError:
                 break
             T = T @ se3_exp(delta)
-            if np.linalg.norm(delta) < 1e-7:  # 0.1 urad / 0.1 um: converged
+            # Gauss-Newton converges quadratically here (steps 4e-2, 2e-4, 3e-7, ... on KITTI): after a step below
+            # converged_step the pose is within ~converged_step^2 of the optimum.
+            if np.linalg.norm(delta) < params.converged_step:
                 break
         pred, _, X = stereo_projection(T, pos_w, camera)
         rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))

@@ -67,6 +67,8 @@ class MotionParams:
     huber_mono: float = 2.448  # sqrt(5.991): chi2(2) 95 %
     refine_rounds: int = 4  # outlier re-classification rounds (ORB-SLAM's scheme)
     refine_iterations: int = 5  # Gauss-Newton iterations per round (converges within 5 on KITTI)
+    converged_step: float = 1e-5  # a round ends after a step smaller than this (rad / m; 1e-7 took ~40 % more
+    # iterations for changes below 1e-9)
 
 
 @dataclass
