@@ -5,6 +5,8 @@ Same process, same start (the file's poses, first pose fixed: a prior in GTSAM),
 absolute cost decrease below 1e-5). Solve time = optimisation only (no file reading, no graph building), best of
 --repeats. Prints both final costs, iterations, times and the ratio ours / GTSAM (< 1 means we are faster).
 Timings on a shared machine are indicative; the ratio is measured in the same run.
+With --pieces, also where our time goes (best run): set-up (pattern, ordering, symbolic factorisation), then ms per
+call of the cost, the linearisation (Jacobians, blocks, assembly), the sparse solve and the retraction.
 """
 
 from __future__ import annotations
@@ -18,7 +20,44 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data" / "posegraphs"
 
 
-def bench_one(path: Path, repeats: int) -> dict:
+PIECES = ("setup", "cost", "linearize", "solve", "retract")
+
+
+class PieceTimer:
+    """Wall time per call of the optimiser's pieces, by wrapping PoseGraphProblem / NormalEquations methods."""
+
+    def __init__(self) -> None:
+        from vslam.backend import gauss_newton, linear_system
+
+        self.calls: dict[str, list[float]] = {}
+        self._patched = []
+        for cls, method, piece in (
+            (linear_system.NormalEquations, "__init__", "setup"),
+            (gauss_newton.PoseGraphProblem, "cost", "cost"),
+            (gauss_newton.PoseGraphProblem, "linearize", "linearize"),
+            (linear_system.NormalEquations, "solve", "solve"),
+            (gauss_newton.PoseGraphProblem, "retract", "retract"),
+        ):
+            original = getattr(cls, method)
+            self._patched.append((cls, method, original))
+            setattr(cls, method, self._timed(original, piece))
+
+    def _timed(self, fn, piece: str):
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.calls.setdefault(piece, []).append(time.perf_counter() - t0)
+        return wrapper
+
+    def restore(self) -> None:
+        """Put the original methods back."""
+        for cls, method, original in self._patched:
+            setattr(cls, method, original)
+
+
+def bench_one(path: Path, repeats: int, pieces: bool = False) -> dict:
     """Best-of-`repeats` solve times and final costs of both optimisers on one g2o file."""
     import gtsam
 
@@ -35,10 +74,16 @@ def bench_one(path: Path, repeats: int) -> dict:
     else:
         g.add(gtsam.PriorFactorPose2(first, v.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
     ours_t, theirs_t = [], []
+    best_pieces: dict[str, list[float]] = {}
     for _ in range(repeats):
+        timer = PieceTimer() if pieces else None
         t0 = time.perf_counter()
         ours = optimize(graph, solver="gn")  # includes building the sparse pattern and the ordering
         ours_t.append(time.perf_counter() - t0)
+        if timer is not None:
+            timer.restore()
+            if ours_t[-1] == min(ours_t):
+                best_pieces = timer.calls
         params = gtsam.GaussNewtonParams()
         params.setRelativeErrorTol(1e-5)
         params.setAbsoluteErrorTol(1e-5)
@@ -56,6 +101,7 @@ def bench_one(path: Path, repeats: int) -> dict:
         "gtsam_iterations": opt.iterations(),
         "ours_s": min(ours_t),
         "gtsam_s": min(theirs_t),
+        "pieces": best_pieces,
     }
 
 
@@ -64,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA, help="folder of .g2o files")
     ap.add_argument("--repeats", type=int, default=3, help="best of N runs")
+    ap.add_argument("--pieces", action="store_true", help="also print where our time goes (ms per call)")
     ap.add_argument("graphs", nargs="*", help="graph names (default: every .g2o in --data)")
     args = ap.parse_args(argv)
     if not args.data.is_dir():
@@ -73,11 +120,23 @@ def main(argv: list[str] | None = None) -> int:
     print("| graph | poses / edges | our final cost | GTSAM final cost | our iters | GTSAM iters | "
           "ours (s) | GTSAM (s) | ratio ours/GTSAM |")
     print("|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for p in paths:
-        r = bench_one(p, args.repeats)
+        r = bench_one(p, args.repeats, args.pieces)
+        rows.append(r)
         print(f"| {r['graph']} | {r['nodes']} / {r['edges']} | {r['ours_cost']:.9g} | {r['gtsam_cost']:.9g} | "
               f"{r['ours_iterations']} | {r['gtsam_iterations']} | {r['ours_s']:.3f} | {r['gtsam_s']:.3f} | "
               f"{r['ours_s'] / r['gtsam_s']:.2f} |", flush=True)
+    if args.pieces:
+        print("\nOur time per piece, best run (ms per call x calls):")
+        print("| graph | total (ms) | " + " | ".join(PIECES) + " |")
+        print("|---|---|" + "---|" * len(PIECES))
+        for r in rows:
+            cells = []
+            for piece in PIECES:
+                calls = r["pieces"].get(piece, [])
+                cells.append(f"{1e3 * sum(calls) / len(calls):.2f} x {len(calls)}" if calls else "-")
+            print(f"| {r['graph']} | {1e3 * r['ours_s']:.1f} | " + " | ".join(cells) + " |")
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Analytic Jacobians of the between-factor error against central differences, and SE(2) maps against GTSAM."""
+"""Analytic Jacobians against central differences, the Jr^-1 series against a Bernoulli reference, the fast SE(3)
+maps against the plain ones, and SE(2) maps against GTSAM."""
 
 from __future__ import annotations
 
@@ -6,17 +7,21 @@ import gtsam
 import numpy as np
 import pytest
 
+from vslam.backend.edge_blocks import EdgeBlocks
+from vslam.backend.fast_se3 import se3_exp_fast, se3_log_fast
 from vslam.backend.residuals import Group, between_errors, between_errors_and_jacobians
 from vslam.geometry.jacobians import (
     se2_right_jacobian,
     se2_right_jacobian_inverse,
+    se3_ad,
     se3_right_jacobian,
     se3_right_jacobian_inverse,
+    se3_right_jacobian_inverse_into,
     so3_right_jacobian,
     so3_right_jacobian_inverse,
 )
 from vslam.geometry.se2 import make_pose2, se2_adjoint, se2_exp, se2_log
-from vslam.geometry.se3 import se3_exp, se3_log
+from vslam.geometry.se3 import se3_exp, se3_inverse, se3_log
 
 
 def _random_poses(group: Group, n: int, rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
@@ -24,7 +29,7 @@ def _random_poses(group: Group, n: int, rng: np.random.Generator, scale: float =
 
 
 @pytest.mark.parametrize("dim", [3, 2])
-@pytest.mark.parametrize("scale", [1.0, 1e-4])
+@pytest.mark.parametrize("scale", [1.0, 0.03, 1e-4])
 def test_between_jacobians_match_central_differences(dim: int, scale: float) -> None:
     rng = np.random.default_rng(7)
     group = Group(dim)
@@ -75,3 +80,82 @@ def test_se2_maps_equal_gtsam_pose2() -> None:
         P = gtsam.Pose2(*v)
         np.testing.assert_allclose(se2_log(make_pose2(*v)), gtsam.Pose2.Logmap(P), atol=1e-12)
         np.testing.assert_allclose(se2_adjoint(P.matrix()), P.AdjointMap(), atol=1e-12)
+
+
+def _jr_inverse_reference(xi: np.ndarray, terms: int = 40) -> np.ndarray:
+    """Oracle: Jr^-1(xi) = sum_n B_n^+ ad^n / n! (Bernoulli numbers, B_1 = +1/2) summed in long double."""
+    from fractions import Fraction
+    from math import comb, factorial
+
+    bern = [Fraction(1)]
+    for m in range(1, terms + 1):
+        bern.append(-sum(comb(m + 1, q) * bern[q] for q in range(m)) / (m + 1))
+    bern[1] = Fraction(1, 2)
+    w, v = xi[:, :3], xi[:, 3:]
+
+    def skew(a: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(a), 3, 3), dtype=np.longdouble)
+        out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+        out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
+        return out
+
+    ad = np.zeros((len(xi), 6, 6), dtype=np.longdouble)
+    ad[:, :3, :3] = ad[:, 3:, 3:] = skew(w.astype(np.longdouble))
+    ad[:, 3:, :3] = skew(v.astype(np.longdouble))
+    power = np.broadcast_to(np.eye(6, dtype=np.longdouble), ad.shape).copy()
+    total = np.zeros_like(ad)
+    for n in range(terms + 1):
+        coeff = np.longdouble(bern[n].numerator) / np.longdouble(bern[n].denominator) / np.longdouble(factorial(n))
+        total += coeff * power
+        power = np.einsum("eij,ejk->eik", power, ad)
+    return total.astype(np.float64)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, 0.0099, 0.03, 0.0999, 0.1001, 0.5, 2.0])
+def test_se3_jr_inverse_matches_bernoulli_series(angle: float) -> None:
+    # Covers the two- and three-term series branches (below 0.01 and 0.1 rad) and the closed form above 0.1 rad,
+    # in one batch mixing all of them as well (the branches are chosen per batch and per edge).
+    rng = np.random.default_rng(11)
+    w = rng.normal(size=(50, 3))
+    w *= angle / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-300)
+    xi = np.hstack([w, rng.normal(size=(50, 3)) * 10.0])  # translations of 10 m: the lower-left block matters
+    J = se3_right_jacobian_inverse(xi)
+    np.testing.assert_allclose(J, _jr_inverse_reference(xi), rtol=0, atol=1e-10)
+    mixed = np.vstack([xi, xi * 1e-3, xi * 30.0 / max(angle, 1.0)])
+    np.testing.assert_allclose(se3_right_jacobian_inverse(mixed)[:50], J, rtol=0, atol=1e-12)
+
+
+def test_fast_se3_exp_log_and_relative_poses_equal_the_plain_maps() -> None:
+    rng = np.random.default_rng(5)
+    tangent = np.vstack([
+        rng.normal(size=(20, 6)),
+        rng.normal(size=(5, 6)) * 1e-7,  # tiny angles: the series branch of d
+        np.hstack([np.tile([[0.0, 0.0, np.pi - 1e-4]], (3, 1)), rng.normal(size=(3, 3))]),  # near pi
+    ])
+    T = se3_exp(tangent)
+    np.testing.assert_allclose(se3_exp_fast(tangent), T, rtol=0, atol=1e-14)
+    np.testing.assert_allclose(se3_log_fast(T), se3_log(T), rtol=0, atol=1e-12)
+    poses = se3_exp(rng.normal(size=(10, 6)) * 2.0)
+    i, j = rng.integers(0, 10, 30), rng.integers(0, 10, 30)
+    blocks = EdgeBlocks(Group(3), i, j, np.tile(np.eye(4), (30, 1, 1)), np.tile(np.eye(6), (30, 1, 1)))
+    np.testing.assert_allclose(blocks.relative_poses(poses), se3_inverse(poses[i]) @ poses[j], rtol=0, atol=1e-12)
+
+
+def test_se3_left_jacobian_inverse_from_the_right_one() -> None:
+    # Jl^-1(xi) = Jr^-1(-xi), computed as Jr^-1(xi) - ad(xi) on the series and the closed-form branches alike.
+    rng = np.random.default_rng(12)
+    xi = np.vstack([rng.normal(size=(20, 6)) * s for s in (1e-3, 0.05, 1.0)])
+    work = np.empty((4, len(xi), 6, 6))
+    left = np.empty((len(xi), 6, 6))
+    right = se3_right_jacobian_inverse_into(xi, *work, out_left=left)
+    np.testing.assert_allclose(right, se3_right_jacobian_inverse(xi), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(left, se3_right_jacobian_inverse(-xi), rtol=0, atol=1e-12)
+
+
+def test_se3_ad_is_the_lie_bracket() -> None:
+    # ad(xi) eta = [xi, eta] = [w x eta_w, w x eta_v + v x eta_w] for xi = [w, v] (rotation first).
+    rng = np.random.default_rng(13)
+    xi, eta = rng.normal(size=(10, 6)), rng.normal(size=(10, 6))
+    w, v = xi[:, :3], xi[:, 3:]
+    bracket = np.hstack([np.cross(w, eta[:, :3]), np.cross(w, eta[:, 3:]) + np.cross(v, eta[:, :3])])
+    np.testing.assert_allclose(np.einsum("eab,eb->ea", se3_ad(xi), eta), bracket, rtol=0, atol=1e-14)

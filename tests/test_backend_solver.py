@@ -126,3 +126,88 @@ def test_auto_prefers_cholmod_and_falls_back_to_superlu(monkeypatch: pytest.Monk
         PoseGraphProblem(graph, linear_solver="cholmod")
     with pytest.raises(ValueError, match="linear_solver"):
         PoseGraphProblem(graph, linear_solver="qr")
+
+
+def _block_graph_lower(num_blocks: int, a: np.ndarray, b: np.ndarray, order: np.ndarray):
+    """Lower triangle of the permuted block graph matrix (diagonally dominant), for CHOLMOD's factor counts."""
+    import scipy.sparse as sp
+
+    new = np.empty(num_blocks, dtype=np.int64)
+    new[order] = np.arange(num_blocks)
+    lo, hi = np.minimum(new[a], new[b]), np.maximum(new[a], new[b])
+    d = np.arange(num_blocks)
+    return sp.csc_matrix(
+        (np.concatenate([np.ones(len(lo)), np.full(num_blocks, 4.0 * len(lo) + 1.0)]),
+         (np.concatenate([hi, d]), np.concatenate([lo, d]))), shape=(num_blocks, num_blocks))
+
+
+@needs_cholmod
+def test_flop_count_and_ordering_choice_against_cholmod_factors() -> None:
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(4)
+    M, k = 300, 6
+    a = np.concatenate([np.arange(M - 1), rng.integers(0, M, 900)])  # a chain plus many loops: a dense factor
+    b = np.concatenate([np.arange(1, M), rng.integers(0, M, 900)])
+    keep = a != b
+    a, b = a[keep], b[keep]
+
+    def scalar_flops(order: np.ndarray) -> float:
+        # Oracle: sum of squared column counts of CHOLMOD's simplicial factor of the scalar (k x k blocks) matrix.
+        L = sp.kron(_block_graph_lower(M, a, b, order), np.ones((k, k)), format="csc")
+        L = sp.tril(L + sp.identity(M * k) * (k * 4.0 * len(a)), format="csc")
+        factor = linear_system.cholmod.analyze(L, mode="simplicial", ordering_method="natural")
+        factor.cholesky_inplace(L)
+        counts = np.diff(factor.L().indptr).astype(np.float64)
+        return float(np.sum(counts * counts))
+
+    mmd_order, mmd_counts = linear_system._mmd_ordering(M, a, b)
+    assert linear_system._flops(mmd_counts, k) == pytest.approx(scalar_flops(mmd_order), rel=1e-12)
+    chosen = linear_system.block_ordering_for_cholmod(M, a, b, k)
+    assert np.array_equal(np.sort(chosen), np.arange(M))
+    amd = linear_system.cholmod.analyze(_block_graph_lower(M, a, b, np.arange(M)), mode="simplicial",
+                                        ordering_method="amd").P()
+    flops = {"chosen": scalar_flops(chosen), "mmd": scalar_flops(mmd_order), "amd": scalar_flops(amd)}
+    assert flops["chosen"] > 1e8  # the regime where both orderings are compared
+    assert flops["chosen"] == pytest.approx(min(flops["mmd"], flops["amd"]), rel=1e-12)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_reoriented_edges_keep_errors_and_costs(solver: str) -> None:
+    # The assembly uses some edges reversed (j, i, Z^-1) with transformed information; the errors the problem
+    # reports and the squared whitened errors must still be those of the edges as given.
+    from vslam.backend.residuals import between_errors
+
+    graph = noisy_graph()
+    problem = PoseGraphProblem(graph, linear_solver=solver)
+    assert problem.system.flipped.any()  # building the system reorients edges
+    e, s = problem.squared_errors(graph.poses)
+    e_ref = between_errors(problem.group, graph.poses, problem.i, problem.j, problem.Z_inv)
+    np.testing.assert_allclose(e, e_ref, rtol=0, atol=1e-12)
+    s_ref = np.einsum("ea,eab,eb->e", e_ref, problem.information, e_ref)
+    np.testing.assert_allclose(s, s_ref, rtol=1e-12)
+
+
+def test_graph_with_every_node_fixed_has_nothing_to_optimise() -> None:
+    graph = noisy_graph(num_nodes=5, num_loops=2)
+    for nid in graph.node_ids:
+        graph.fix(nid)
+    result = optimize(graph)
+    assert result.converged and result.iterations == 0
+    np.testing.assert_array_equal(result.poses, graph.poses)
+
+
+@pytest.mark.parametrize("dim", [3, 2])
+def test_chunked_linearisation_equals_one_chunk(dim: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    from vslam.backend import edge_blocks
+
+    if dim == 3:
+        graph = noisy_graph()
+    else:
+        graph = read_g2o(data_path("posegraphs", "intel.g2o"))
+        graph.fix(graph.node_ids[0])
+    data, grad = PoseGraphProblem(graph).linearize(graph.poses)
+    monkeypatch.setattr(edge_blocks, "CHUNK_EDGES", 7)  # many chunks, the last one partial
+    data_c, grad_c = PoseGraphProblem(graph).linearize(graph.poses)
+    np.testing.assert_allclose(data_c, data, rtol=1e-11, atol=1e-12 * np.abs(data).max())
+    np.testing.assert_allclose(grad_c, grad, rtol=1e-11, atol=1e-12 * np.abs(grad).max())

@@ -1,8 +1,11 @@
 """Gauss-Newton on pose graphs with IRLS robust kernels and Levenberg-Marquardt damping as the fallback.
 
 Cost (GTSAM's convention): F(X) = Σ_ij w_ij loss(e_ij^T Ω_ij e_ij), loss(s) = s/2 without a kernel, with
-e_ij = Log(Z_ij^-1 X_i^-1 X_j). Each iteration linearises all edges at once (analytic Jacobians, `residuals`),
-assembles the sparse normal equations (`linear_system`), solves them, and updates on the manifold X ⊞ d = X Exp(d).
+e_ij = Log(Z_ij^-1 X_i^-1 X_j). Each iteration linearises all edges at once (analytic Jacobians and per-edge blocks
+into reused buffers, `edge_blocks`), assembles the sparse normal equations (`linear_system`), solves them, and
+updates on the manifold X ⊞ d = X Exp(d). The cost at the new point is evaluated once: its errors are kept for the
+next linearisation. Everything, the sparse pattern, ordering and symbolic factorisation included, is built per
+`optimize` call and counted in solve_seconds.
 A step that raises the cost switches the solver to Levenberg-Marquardt: the step is recomputed with damping
 λ diag(H), λ grows x10 per rejection and shrinks /10 per accepted step.
 Stops when the relative cost decrease < relative_tolerance, or the absolute decrease < absolute_tolerance
@@ -18,8 +21,9 @@ import numpy as np
 
 from vslam.backend.graph import PoseGraph
 from vslam.backend.kernels import KernelSpec, RobustKernel, edge_losses_and_weights, resolve_kernels
-from vslam.backend.linear_system import NormalEquations
-from vslam.backend.residuals import Group, between_errors_and_jacobian_factors
+from vslam.backend.linear_system import NormalEquations, resolve_linear_solver
+from vslam.backend.edge_blocks import EdgeBlocks
+from vslam.backend.residuals import Group
 
 
 @dataclass(frozen=True)
@@ -95,16 +99,34 @@ class PoseGraphProblem:
             self.fixed[0] = True
         self.kernels = resolve_kernels(kernel)
         self.robust = any(k is not None for k in self.kernels.values())
-        self.system = NormalEquations(graph.num_nodes, self.k, self.i, self.j, self.fixed, linear_solver)
-        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.linear_solver = resolve_linear_solver(linear_solver)  # fails here, not at the first solve
+        self._system: NormalEquations | None = None
+        self.edge_blocks = EdgeBlocks(self.group, self.i, self.j, self.Z_inv, self.information)
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def system(self) -> NormalEquations:
+        """Sparse pattern, ordering and symbolic factorisation, built on first use (cost-only users skip it)."""
+        if self._system is None:
+            self._system = NormalEquations(
+                self.graph.num_nodes, self.k, self.i, self.j, self.fixed, self.linear_solver
+            )
+            self.edge_blocks.orient(self._system.flipped)
+            self._cache = None  # errors of the edges as they were oriented
+        return self._system
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
-        D = self.group.inverse(poses[self.i]) @ poses[self.j]  # X_i^-1 X_j
-        e = self.group.log(self.Z_inv @ D)
-        s = _quadratic_forms(self.information, e)
+        e, s = self._squared_errors(poses)
+        return self.edge_blocks.public_errors(e), s
+
+    def _squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Errors and squared whitened errors of the edges as `edge_blocks` orients them (s is the same)."""
+        D = self.edge_blocks.relative_poses(poses)  # X_i^-1 X_j (a buffer)
+        e = self.edge_blocks.errors(D)
+        s = _quadratic_forms(self.edge_blocks.information, e)
         # Kept for a linearisation at the same poses (the accepted step's cost check precedes it).
-        self._cache = (poses, D, e, s)
+        self._cache = (poses, e, s)
         return e, s
 
     def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
@@ -120,33 +142,24 @@ class PoseGraphProblem:
 
     def cost(self, poses: np.ndarray, edge_weights: np.ndarray | None = None) -> float:
         """Total cost F(X) at poses (N, d, d)."""
-        _, s = self.squared_errors(poses)
+        _, s = self._squared_errors(poses)
         return float(np.sum(self.losses_and_weights(s, edge_weights)[0]))
 
     def linearize(
         self, poses: np.ndarray, edge_weights: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
+        system = self.system  # first: building it may reorient the edges (and drop the cache)
         cache = self._cache
-        if cache is not None and cache[0] is poses:
-            _, D, e, s = cache
-            Jj, Ad = self.group.jr_inverse(e), self.group.adjoint(self.group.inverse(D))
-        else:
-            e, Jj, Ad = between_errors_and_jacobian_factors(self.group, poses, self.i, self.j, self.Z_inv)
-            s = None
-        omega = self.information
+        if cache is None or cache[0] is not poses:
+            self._squared_errors(poses)
+            cache = self._cache
+        _, e, s = cache
+        omega = self.edge_blocks.information
         if self.robust or edge_weights is not None:
-            s = _quadratic_forms(omega, e) if s is None else s
             _, w = self.losses_and_weights(s, edge_weights)
             omega = omega * w[:, None, None]
-        # With Ji = -Jj Ad: H_jj = Jj^T Ω Jj = B, H_ij = -Ad^T B, H_ii = Ad^T B Ad; g_j = Jj^T Ω e, g_i = -Ad^T g_j.
-        JjT = np.swapaxes(Jj, 1, 2)
-        AdT = np.swapaxes(Ad, 1, 2)
-        B = JjT @ (omega @ Jj)
-        C = AdT @ B  # -H_ij
-        g_j = JjT @ (omega @ e[:, :, None])
-        g_blocks = np.stack([-(AdT @ g_j)[:, :, 0], g_j[:, :, 0]], axis=1)  # (E, 2, k)
-        return self.system.assemble(C @ Ad, B, -C, g_blocks)
+        return system.assemble_edge_blocks(self.edge_blocks.blocks(e, omega))
 
     def retract(self, poses: np.ndarray, step: np.ndarray) -> np.ndarray:
         """Poses with free nodes moved by step (free, k) on the manifold, X ⊞ d = X Exp(d)."""
@@ -193,6 +206,7 @@ def optimize(
     start = time.perf_counter()
     problem = problem if problem is not None else PoseGraphProblem(graph, kernel)
     poses = (graph.poses if initial_poses is None else np.asarray(initial_poses, dtype=np.float64)).copy()
+    problem.system  # noqa: B018 - set-up first: it orients the edges, which the first cost's cache depends on
     cost = problem.cost(poses, edge_weights)
     initial_cost = cost
     damping = initial_damping if solver == "lm" else 0.0
@@ -226,7 +240,8 @@ def optimize(
             converged, reason = True, "no cost decrease even with strong damping (local minimum)"
             iteration -= 1
             break
-        step_norm = float(np.linalg.norm(step))
+        # Not np.linalg.norm: its BLAS dot is multi-threaded and, spinning on a loaded machine, took 6 ms here.
+        step_norm = float(np.sqrt(np.sum(step * step)))
         decrease = cost - new_cost
         poses, old_cost, cost = new_poses, cost, new_cost
         log.append(IterationLog(iteration, cost, step_norm, damping, time.perf_counter() - start, rejected))

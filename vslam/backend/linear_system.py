@@ -1,23 +1,28 @@
 """Sparse normal equations H d = -g of a pose graph: fixed sparsity pattern, vectorised assembly, sparse solve.
 
 The pattern (which scalar entries of H are non-zero, and where each edge's blocks land) depends only on the graph's
-edges and fixed nodes, so it is built once: every edge block entry gets a precomputed position in the CSC data
-array and assembly is one `np.bincount` (duplicates summed), with no COO -> CSC conversion per iteration. Only the
-lower triangle of the symmetric H is stored (78 instead of 144 entries per SE(3) edge: parking-garage's whole
-optimisation 0.13-0.15 s instead of 0.16-0.18 s, mostly less memory traffic and fewer page faults).
+edges and fixed nodes, so it is built once (`NormalEquations`). Only the lower triangle of the symmetric H is
+stored, in CSC; every column of a k x k block is a contiguous run of k entries starting at a multiple of k, so the
+CSC data viewed as rows of k holds one row per block column, and the gradient one row per node. Each edge's blocks
+come as such rows (`EdgeBlocks.blocks`, edges oriented so that their off-diagonal block is stored as computed), and
+assembly is one product of a sparse matrix with one non-zero per column (which row goes where) with those rows:
+no COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
-BLOCK graph (one vertex per free node) with SuperLU's minimum degree on A^T + A, expanded to the k scalars of each
-node. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve, loaded 2-core machine): SuperLU's
-own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural 0.10 s; this block ordering gives
-1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M) orderings of the same graph, or CHOLMOD's
-AMD (1.55M) or METIS (1.63M), and fewer flops (2.7e8 vs 3.8e8 for CHOLMOD's AMD). Each iteration then factorises
-the already permuted matrix in its natural order, with one of two solvers:
+BLOCK graph (one vertex per free node), expanded to the k scalars of each node:
+- with CHOLMOD, its AMD on the block graph (~1 ms), plus SuperLU's minimum degree on A^T + A (4-6 ms) when AMD's
+  factor needs more than 1e8 flops, keeping whichever needs fewer (`block_ordering_for_cholmod`);
+- with SuperLU, the minimum degree only. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve,
+  loaded 2-core machine): SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural
+  0.10 s; the block minimum degree gives 1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M)
+  orderings of the same graph, or CHOLMOD's AMD (1.55M) or METIS (1.63M), and fewer flops (2.7e8 vs 4.0e8 for AMD).
+Each iteration then factorises the already permuted matrix in its natural order, with one of two solvers:
 - CHOLMOD (scikit-sparse, preferred when `sksparse.cholmod` imports), which reads the lower triangle: the symbolic
-  analysis (elimination tree, supernodes, and CHOLMOD's own choice of supernodal vs simplicial from the flop count)
-  is done once on the pattern, then each iteration only refactorises numerically. Same H, loaded 2-core machine,
-  OpenBLAS: sphere2500 40 ms vs SuperLU's 99 ms, parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's
-  reference BLAS the supernodal factor is 3x slower (148 ms on sphere2500), so an optimised BLAS (libopenblas0)
-  matters. scikit-sparse 0.5 needs SuiteSparse >= 7; 0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
+  analysis (elimination tree, supernodes, and CHOLMOD's own choice of supernodal vs simplicial from the flop count,
+  which measured right on all five benchmark graphs) is done once on the pattern, then each iteration only
+  refactorises numerically. Same H, loaded 2-core machine, OpenBLAS: sphere2500 40 ms vs SuperLU's 99 ms,
+  parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's reference BLAS the supernodal factor is 3x slower
+  (148 ms on sphere2500), so an optimised BLAS (libopenblas0) matters. scikit-sparse 0.5 needs SuiteSparse >= 7;
+  0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
 - SuperLU (scipy, the fallback) in symmetric mode without pivoting on the mirrored full matrix, a full
   factorisation every iteration.
 """
@@ -38,9 +43,47 @@ _SUPERLU_SPD = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
 
 
 def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Fill-reducing order (num_blocks,) of the block graph with edges (a, b): order[new] = old block index."""
+    """Fill-reducing order (num_blocks,) of the block graph with edges (a, b): order[new] = old block index.
+
+    SuperLU's minimum degree on A^T + A (the ordering of the SuperLU solver path)."""
+    return _mmd_ordering(num_blocks, a, b)[0]
+
+
+def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
+    """Fill-reducing order (num_blocks,) of the block graph for CHOLMOD's factorisation of k x k blocks.
+
+    CHOLMOD's AMD on the block graph (with its elimination-tree postorder) takes ~1 ms where SuperLU's minimum
+    degree takes 4-6 ms, and factorises as fast or faster where the factor is sparse (same H, interleaved, loaded
+    2-core machine: parking-garage 8.5 vs 10.0 ms, M3500 4.1 vs 4.4 ms). Where the factor is dense, minimum degree's
+    lower fill wins (sphere2500: 2.75e8 vs 4.0e8 flops, 39.5 vs 48 ms per factorisation), so when AMD's factor needs
+    more than 1e8 flops (one factorisation then costs far more than a second ordering) minimum degree is computed
+    too and the ordering with fewer flops is kept. Flops come from the block factor's column counts (`_flops`).
+    """
     if num_blocks == 0:
         return np.zeros(0, dtype=np.int64)
+    keep = (a >= 0) & (b >= 0) & (a != b)
+    lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
+    diag = np.arange(num_blocks)
+    # Lower triangle, diagonally dominant values: the numeric factor only reveals the symbolic one's column counts.
+    L = sp.csc_matrix(
+        (np.concatenate([np.ones(len(lo)), np.full(num_blocks, 4.0 * len(lo) + 1.0)]),
+         (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
+        shape=(num_blocks, num_blocks),
+    )
+    factor = cholmod.analyze(L, mode="simplicial", ordering_method="amd")
+    factor.cholesky_inplace(L)
+    order, flops = factor.P(), _flops(np.diff(factor.L().indptr), k)
+    if flops > 1e8:
+        mmd_order, mmd_counts = _mmd_ordering(num_blocks, a, b)
+        if _flops(mmd_counts, k) < flops:
+            order = mmd_order
+    return order
+
+
+def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SuperLU's MMD_AT_PLUS_A order (num_blocks,) of the block graph and its factor's column counts (blocks)."""
+    if num_blocks == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     keep = (a >= 0) & (b >= 0) & (a != b)
     a, b = a[keep], b[keep]
     # Values only make the matrix non-singular (diagonally dominant); the ordering depends on the pattern alone.
@@ -50,8 +93,24 @@ def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         shape=(num_blocks, num_blocks),
     ).tocsc()
     lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SUPERLU_SPD)
-    # perm_c[old] = new column position.
-    return np.argsort(lu.perm_c)
+    # perm_c[old] = new column position. Without pivoting (symmetric mode) L has the Cholesky factor's pattern.
+    return np.argsort(lu.perm_c), np.diff(lu.L.indptr)
+
+
+def _flops(block_column_counts: np.ndarray, k: int) -> float:
+    """Cholesky flops (sum of squared scalar column counts) of a factor of k x k blocks with these block counts."""
+    # A block column of c blocks (diagonal included) has k scalar columns of k c, k c - 1, ..., k c - k + 1 entries.
+    c = k * block_column_counts.astype(np.float64)[:, None] - np.arange(k)
+    return float(np.sum(c * c))
+
+
+def resolve_linear_solver(linear_solver: str) -> str:
+    """'cholmod' or 'superlu' for a requested 'auto', 'cholmod' or 'superlu'; raises if unknown or unavailable."""
+    if linear_solver not in LINEAR_SOLVERS:
+        raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
+    if linear_solver == "cholmod" and cholmod is None:
+        raise ImportError("linear_solver='cholmod' needs scikit-sparse (pip install scikit-sparse)")
+    return "superlu" if linear_solver == "superlu" or cholmod is None else "cholmod"
 
 
 class NormalEquations:
@@ -64,11 +123,7 @@ class NormalEquations:
 
         linear_solver: 'cholmod', 'superlu' or 'auto' (CHOLMOD when scikit-sparse is installed, else SuperLU).
         """
-        if linear_solver not in LINEAR_SOLVERS:
-            raise ValueError(f"linear_solver must be one of {LINEAR_SOLVERS}, got {linear_solver!r}")
-        if linear_solver == "cholmod" and cholmod is None:
-            raise ImportError("linear_solver='cholmod' needs scikit-sparse (pip install scikit-sparse)")
-        self.linear_solver = "superlu" if linear_solver == "superlu" or cholmod is None else "cholmod"
+        self.linear_solver = resolve_linear_solver(linear_solver)
         self.k = k
         free = ~np.asarray(fixed, dtype=bool)
         block_of_node = np.full(num_nodes, -1, dtype=np.int64)
@@ -77,57 +132,75 @@ class NormalEquations:
         self.free_nodes = np.flatnonzero(free)
         self.n = self.num_blocks * k
         bi, bj = block_of_node[i], block_of_node[j]
-        order = block_ordering(self.num_blocks, bi, bj)
+        if self.linear_solver == "cholmod":
+            order = block_ordering_for_cholmod(self.num_blocks, bi, bj, k)
+        else:
+            order = block_ordering(self.num_blocks, bi, bj)
         new_pos = np.empty(self.num_blocks, dtype=np.int64)
         new_pos[order] = np.arange(self.num_blocks)
         M = self.num_blocks
         # Edge ends in the permuted block order (-1 for fixed nodes).
-        pi = np.where(bi >= 0, new_pos[np.maximum(bi, 0)], -1)
-        pj = np.where(bj >= 0, new_pos[np.maximum(bj, 0)], -1)
-        ends = np.stack([pi, pj], axis=1)  # (E, 2)
+        position = np.append(new_pos, -1)  # block -1 (a fixed node) stays -1; also works with no free node
+        pi, pj = position[bi], position[bj]
+        # Edges are used oriented from the later to the earlier node (pi > pj, see `assemble_edge_blocks`): the
+        # `flipped` ones reversed, as the same cost term (`EdgeBlocks.orient`).
+        self.flipped = pi < pj
+        pi, pj = np.where(self.flipped, pj, pi), np.where(self.flipped, pi, pj)
         # Block pattern of the LOWER triangle (H is symmetric; CHOLMOD reads only the lower part): every diagonal
-        # block, stored whole with its strict upper part left zero, plus one block per edge between free nodes.
+        # block, stored whole, plus one block per edge between free nodes, at block row pi, block column pj.
         both = (pi >= 0) & (pj >= 0) & (pi != pj)
-        lo, hi = np.minimum(pi, pj), np.maximum(pi, pj)
         keys = np.unique(np.concatenate([
-            np.arange(M, dtype=np.int64) * (M + 1), lo[both] * M + hi[both],
+            np.arange(M, dtype=np.int64) * (M + 1), pj[both] * M + pi[both],
         ]))  # key = block_col * M + block_row, sorted = block CSC order
-        bcol, brow = keys // M, keys % M
-        bptr = np.concatenate([[0], np.cumsum(np.bincount(bcol, minlength=M))])
-        count = np.diff(bptr)  # blocks per block column
-        rank = np.arange(len(keys)) - bptr[bcol]
-        # Scalar CSC: column J*k+b holds count[J]*k rows; block t at (brow, bcol) puts entry (a, b) at
-        # k^2 bptr[J] + b count[J] k + rank k + a.
-        base = k * k * bptr[bcol] + rank * k  # (T,)
-        stride = count[bcol] * k  # (T,)
-        r = np.arange(k)
-        self.nnz = int(k * k * len(keys))
-        self._indptr = (k * k * bptr[:-1, None] + r[None, :] * (count * k)[:, None]).ravel()
-        self._indptr = np.append(self._indptr, self.nnz).astype(np.int32)
-        pos_ab = base[:, None, None] + r[:, None] + r[None, :] * stride[:, None, None]  # (T, a, b)
-        indices = np.empty(self.nnz, dtype=np.int32)
-        indices[pos_ab.ravel()] = np.broadcast_to((brow[:, None] * k + r)[:, :, None], pos_ab.shape).ravel()
-        self._indices = indices
-        diag_t = np.searchsorted(keys, np.arange(M, dtype=np.int64) * (M + 1))
-        self._diag_pos = pos_ab[diag_t][:, r, r].ravel()  # block order, which is the scalar order
-        # Scatter of each edge's H_ii, H_jj lower triangles and H_ij into the CSC data (see `assemble`); H_ij lands
-        # transposed when node i comes before j. Entries of fixed nodes, and of self-loop edges (whose blocks sum to
-        # zero exactly: Ji = -Jj when X_i = X_j), go to one extra bin past the end (dropped).
-        self._tril = np.tril_indices(k)
-        pos_dropped = np.concatenate([pos_ab, np.full((1, k, k), self.nnz, dtype=pos_ab.dtype)])
+        bcol, brow = np.divmod(keys, M)
         T = len(keys)
-        t_ii = np.where((pi >= 0) & (pi != pj), diag_t[np.maximum(pi, 0)], T)
-        t_jj = np.where((pj >= 0) & (pi != pj), diag_t[np.maximum(pj, 0)], T)
-        t_ij = np.where(both, np.searchsorted(keys, np.where(both, lo * M + hi, 0)), T)
-        pos_ij = pos_dropped[t_ij]
-        pos_ij = np.where((pi > pj)[:, None, None], pos_ij, np.swapaxes(pos_ij, 1, 2))
-        self._h_scatter = np.concatenate([
-            pos_dropped[t_ii][:, self._tril[0], self._tril[1]],
-            pos_dropped[t_jj][:, self._tril[0], self._tril[1]],
-            pos_ij.reshape(len(pi), k * k),
-        ], axis=1).ravel()  # (E, 2 k(k+1)/2 + k^2)
-        gidx = np.where(ends[:, :, None] >= 0, ends[:, :, None] * k + r, self.n).ravel()  # (E, p, a)
-        self._g_scatter = gidx
+        bptr = np.zeros(M + 1, dtype=np.int64)
+        np.cumsum(np.bincount(bcol, minlength=M), out=bptr[1:])
+        count = np.diff(bptr)  # blocks per block column
+        rank = np.arange(T) - bptr[bcol]
+        # Scalar CSC: column J*k+b holds count[J]*k rows; block t at (brow, bcol) puts entry (a, b) at
+        # k^2 bptr[J] + b count[J] k + rank k + a. Built directly (no (T, k, k) position array): column J*k+b
+        # lists the rows brow*k + a of block column J's blocks, the same list for each of its k columns.
+        r = np.arange(k)
+        self.nnz = int(k * k * T)
+        col_len = np.repeat(count * k, k)  # (n,)
+        indptr = np.zeros(self.n + 1, dtype=np.int64)
+        np.cumsum(col_len, out=indptr[1:])
+        rows_of_blocks = (brow[:, None] * k + r).ravel()  # (T k,) in block CSC order
+        seg_start = np.repeat(bptr[:-1] * k, k)  # start of each scalar column's list in rows_of_blocks
+        gather = np.arange(self.nnz) + np.repeat(seg_start - indptr[:-1], col_len)
+        self._indices = rows_of_blocks[gather].astype(np.int32)
+        self._indptr = indptr.astype(np.int32)
+        # Column b of block t is the k contiguous entries from k^2 bptr[J] + rank k + b count[J] k, a multiple of
+        # k: viewed as rows of k, the CSC data is one row per block column, and so is the gradient (rows nnz/k +
+        # block). Each edge contributes 3k + 2 such rows (`EdgeBlocks.blocks`): the rows of H_ji (= the columns of
+        # H_ij, stored as is at block (pi, pj)) interleaved with those of H_jj (= its columns, symmetric), g_i,
+        # g_j, then the rows of H_ii. Rows of fixed nodes and of self-loop edges (whose blocks sum to zero exactly:
+        # Ji = -Jj when X_i = X_j) go to one dropped row. Diagonal blocks are added whole: CHOLMOD reads only the
+        # lower triangle of its (lower-stored) input, so their upper halves are never read.
+        seg_rows = self.nnz // k
+        drop = seg_rows + M
+        self._rows = drop + 1
+        base = np.append(k * bptr[bcol] + rank, drop)  # first segment row of each block (T + 1,)
+        stride = np.append(count[bcol], 0)  # segment rows between its columns
+        diag_t = bptr[:-1]  # lower triangle: the diagonal block is the first (smallest row) of its column
+        self._diag_pos = ((base[diag_t, None] + r * stride[diag_t, None]) * k + r).ravel()  # block = scalar order
+        diag_or_sentinel = np.append(diag_t, T)  # indexed by -1 (fixed node): the sentinel block
+        t_ii = np.where(pi != pj, diag_or_sentinel[pi], T)
+        t_jj = np.where(pi != pj, diag_or_sentinel[pj], T)
+        t_ij = np.where(both, np.searchsorted(keys, np.where(both, pj * M + pi, 0)), T)
+        E = len(pi)
+        target = np.empty((E, 3 * k + 2), dtype=np.int32)
+        target[:, 0: 2 * k: 2] = base[t_ij, None] + r * stride[t_ij, None]
+        target[:, 1: 2 * k: 2] = base[t_jj, None] + r * stride[t_jj, None]
+        target[:, 2 * k] = np.where(pi >= 0, seg_rows + pi, drop)
+        target[:, 2 * k + 1] = np.where(pj >= 0, seg_rows + pj, drop)
+        target[:, 2 * k + 2:] = base[t_ii, None] + r * stride[t_ii, None]
+        # One non-zero per column: the CSC matrix that adds each edge row into its target row.
+        ncols = target.size
+        self._segment_sum = sp.csc_matrix(
+            (np.ones(ncols), target.ravel(), np.arange(ncols + 1, dtype=np.int32)), shape=(self._rows, ncols)
+        )
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
         self._factor = None
@@ -136,34 +209,26 @@ class NormalEquations:
             self._factor = cholmod.analyze(self._lower(np.ones(self.nnz)), mode="auto", ordering_method="natural")
 
     def _lower(self, data: np.ndarray) -> sp.csc_matrix:
-        """Lower triangle of H (n, n) as CSC, plus zeros above the diagonal inside diagonal blocks."""
+        """Lower triangle of H (n, n) as CSC, plus the (unread) upper halves of the diagonal blocks."""
         H = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.n, self.n))
         H.has_sorted_indices = True  # by construction; spares CHOLMOD's wrapper an O(nnz) check per call
         return H
 
     def matrix(self, data: np.ndarray) -> sp.csc_matrix:
         """The full symmetric H (n, n) as CSC from its CSC data (nnz,)."""
-        L = self._lower(data)
+        L = sp.tril(self._lower(data), format="csc")  # the diagonal blocks' upper halves are not maintained
         return (L + sp.tril(L, k=-1, format="csc").T).tocsc()
 
-    def assemble(
-        self, H_ii: np.ndarray, H_jj: np.ndarray, H_ij: np.ndarray, g_blocks: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """CSC data of H (nnz,) and g (n,) from each edge's blocks H_ii, H_jj, H_ij (E, k, k) and g_e (E, 2, k).
+    def assemble_edge_blocks(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and g (n,) from each (oriented, see `flipped`) edge's k-rows (E, 3k + 2, k): the
+        rows of H_ji and H_jj interleaved, g_i^T, g_j^T, the rows of H_ii (`EdgeBlocks.blocks`).
 
-        Only the lower triangle is stored, so each edge contributes 2 k(k+1)/2 + k^2 entries (78 for SE(3)) instead
-        of (2k)^2 = 144: half the scatter, and much less memory traffic per iteration.
+        Every row is a contiguous k-run of the CSC data (or of g), so assembly is one sparse (one non-zero per
+        column) times dense (rows of k) product, scipy's csc_matvecs: measured on parking-garage 0.75 ms against
+        1.3 ms for `np.bincount` over the same values one scalar at a time, and a pattern 6x smaller to build.
         """
-        E, k = len(H_ii), self.k
-        rows, cols = self._tril
-        m = len(rows)
-        W = np.empty((E, 2 * m + k * k))
-        W[:, :m] = H_ii[:, rows, cols]
-        W[:, m: 2 * m] = H_jj[:, rows, cols]
-        W[:, 2 * m:] = H_ij.reshape(E, k * k)
-        data = np.bincount(self._h_scatter, weights=W.ravel(), minlength=self.nnz + 1)[: self.nnz]
-        grad = np.bincount(self._g_scatter, weights=g_blocks.ravel(), minlength=self.n + 1)[: self.n]
-        return data, grad
+        out = self._segment_sum @ W.reshape(-1, self.k)
+        return out[: self.nnz // self.k].ravel(), out[self.nnz // self.k: self._rows - 1].ravel()
 
     def diagonal(self, data: np.ndarray) -> np.ndarray:
         """Diagonal (n,) of H given its CSC data."""

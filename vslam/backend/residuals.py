@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vslam.backend.fast_se3 import se3_exp_fast
 from vslam.geometry.jacobians import se2_right_jacobian_inverse, se3_right_jacobian_inverse
 from vslam.geometry.se2 import se2_adjoint, se2_exp, se2_inverse, se2_log
 from vslam.geometry.se3 import se3_adjoint, se3_exp, se3_inverse, se3_log
@@ -23,13 +24,17 @@ class Group:
         if dim == 3:
             self.exp, self.log, self.inverse, self.adjoint = se3_exp, se3_log, se3_inverse, se3_adjoint
             self.jr_inverse = se3_right_jacobian_inverse
+            self._exp_stack = se3_exp_fast  # for (N, 6) steps: the same numbers, fewer numpy passes
         else:
             self.exp, self.log, self.inverse, self.adjoint = se2_exp, se2_log, se2_inverse, se2_adjoint
             self.jr_inverse = se2_right_jacobian_inverse
+            self._exp_stack = se2_exp
 
     def retract(self, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
         """Poses X ⊞ d = X Exp(d) for poses (N, d, d) and tangent steps (N, k)."""
-        return poses @ self.exp(delta)
+        delta = np.asarray(delta, dtype=np.float64)
+        m = self.dim + 1
+        return poses @ self._exp_stack(delta.reshape(-1, delta.shape[-1])).reshape(delta.shape[:-1] + (m, m))
 
 
 def between_errors(

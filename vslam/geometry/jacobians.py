@@ -80,8 +80,87 @@ def _se3_q_matrix(v: np.ndarray, w: np.ndarray) -> np.ndarray:
     )
 
 
+# Flat positions in a 6x6 matrix, and source components in xi = [omega, v], of ad(xi) = [[W, 0], [V, W]]
+# (W = [omega]x, V = [v]x): ad_flat = xi @ _AD_BASIS, a product instead of 18 slice writes.
+_AD_BASIS = np.zeros((6, 36))
+for _r, _c, _sign, _comp in ((0, 1, -1, 2), (0, 2, 1, 1), (1, 0, 1, 2), (1, 2, -1, 0), (2, 0, -1, 1), (2, 1, 1, 0)):
+    _AD_BASIS[_comp, _r * 6 + _c] = _sign  # W, top-left
+    _AD_BASIS[_comp, (_r + 3) * 6 + _c + 3] = _sign  # W, bottom-right
+    _AD_BASIS[_comp + 3, (_r + 3) * 6 + _c] = _sign  # V, bottom-left
+# Below this rotation angle (rad) the Bernoulli series of Jr^-1 up to ad^6 is used (see se3_right_jacobian_inverse).
+_SERIES_MAX_ANGLE = 0.1
+
+
+def se3_ad(xi: np.ndarray) -> np.ndarray:
+    """Adjoint ad(xi) = [[W, 0], [V, W]] of the se(3) Lie algebra, (E, 6, 6), for tangent vectors (E, 6)."""
+    xi = np.asarray(xi, dtype=np.float64).reshape(-1, 6)
+    # A stack of (1, 6) @ (6, 36) products, not one (E, 6) @ (6, 36) BLAS call: numpy's multi-threaded OpenBLAS
+    # spins its threads on a loaded 2-core machine and that single call then takes 4-6 ms instead of 0.1-0.3 ms.
+    return (xi[:, None, :] @ _AD_BASIS).reshape(-1, 6, 6)
+
+
 def se3_right_jacobian_inverse(xi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobian of SE(3), shape (..., 6, 6), for tangent vectors (..., 6) ordered [omega, v]."""
+    """Inverse right Jacobian of SE(3), shape (..., 6, 6), for tangent vectors (..., 6) ordered [omega, v].
+
+    Rotation angles below 0.1 rad (almost every edge of a pose graph near its optimum) use the Bernoulli series
+    Jr^-1 = I + ad/2 + ad^2/12 - ad^4/720 + ad^6/30240 (two or three batched 6x6 products, half the time of the
+    closed form: 1.7 vs 3.4 ms for 6275 edges). ad's eigenvalues are 0 and ±i theta, so the first omitted term,
+    8 (1/1209600) theta^7 |v| in the lower-left block (derivative of theta^8 in the direction of v), is ~3e-12
+    relative to the leading |v|/2 at theta = 0.1 and falls as theta^7; the closed form loses more than that to cancellation below ~0.01 rad (measured against a 30-term
+    long-double series: 3e-9 at theta = 1e-3, the series 2e-15). Larger angles: the closed form.
+    """
+    xi = np.asarray(xi, dtype=np.float64)
+    shape = xi.shape[:-1]
+    flat = xi.reshape(-1, 6)
+    work = np.empty((4, len(flat), 6, 6))
+    return se3_right_jacobian_inverse_into(flat, *work).reshape(shape + (6, 6))
+
+
+def se3_right_jacobian_inverse_into(
+    xi: np.ndarray, ad: np.ndarray, ad2: np.ndarray, work: np.ndarray, out: np.ndarray,
+    out_left: np.ndarray | None = None,
+) -> np.ndarray:
+    """`se3_right_jacobian_inverse` of xi (E, 6) written into out (E, 6, 6), with work arrays ad, ad2, work
+    (ad contiguous; out and work may be strided views). With out_left (E, 6, 6), also the inverse LEFT Jacobian
+    Jl^-1(xi) = Jr^-1(-xi) = Jr^-1(xi) - ad(xi) (one subtraction).
+
+    When every series angle is below 0.01 rad the ad^6 term is left out too: its own size, 6 (1/30240) theta^5 |v|,
+    is then < 1e-13 relative, and the batch needs one 6x6 product less. When more than half the angles are above
+    0.1 rad, the closed form is used for the whole batch (the series would be thrown away for most of it).
+    """
+    E = len(xi)
+    theta2 = np.einsum("ij,ij->i", xi[:, :3], xi[:, :3])
+    large = theta2 >= _SERIES_MAX_ANGLE**2
+    num_large = int(np.count_nonzero(large))
+    np.matmul(xi[:, None, :], _AD_BASIS, out=ad.reshape(E, 1, 36))  # stacked: see se3_ad
+    if 2 * num_large > E:
+        # Mostly large angles (a graph far from its optimum, or smallGrid3D's): the closed form for all.
+        out[...] = se3_right_jacobian_inverse_closed_form(xi)
+    else:
+        max_series_theta2 = float(np.max(theta2, initial=0.0, where=~large))
+        np.matmul(ad, ad, out=ad2)
+        # Horner: I + ad/2 + ad2 (I/12 + ad2 (-I/720 + ad2/30240)); `out` may be strided: diagonals via einsum.
+        diag_out, diag_work = np.einsum("eii->ei", out), np.einsum("eii->ei", work)
+        if max_series_theta2 < 1e-4:
+            np.multiply(ad2, -1.0 / 720.0, out=work)
+        else:
+            np.multiply(ad2, 1.0 / 30240.0, out=out)
+            diag_out -= 1.0 / 720.0
+            np.matmul(ad2, out, out=work)
+        diag_work += 1.0 / 12.0
+        np.matmul(ad2, work, out=out)
+        out += np.multiply(ad, 0.5, out=ad2)  # ad2 is free now; ad itself stays for Jl^-1
+        diag_out += 1.0
+        if num_large:
+            out[large] = se3_right_jacobian_inverse_closed_form(xi[large])
+    if out_left is not None:
+        # f(x) = x / (1 - e^-x) gives Jr^-1 = f(ad), Jl^-1 = f(-ad), and f(x) - f(-x) = x exactly: Jl^-1 = Jr^-1 - ad.
+        np.subtract(out, ad, out=out_left)
+    return out
+
+
+def se3_right_jacobian_inverse_closed_form(xi: np.ndarray) -> np.ndarray:
+    """Inverse right Jacobian of SE(3) by its closed form, shape (..., 6, 6), for tangent vectors (..., 6)."""
     xi = np.asarray(xi, dtype=np.float64)
     # Jr(xi) = Jl(-xi); Jl = [[J, 0], [Q, J]] in [omega, v] order, so Jl^-1 = [[Ji, 0], [-Ji Q Ji, Ji]].
     w, v = -xi[..., :3], -xi[..., 3:]
