@@ -72,12 +72,13 @@ def test_kitti_s2_ape_se3_better_than_both_peers(s2_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="measured 0.69 m: the path comes out ~5 % longer than S2's ground truth (peers 6-7 %)",
-                   strict=True)
 def test_kitti_s2_ape_se3_within_target(s2_run):
-    """README target: APE SE(3) RMSE <= 0.50 m on S2 (LIBVISO2 1.118 m, ORB-SLAM3 0.897 m)."""
+    """README target: APE SE(3) RMSE <= 0.50 m on S2 (LIBVISO2 1.118 m, ORB-SLAM3 0.897 m). Needs the disparity-offset
+    self-calibration: without it the path comes out ~5 % long (0.82 m), like the peers' 6-7 %."""
     _, s = s2_run
     assert _ape(s.out_dir / "metrics.json") <= 0.50
+    off = json.loads((s.out_dir / "summary.json").read_text())["disparity_offset"]
+    assert off["sigma_px"] is not None and 0.3 < off["delta_px"] < 1.5
 
 
 @pytest.mark.slow

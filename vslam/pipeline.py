@@ -42,6 +42,7 @@ class RunSummary:
     n_loops: int = 0  # verified loop edges added to the keyframe graph
     n_loops_accepted: int = 0  # of those, kept by the robust kernel (final weight >= loop.accept_weight)
     loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
+    disparity_offset: dict = field(default_factory=dict)  # the front-end's disparity-offset state and windows
 
 
 class TrajectoryWriter:
@@ -232,6 +233,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         n_loops=0 if closing is None else closing.stats.n_loops,
         n_loops_accepted=0 if closing is None else closing.stats.n_accepted,
         loops=[] if closing is None else closing.loop_report(odometry.log),
+        disparity_offset=odometry.offset.summary(),
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
@@ -290,6 +292,7 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
         "n_loops": summary.n_loops,
         "n_loops_accepted": summary.n_loops_accepted,
         "loops": summary.loops,
+        "disparity_offset": summary.disparity_offset,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:

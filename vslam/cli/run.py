@@ -74,6 +74,10 @@ def main(args: argparse.Namespace) -> int:
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
     if cfg.run.loop_closure:
         print(f"{s.n_loops} loop edges, {s.n_loops_accepted} kept by the robust kernel")
+    off = s.disparity_offset
+    if off.get("sigma_px") is not None:
+        print(f"disparity offset {off['delta_px']:+.3f} +- {off['sigma_px']:.3f} px self-calibrated and applied "
+              f"({len(off['windows'])} windows); to reuse it: frontend.disparity_offset.initial_px in --config")
     if s.lost_frames:
         print(f"lost frames (constant-velocity pose used): {s.lost_frames}")
     if s.metrics is not None:

@@ -112,9 +112,14 @@ class OrbExtractor:
         if not kept or desc is None:
             return Features.empty()
         n = len(kept)
+        octave = np.fromiter((k.octave for k in kept), np.int32, n)
+        # OpenCV scales a level-L position by s^L only; the level image is a linear resize (pixel centres at
+        # integers: x_0 = (x_L + 0.5) s^L - 0.5), so the level-0 position is x_L s^L + (s^L - 1) / 2. Without this,
+        # coarse-octave keypoints sit up to 1.3 px (level 7) off towards the origin, in u and v.
+        uv = cv2.KeyPoint_convert(kept).astype(np.float64) + (0.5 * (self.scales[octave] - 1.0))[:, None]
         return Features(
-            uv=cv2.KeyPoint_convert(kept).astype(np.float64),
-            octave=np.fromiter((k.octave for k in kept), np.int32, n),
+            uv=uv,
+            octave=octave,
             angle=np.fromiter((k.angle for k in kept), np.float64, n),
             response=np.fromiter((k.response for k in kept), np.float64, n),
             desc=np.ascontiguousarray(desc),

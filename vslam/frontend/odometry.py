@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vslam.frontend.batched_3x3 import condition_number_spd_3x3
+from vslam.frontend.disparity_offset import DisparityOffset
 from vslam.frontend.features import Features, OrbExtractor
 from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
@@ -99,6 +100,10 @@ class StereoOdometry:
         # decision), so runs stay deterministic whatever the thread timing.
         self._ba_pool = ThreadPoolExecutor(max_workers=1) if self.params.map.ba_async else None
         self._ba_pending: tuple[_BundleJob, Future] | None = None
+        # Self-calibration of a constant stereo disparity offset: corrects every frame's depths (worker thread) and
+        # re-estimates from keyframe windows at the end of process().
+        self.offset = DisparityOffset(camera, self.scales, self.params.disparity_offset, self.params.stereo,
+                                      self.params.motion.pixel_sigma)
 
     # ---------------------------------------------------------------- per frame
     def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
@@ -119,6 +124,7 @@ class StereoOdometry:
             self._make_keyframe(index, self.pose, feats, depth, np.zeros(0, np.int64), np.zeros(0, np.int64), None)
             res.is_keyframe = True
             res.keyframe = self.log.keyframes[-1]
+            self.offset.observe(res.keyframe)  # the first keyframe opens the first estimation window
             timer.lap("map")
             res.timings = timer.ms
             return res
@@ -174,8 +180,28 @@ class StereoOdometry:
 
         self.velocity = se3_inverse(self.pose) @ pose
         self.pose = pose
+        if res.is_keyframe and self.offset.observe(self.log.keyframes[-1], res.status != "lost"):
+            self._adopt_disparity_offset(res)
+        timer.lap("map")
         res.timings = timer.ms
         return res
+
+    def _adopt_disparity_offset(self, res: FrameResult) -> None:
+        """A new disparity offset was adopted at this keyframe: apply the pending bundle adjustment (it was computed
+        with the old depths), let the estimator correct the window's poses, stored depths and map points, and follow
+        with the current pose and the motion model (translation rescaled like the last keyframe step)."""
+        if self._ba_pending is not None:
+            self.pose = self._finish_bundle(self.pose)
+        kfs = self.log.keyframes
+        before = se3_inverse(kfs[-2].pose) @ kfs[-1].pose if len(kfs) > 1 else None
+        self.offset.rebase(self.log, self.points)
+        if before is not None:
+            after = se3_inverse(kfs[-2].pose) @ kfs[-1].pose
+            n = np.linalg.norm(before[:3, 3])
+            if n > 1e-9:
+                self.velocity[:3, 3] *= np.linalg.norm(after[:3, 3]) / n
+        self.pose = kfs[-1].pose.copy()
+        res.pose = self.pose.copy()
 
     # ---------------------------------------------------------------- association
     def _associate(self, T_pred: np.ndarray, feats: Features, timer: _Timer) -> tuple[np.ndarray, np.ndarray, str]:
@@ -214,7 +240,8 @@ class StereoOdometry:
 
     def _match_stereo(self, feats: Features, fut_right: Future, left: np.ndarray, right: np.ndarray) -> StereoDepth:
         """Stereo depths of the left features once the right image's features are ready (worker thread)."""
-        return match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
+        depth = match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
+        return self.offset.correct(depth)
 
     def _estimate_motion(
         self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, fut_depth: Future,
@@ -347,6 +374,7 @@ class StereoOdometry:
         for kf in self.log.keyframes[-max(2, self.params.map.ba_keyframes):]:
             has = kf.point_ids >= 0
             kf.point_ids[has] = new_id[kf.point_ids[has]]
+        self.offset.remap_points(new_id)
 
     def _prepare_bundle(self) -> "_BundleJob | None":
         """The bundle-adjustment problem of the newest keyframes (oldest fixed) and the points seen by at least two

@@ -101,6 +101,33 @@ class MapParams:
 
 
 @dataclass
+class DisparityOffsetParams:
+    """Estimation of a constant disparity offset delta (px, added to every measured disparity) and its gates."""
+
+    enabled: bool = True  # correct disparities by the current delta (the initial one, then the estimates)
+    initial_px: float = 0.0  # known offset (e.g. a previous run's estimate), applied from the first frame
+    initial_sigma_px: float = 0.0  # > 0: initial_px is a prior with this 1-sigma for the estimation; 0: none
+    estimate: bool = True  # self-calibrate delta from the keyframes
+    window_keyframes: int = 16  # most keyframes in one estimation window (its oldest pose is held fixed)
+    min_keyframes: int = 4  # fewest keyframes in a window
+    min_translation_baselines: float = 16.0  # a window is solved once its keyframes span this many baselines
+    min_disparity_px: float = 1.0  # observations with a smaller (corrected) disparity are left out (z > fx b)
+    min_points: int = 150  # points seen by >= 2 window keyframes with a disparity
+    min_disparity_ratio: float = 1.5  # depth spread: 90th / 10th percentile of the points' disparities
+    sigma_inflation: float = 2.75  # the Hessian's sigma times this: consecutive independent windows on KITTI raw
+    # 0001 scatter 2.75x (S2: 4.7x) more than their Hessian sigmas say (correlated matching errors, model misfit)
+    max_sigma_px: float = 0.15  # adopt an estimate only when its (inflated) standard deviation is below this
+    min_offset_px: float = 0.25  # ... and |delta| at least this: the estimator's own error on perfectly calibrated
+    # rigs (windows: up to +0.17 px on the synthetic sample, +0.09 px on KITTI raw 0001) must not change a good rig,
+    # where a 0.06 px change already costs 0.2 % of scale (raw 0001 APE 0.059 -> 0.096 m)
+    min_significance: float = 3.0  # ... and |delta| at least this many sigmas
+    converged_sigma_px: float = 0.04  # stop re-estimating once the fused standard deviation is below this
+    max_windows: int = 4  # most windows solved (the first adoption and its refinements)
+    iterations: int = 8  # Levenberg-Marquardt iterations per outlier round (S2: 8x2 = 15x3 to 3e-4 px, 100 ms)
+    rounds: int = 2  # outlier re-classification rounds
+
+
+@dataclass
 class FrontendParams:
     """All front-end parameters and the random seed (RANSAC)."""
 
@@ -109,4 +136,5 @@ class FrontendParams:
     tracking: TrackingParams = field(default_factory=TrackingParams)
     motion: MotionParams = field(default_factory=MotionParams)
     map: MapParams = field(default_factory=MapParams)
+    disparity_offset: DisparityOffsetParams = field(default_factory=DisparityOffsetParams)
     seed: int = 0

@@ -1,0 +1,498 @@
+"""Online self-calibration of a constant stereo disparity offset (px, level 0) from the front-end's own keyframes.
+
+A rig whose right principal point differs from the one in its projection matrices (or any constant column shift of
+the right image) measures d_meas = d_true - delta, so every depth fx b / d_meas is biased, far points most. Motion
+makes delta observable: the left-image flow of a point scales with its true inverse depth, (d_meas + delta) / (fx b),
+so near and far points only agree on one translation when delta is right. A bundle adjustment over a window of
+keyframes (poses, points and one shared delta, Huber kernel, points eliminated by the Schur complement) estimates
+delta and its standard deviation from the Hessian; it is adopted only when the window moved enough, the depths are
+spread, the standard deviation is small and |delta| lies beyond a dead band (the estimator's own error on perfectly
+calibrated rigs), so a static, a pure-rotation or a well-calibrated sequence keeps delta = 0. Later windows refine
+the estimate with the earlier ones as a prior until it has converged; a constant offset is a property of the rig.
+
+    offset = DisparityOffset(camera, scales, DisparityOffsetParams(), params.stereo, params.motion.pixel_sigma)
+    depth = offset.correct(match_stereo(...))          # every frame: d' = d + delta (depth, sigma, far, u_right)
+    if offset.observe(keyframe):                       # every keyframe; True when a new delta was adopted
+        offset.rebase(log, points)                     # corrected window poses, re-triangulated map points
+
+Poses T_w_c are perturbed on the right, T Exp(xi), tangent [rotation, translation]; points are world metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import sparse
+
+from vslam.frontend.batched_3x3 import inverse_sym_3x3
+from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.frontend.params import DisparityOffsetParams, StereoParams
+from vslam.frontend.stereo_matching import StereoDepth
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_exp, se3_inverse
+
+CHI2_3 = 7.815  # chi-square 95 % quantiles (3 and 2 dof): outlier thresholds and Huber widths
+CHI2_2 = 5.991
+
+
+@dataclass
+class OffsetEstimate:
+    """One window's solution: delta and its 1-sigma (px), poses (K, 4, 4) of the window keyframes, point ids (P,) and
+    world positions (P, 3), counts, travel (m), disparity ratio (90th / 10th percentile), and whether it was adopted."""
+
+    delta: float
+    sigma: float
+    keyframe_ids: list[int]
+    poses: np.ndarray
+    point_ids: np.ndarray
+    points: np.ndarray
+    n_points: int
+    n_observations: int
+    translation: float
+    disparity_ratio: float
+    reduced_chi2: float
+    adopted: bool = False
+    reason: str = ""
+
+
+@dataclass
+class _KeyframeCopy:
+    """The observations of a keyframe the estimator needs after the front-end released them: the keyframe (its
+    current pose), pixels (M, 2), raw measured disparity (M,) (nan: none), pixel sigma (M,), map-point ids (M,)."""
+
+    keyframe: Keyframe
+    uv: np.ndarray
+    disparity: np.ndarray
+    sigma: np.ndarray
+    point_ids: np.ndarray
+
+
+def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams) -> StereoDepth:
+    """Stereo depths with `delta` px added to every disparity: u_right' = u_right - delta, z = fx b / d', its sigma,
+    validity (d' >= params.min_disparity_px) and far flag (beyond params.far_baselines) recomputed."""
+    if delta == 0.0 or len(depth.disparity) == 0:
+        return depth
+    d = depth.disparity + delta
+    valid = depth.valid & (d >= params.min_disparity_px)
+    d = np.where(valid, d, np.nan)
+    u_right = np.where(valid, depth.u_right - delta, np.nan)
+    z = np.full(len(d), np.inf)
+    z[valid] = camera.bf / d[valid]
+    sigma = np.full(len(d), np.inf)
+    sigma[valid] = z[valid] ** 2 / camera.bf * params.disparity_sigma_px
+    far = valid & (z > params.far_baselines * camera.baseline)
+    return StereoDepth(u_right, d, z, sigma, valid, far)
+
+
+@dataclass
+class OffsetProblem:
+    """A window bundle adjustment with a disparity offset: observation keyframe slot (O,), point slot (O,), pixels
+    (O, 2), raw measured disparity (O,) (nan: mono), pixel sigma (O,), disparity sigma (px); initial poses (K, 4, 4)
+    (slot 0 fixed), points (P, 3) and delta (px); an optional Gaussian prior (mean, sigma) on delta."""
+
+    kf: np.ndarray
+    pt: np.ndarray
+    uv: np.ndarray
+    disparity: np.ndarray
+    sigma: np.ndarray
+    sigma_d: float
+    poses: np.ndarray
+    points: np.ndarray
+    delta: float
+    prior: tuple[float, float] | None = None
+    point_ids: np.ndarray | None = None  # map-point id of each point slot (P,), for writing back
+
+
+@dataclass
+class OffsetSolution:
+    """Solved window: poses (K, 4, 4), points (P, 3), delta and its 1-sigma (px, from the reduced Hessian, scaled up
+    by the reduced chi2 when above 1), inlier mask (O,), reduced chi2, and whether the solve was well posed."""
+
+    poses: np.ndarray
+    points: np.ndarray
+    delta: float
+    sigma: float
+    inliers: np.ndarray
+    reduced_chi2: float
+    ok: bool = True
+
+
+def _residuals(prob: OffsetProblem, poses: np.ndarray, points: np.ndarray, delta: float, camera: StereoCamera):
+    """Whitened residuals (O, 3) of (u, v, d) and the camera-frame points (O, 3)."""
+    T_c_w = se3_inverse(poses)[prob.kf]
+    X = np.einsum("oij,oj->oi", T_c_w[:, :3, :3], points[prob.pt]) + T_c_w[:, :3, 3]
+    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
+    r = np.empty((len(X), 3))
+    r[:, 0] = (prob.uv[:, 0] - (camera.fx * X[:, 0] * iz + camera.cx)) / prob.sigma
+    r[:, 1] = (prob.uv[:, 1] - (camera.fy * X[:, 1] * iz + camera.cy)) / prob.sigma
+    # Measured disparity = true disparity - delta.
+    r[:, 2] = np.nan_to_num((prob.disparity - (camera.bf * iz - delta)) / prob.sigma_d)
+    behind = X[:, 2] <= 1e-3
+    r[behind] = 1e3  # a point behind the camera: a large finite error (Huber-bounded), so steps there are rejected
+    return r, X
+
+
+def _robust(r: np.ndarray, stereo: np.ndarray, inl: np.ndarray) -> tuple[np.ndarray, float]:
+    """Huber weights (O,) and the Huber cost of the inlier observations."""
+    chi2 = np.sum(r * r, axis=1)
+    d2 = np.where(stereo, CHI2_3, CHI2_2)
+    e = np.sqrt(chi2)
+    w = np.where(chi2 > d2, np.sqrt(d2) / np.maximum(e, 1e-12), 1.0) * inl
+    rho = np.where(chi2 <= d2, chi2, 2.0 * np.sqrt(d2) * e - d2)
+    return w, float(np.sum(rho[inl]))
+
+
+def _jacobians(prob: OffsetProblem, poses: np.ndarray, X: np.ndarray, camera: StereoCamera):
+    """Whitened Jacobians of the predictions: pose [rot, trans] (O, 3, 6), world point (O, 3, 3), delta (O, 3)."""
+    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
+    s, sd = prob.sigma, prob.sigma_d
+    stereo = np.isfinite(prob.disparity)
+    Jx = np.zeros((len(X), 3, 3))  # d(u, v, d)/dX_c, whitened
+    Jx[:, 0, 0] = camera.fx * iz / s
+    Jx[:, 0, 2] = -camera.fx * X[:, 0] * iz * iz / s
+    Jx[:, 1, 1] = camera.fy * iz / s
+    Jx[:, 1, 2] = -camera.fy * X[:, 1] * iz * iz / s
+    Jx[:, 2, 2] = np.where(stereo, -camera.bf * iz * iz / sd, 0.0)
+    # X_c(T Exp(xi)) = Exp(-xi) X_c -> dX_c/d[w, v] = [[X_c]x, -I]; dX_c/dX_w = R_c_w.
+    Jc = np.empty((len(X), 3, 6))
+    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
+    Jc[:, :, 0] = Jx[:, :, 1] * z - Jx[:, :, 2] * y
+    Jc[:, :, 1] = Jx[:, :, 2] * x - Jx[:, :, 0] * z
+    Jc[:, :, 2] = Jx[:, :, 0] * y - Jx[:, :, 1] * x
+    Jc[:, :, 3:] = -Jx
+    R_c_w = np.swapaxes(poses[:, :3, :3], 1, 2)[prob.kf]
+    Jp = Jx @ R_c_w
+    Jd = np.zeros((len(X), 3))
+    Jd[:, 2] = np.where(stereo, -1.0 / sd, 0.0)
+    return Jc, Jp, Jd
+
+
+def _aggregator(index: np.ndarray, n: int) -> sparse.csr_matrix:
+    """Sparse (n, O) matrix summing per-observation rows into their group (a fast np.add.at)."""
+    return sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
+
+
+def _normal_equations(prob: OffsetProblem, Jc, Jp, Jd, r, w, K: int, P: int, by_kf, by_pt):
+    """Reduced-camera blocks: camera unknowns c = [6 per free keyframe (slots 1..K-1), delta]; returns Hcc (C, C),
+    bc (C,), the flattened (C, 3P) coupling Wf, Hpp (P, 3, 3), bp (P, 3). `by_kf`, `by_pt` sum observations per
+    keyframe slot and per point."""
+    C = 6 * (K - 1) + 1
+    O = len(r)
+    JcTw = np.swapaxes(Jc, 1, 2) * w[:, None, None]  # (O, 6, 3)
+    Jdw = Jd * w[:, None]
+    Hkk = (by_kf @ (JcTw @ Jc).reshape(O, 36)).reshape(K, 6, 6)
+    Hkd = by_kf @ np.einsum("oij,oj->oi", JcTw, Jd)
+    bk = by_kf @ np.einsum("oij,oj->oi", JcTw, r)
+    Hcc = np.zeros((C, C))
+    for k in range(1, K):  # a handful of keyframes
+        sl = slice(6 * (k - 1), 6 * k)
+        Hcc[sl, sl] = Hkk[k]
+        Hcc[sl, -1] = Hcc[-1, sl] = Hkd[k]
+    Hcc[-1, -1] = float(np.sum(Jdw * Jd))
+    bc = np.concatenate([bk[1:].reshape(-1), [float(np.sum(Jdw * r))]])
+    # Coupling W (C, 3P): each free observation's 6x3 pose-point block, plus the delta row summed per point.
+    free = np.flatnonzero(prob.kf > 0)
+    Hcp = JcTw[free] @ Jp[free]  # (F, 6, 3)
+    rows = 6 * (prob.kf[free] - 1)[:, None, None] + np.arange(6)[None, :, None]
+    cols = 3 * prob.pt[free][:, None, None] + np.arange(3)[None, None, :]
+    Wf = np.bincount((rows * (3 * P) + cols).reshape(-1), weights=Hcp.reshape(-1), minlength=C * 3 * P)
+    Wf = Wf.reshape(C, 3 * P)
+    Wf[-1] = (by_pt @ np.einsum("oj,ojk->ok", Jdw, Jp)).reshape(-1)
+    JpTw = np.swapaxes(Jp, 1, 2) * w[:, None, None]
+    Hpp = (by_pt @ (JpTw @ Jp).reshape(O, 9)).reshape(P, 3, 3)
+    bp = by_pt @ np.einsum("oij,oj->oi", JpTw, r)
+    return Hcc, bc, Wf, Hpp, bp
+
+
+def _schur(Hcc, Wf, Hpp_inv, P: int) -> tuple[np.ndarray, np.ndarray]:
+    """Reduced camera matrix S = Hcc - W Hpp^-1 W^T and Y = W Hpp^-1 (C, 3P)."""
+    C = len(Hcc)
+    Y = np.einsum("cpa,pab->cpb", Wf.reshape(C, P, 3), Hpp_inv, optimize=True).reshape(C, 3 * P)
+    return Hcc - Y @ Wf.T, Y
+
+
+def solve_offset_problem(
+    prob: OffsetProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2
+) -> OffsetSolution:
+    """Levenberg-Marquardt on poses (slot 0 fixed), points and delta with a Huber kernel; after each round,
+    observations above the chi-square 95 % quantile are dropped. Returns the solution and delta's marginal sigma."""
+    K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
+    poses, points, delta = prob.poses.copy(), prob.points.copy(), float(prob.delta)
+    stereo = np.isfinite(prob.disparity)
+    inl = np.ones(O, bool)
+    C = 6 * (K - 1) + 1
+    lam = 1e-4
+    r, X = _residuals(prob, poses, points, delta, camera)
+    by_kf, by_pt = _aggregator(prob.kf, K), _aggregator(prob.pt, P)
+
+    def prior_terms(dl: float) -> tuple[float, float, float]:
+        """(information, gradient, cost) of the prior on delta at dl."""
+        if prob.prior is None:
+            return 0.0, 0.0, 0.0
+        mu, s = prob.prior
+        return 1.0 / s**2, (mu - dl) / s**2, (mu - dl) ** 2 / s**2
+
+    w, cost = _robust(r, stereo, inl)
+    cost += prior_terms(delta)[2]
+    for _rnd in range(rounds):
+        for _it in range(iterations):
+            Jc, Jp, Jd = _jacobians(prob, poses, X, camera)
+            Hcc, bc, Wf, Hpp, bp = _normal_equations(prob, Jc, Jp, Jd, r, w, K, P, by_kf, by_pt)
+            hp, gp, _ = prior_terms(delta)
+            Hcc[-1, -1] += hp
+            bc[-1] += gp
+            improved = converged = False
+            for _try in range(6):
+                Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-9)
+                Hpp_inv = inverse_sym_3x3(Hpp_d)
+                S, Y = _schur(Hcc + np.diag(lam * np.diag(Hcc) + 1e-12), Wf, Hpp_inv, P)
+                try:
+                    dc = np.linalg.solve(S, bc - Y @ bp.reshape(-1))
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                dp = np.einsum("pab,pb->pa", Hpp_inv, bp - (dc @ Wf).reshape(P, 3))
+                xi = np.zeros((K, 6))
+                xi[1:] = dc[:-1].reshape(K - 1, 6)
+                new_poses, new_points, new_delta = poses @ se3_exp(xi), points + dp, delta + dc[-1]
+                r_new, X_new = _residuals(prob, new_poses, new_points, new_delta, camera)
+                w_new, c_new = _robust(r_new, stereo, inl)
+                c_new += prior_terms(new_delta)[2]
+                if c_new < cost:
+                    converged = cost - c_new < 1e-5 * cost
+                    poses, points, delta, r, X, w, cost = new_poses, new_points, new_delta, r_new, X_new, w_new, c_new
+                    lam = max(lam / 3.0, 1e-8)
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved or converged:
+                break
+        chi2 = np.sum(r * r, axis=1)
+        new_inl = chi2 <= np.where(stereo, CHI2_3, CHI2_2)
+        changed = bool(np.any(new_inl != inl))
+        inl = new_inl
+        w, cost = _robust(r, stereo, inl)
+        cost += prior_terms(delta)[2]
+        if not changed:
+            break
+    # Marginal covariance of delta: the last entry of the inverse reduced Hessian at the solution (no damping).
+    Jc, Jp, Jd = _jacobians(prob, poses, X, camera)
+    Hcc, _, Wf, Hpp, _ = _normal_equations(prob, Jc, Jp, Jd, r, w, K, P, by_kf, by_pt)
+    Hcc[-1, -1] += prior_terms(delta)[0]
+    S, _ = _schur(Hcc, Wf, inverse_sym_3x3(Hpp + np.eye(3) * 1e-9), P)
+    n_res = int(np.sum(np.where(stereo, 3, 2)[inl]))
+    dof = max(n_res - 3 * P - (C - 1) - 1, 1)
+    chi2_red = float(np.sum((w * np.sum(r * r, axis=1))[inl]) / dof)
+    try:
+        var = float(np.linalg.inv(S)[-1, -1])
+        ok = np.isfinite(var) and var > 0
+    except np.linalg.LinAlgError:
+        var, ok = np.inf, False
+    sigma = float(np.sqrt(var * max(1.0, chi2_red))) if ok else np.inf
+    return OffsetSolution(poses, points, float(delta), sigma, inl, chi2_red, ok)
+
+
+class DisparityOffset:
+    """Online estimate of the disparity offset: corrects stereo depths, collects keyframes into windows, solves each
+    window's bundle adjustment with delta free (later windows with the fused earlier estimate as a prior) and adopts
+    the estimate when observable; `rebase` then brings the map and the window's keyframe poses to the new delta."""
+
+    def __init__(self, camera: StereoCamera, scales: np.ndarray, params: DisparityOffsetParams | None = None,
+                 stereo: StereoParams | None = None, pixel_sigma: float = 1.0):
+        """`scales` are the ORB pyramid scales (per octave); `stereo` the front-end's stereo parameters (validity,
+        far limit, disparity noise) and `pixel_sigma` its level-0 keypoint noise (MotionParams.pixel_sigma)."""
+        self.camera = camera
+        self.scales = np.asarray(scales, dtype=np.float64)
+        self.params = params or DisparityOffsetParams()
+        self.stereo = stereo or StereoParams()
+        self.pixel_sigma = float(pixel_sigma)
+        p = self.params
+        self.delta = float(p.initial_px) if p.enabled else 0.0  # applied to every disparity now (px)
+        self.sigma = np.inf  # 1-sigma of the adopted estimate (inf: none yet)
+        self.history: list[OffsetEstimate] = []  # every window solved, adopted or not
+        self._window: list[_KeyframeCopy] = []
+        self._solved_window: list[_KeyframeCopy] = []  # the last solved window's observations (for rebase)
+        self._pending: OffsetEstimate | None = None  # adopted, not yet rebased
+        self._rebase_delta = 0.0  # delta the stored data were corrected with before the adoption
+        self._fused: tuple[float, float] | None = None  # (delta, sigma) of all windows so far: the next prior
+        if p.enabled and p.initial_sigma_px > 0:
+            self._fused = (float(p.initial_px), float(p.initial_sigma_px))
+
+    @property
+    def done(self) -> bool:
+        """True once no more windows will be solved (estimation off, converged or the window budget spent)."""
+        p = self.params
+        return (not (p.enabled and p.estimate) or self.sigma < p.converged_sigma_px
+                or len(self.history) >= p.max_windows)
+
+    def correct(self, depth: StereoDepth) -> StereoDepth:
+        """Stereo depths of a new frame with the current delta applied."""
+        return correct_depth(depth, self.delta, self.camera, self.stereo)
+
+    def observe(self, kf: Keyframe, tracked: bool = True) -> bool:
+        """Add a new keyframe (its stereo corrected by the current delta); solve the window once it is long enough.
+        A keyframe of a lost frame (`tracked` False: its pose is a guess) restarts the window. True when a new delta
+        was adopted: call `rebase` before the next frame."""
+        if self.done:
+            return False
+        p = self.params
+        if not tracked:
+            self._window = []
+            return False
+        has = kf.point_ids >= 0
+        f = np.flatnonzero(has)
+        raw = kf.stereo.disparity[f] - self.delta  # back to the measured disparity
+        sigma = self.pixel_sigma * self.scales[kf.features.octave[f]]
+        self._window.append(_KeyframeCopy(kf, kf.features.uv[f].copy(), raw, sigma, kf.point_ids[f].copy()))
+        if len(self._window) > p.window_keyframes:
+            self._window.pop(0)  # slide: a window that never moves enough (static, rotation) keeps its newest
+        if len(self._window) < p.min_keyframes:
+            return False
+        centres = np.array([c.keyframe.pose[:3, 3] for c in self._window])
+        travel = float(np.max(np.linalg.norm(centres - centres[0], axis=1)))
+        if travel < p.min_translation_baselines * self.camera.baseline:
+            return False
+        est = self._solve_window(travel)
+        # Windows do not overlap: their estimates are (nearly) independent.
+        self._solved_window, self._window = self._window, []
+        if est is None:
+            return False
+        self.history.append(est)
+        # Every solved window feeds the next one's prior (its posterior is the fused estimate), adopted or not.
+        self._fused = (est.delta, est.sigma) if np.isfinite(est.sigma) else self._fused
+        if est.adopted:
+            self._pending = est
+            self._rebase_delta = self.delta
+            self.delta, self.sigma = est.delta, est.sigma
+            return True
+        return False
+
+    def remap_points(self, new_id: np.ndarray) -> None:
+        """Follow a renumbering of the map points (MapPoints.compact's result: new id per old id, -1 removed)."""
+        for c in self._window:
+            c.point_ids = np.where(c.point_ids >= 0, new_id[np.maximum(c.point_ids, 0)], -1)
+
+    def _gather(self) -> OffsetProblem | None:
+        """The window's bundle problem: points seen with a disparity by >= 2 window keyframes, initialised from the
+        first such observation triangulated with the current delta."""
+        p = self.params
+        slots = np.concatenate([np.full(len(c.point_ids), k) for k, c in enumerate(self._window)])
+        pid = np.concatenate([c.point_ids for c in self._window])
+        uv = np.concatenate([c.uv for c in self._window])
+        disp = np.concatenate([c.disparity for c in self._window])
+        sig = np.concatenate([c.sigma for c in self._window])
+        usable = np.isfinite(disp) & (disp + self.delta >= p.min_disparity_px)
+        disp = np.where(usable, disp, np.nan)
+        keep = pid >= 0
+        # Points with a disparity in at least two keyframes carry information on delta; others only on the poses.
+        n_st = np.bincount(pid[keep & usable], minlength=pid.max(initial=0) + 1)
+        n_all = np.bincount(pid[keep], minlength=len(n_st))
+        good = keep & (n_st[np.maximum(pid, 0)] >= 2) & (n_all[np.maximum(pid, 0)] >= 2)
+        if good.sum() < 3 * p.min_points:
+            return None
+        slots, pid, uv, disp, sig = slots[good], pid[good], uv[good], disp[good], sig[good]
+        uniq, pt = np.unique(pid, return_inverse=True)
+        if len(uniq) < p.min_points:
+            return None
+        poses = np.array([c.keyframe.pose for c in self._window])
+        # Initial position: the first stereo observation of each point (observations are in keyframe order).
+        st = np.flatnonzero(np.isfinite(disp))
+        first = st[np.unique(pt[st], return_index=True)[1]]
+        delta0 = self._fused[0] if self._fused is not None else self.delta  # best guess so far
+        d0 = np.maximum(disp[first] + delta0, self.stereo.min_disparity_px)
+        Xc = self.camera.backproject(uv[first], self.camera.bf / d0)
+        T = poses[slots[first]]
+        points = np.einsum("pij,pj->pi", T[:, :3, :3], Xc) + T[:, :3, 3]
+        # The prior in the solver's (un-inflated) units: the posterior, inflated again, is then the fused estimate.
+        prior = None if self._fused is None else (self._fused[0], self._fused[1] / p.sigma_inflation)
+        return OffsetProblem(slots, pt, uv, disp, sig, self.stereo.disparity_sigma_px, poses, points, delta0, prior,
+                             uniq)
+
+    def _solve_window(self, travel: float) -> OffsetEstimate | None:
+        """Solve the current window; gate the estimate (sigma, depth spread, dead band, significance)."""
+        p = self.params
+        prob = self._gather()
+        if prob is None:
+            return None
+        sol = solve_offset_problem(prob, self.camera, p.iterations, p.rounds)
+        sol.sigma *= p.sigma_inflation
+        # Depth spread of the points actually used: 90th / 10th percentile of their (corrected) disparities.
+        dmean = np.bincount(prob.pt, weights=np.nan_to_num(prob.disparity), minlength=len(prob.points))
+        cnt = np.bincount(prob.pt, weights=np.isfinite(prob.disparity).astype(float), minlength=len(prob.points))
+        dpt = dmean / np.maximum(cnt, 1) + sol.delta
+        lo, hi = np.percentile(dpt, [10, 90])
+        ratio = float(hi / max(lo, 1e-6))
+        est = OffsetEstimate(sol.delta, sol.sigma, [c.keyframe.id for c in self._window], sol.poses,
+                             prob.point_ids, sol.points, len(prob.points), int(sol.inliers.sum()), travel, ratio,
+                             sol.reduced_chi2)
+        if not sol.ok or not np.isfinite(sol.sigma):
+            est.reason = "singular"
+        elif sol.sigma > p.max_sigma_px:
+            est.reason = f"sigma {sol.sigma:.3f} > {p.max_sigma_px} px"
+        elif ratio < p.min_disparity_ratio:
+            est.reason = f"disparity ratio {ratio:.2f} < {p.min_disparity_ratio}"
+        elif abs(sol.delta) < max(p.min_offset_px, p.min_significance * sol.sigma):
+            est.reason = f"|delta| {abs(sol.delta):.3f} px below the dead band"
+        else:
+            est.adopted = True
+        return est
+
+    def rebase(self, log: KeyframeLog, points: MapPoints) -> None:
+        """After an adoption: the window keyframes take the solved poses (later keyframes follow rigidly), keyframes
+        still holding stereo get their depths corrected, and every live map point with a disparity in the window is
+        re-triangulated from its newest one with the new delta (points of the window solve take the solved
+        positions)."""
+        est = self._pending
+        if est is None:
+            return
+        self._pending = None
+        step = self.delta - self._rebase_delta
+        by_id = {kf.id: kf for kf in log.keyframes}
+        last_win = by_id[est.keyframe_ids[-1]]
+        old_last = last_win.pose.copy()
+        for kid, T in zip(est.keyframe_ids, est.poses):
+            by_id[kid].pose = T.copy()
+        # Keyframes after the window (none when rebase follows observe directly) move with its newest one.
+        corr = last_win.pose @ se3_inverse(old_last)
+        for kf in log.keyframes:
+            if kf.id > est.keyframe_ids[-1]:
+                kf.pose = corr @ kf.pose
+        for kf in log.keyframes:
+            if len(kf.point_ids):
+                kf.stereo = correct_depth(kf.stereo, step, self.camera, self.stereo)
+        st, sig_d = self.stereo, self.stereo.disparity_sigma_px
+        for c in self._solved_window:  # oldest first: newer observations overwrite older ones
+            d = c.disparity + self.delta
+            f = np.flatnonzero((c.point_ids >= 0) & (d >= st.min_disparity_px))
+            ids = c.point_ids[f]
+            live = (ids < points.n) & points.alive[np.minimum(ids, max(points.n - 1, 0))]
+            f, ids = f[live], ids[live]
+            if len(f) == 0:
+                continue
+            Xc, Cc = stereo_point_covariance(self.camera, c.uv[f], d[f], c.sigma[f], np.full(len(f), sig_d))
+            R, t = c.keyframe.pose[:3, :3], c.keyframe.pose[:3, 3]
+            points.pos[ids] = Xc @ R.T + t
+            points.info[ids] = inverse_sym_3x3(R @ Cc @ R.T)
+            points.far[ids] = Xc[:, 2] > st.far_baselines * self.camera.baseline
+        ids = est.point_ids
+        ok = ids < points.n
+        ids, X = ids[ok], est.points[ok]
+        live = points.alive[ids]
+        points.pos[ids[live]] = X[live]
+        self._solved_window = []
+
+    def summary(self) -> dict:
+        """JSON-ready state: the applied delta and sigma, and every solved window."""
+        return {
+            "delta_px": self.delta,
+            "sigma_px": None if not np.isfinite(self.sigma) else self.sigma,
+            "windows": [
+                {"keyframes": [e.keyframe_ids[0], e.keyframe_ids[-1]], "delta_px": e.delta,
+                 "sigma_px": e.sigma if np.isfinite(e.sigma) else None, "points": e.n_points,
+                 "observations": e.n_observations, "translation_m": e.translation,
+                 "disparity_ratio": e.disparity_ratio, "reduced_chi2": e.reduced_chi2, "adopted": e.adopted,
+                 "reason": e.reason}
+                for e in self.history
+            ],
+        }
