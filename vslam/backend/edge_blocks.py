@@ -2,8 +2,9 @@
 
 For an edge with error e = Log(Z^-1 X_i^-1 X_j), Jacobians Jj = Jr^-1(e) and Ji = -Jl^-1(e) Ad(Z^-1) (`blocks`)
 and information Ω: H_ii = Ji^T Ω Ji, H_jj = Jj^T Ω Jj, H_ji = Jj^T Ω Ji, g_i = Ji^T Ω e, g_j = Jj^T Ω e.
-Edges may be used reversed (`orient`), with the information transformed so that the cost term is the same.
-The blocks and gradients go into one (E, 3k + 2, k) array whose rows the sparse assembly adds as they are.
+Edges may be used reversed (`orient`): the same cost term with the Jacobians of its two ends exchanged.
+The blocks and gradients go, a chunk of edges at a time, into one (C, 3k + 2, k) array whose rows the sparse
+assembly adds as they are.
 
 Why buffers: every temporary of a pose graph is an (E, 6, 6) array of a few MB. Allocated afresh, glibc hands each
 one back to the kernel when it is freed and the next allocation page-faults it in again (with transparent huge
@@ -15,6 +16,8 @@ the group's plain functions and the same output layout.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -34,8 +37,8 @@ class EdgeBlocks:
     ) -> None:
         self.group = group
         self.i, self.j, self.Z_inv, self.information = i, j, Z_inv, information
-        self._flipped: np.ndarray | None = None
-        self._unflip: np.ndarray | None = None
+        self._order: np.ndarray | None = None  # edge order (`orient`); None: as given
+        self.num_forward = len(i)  # edges before the first reversed one
         self._minus_ad_z_inv: np.ndarray | None = None  # -Ad(Z^-1) (E, k, k), built on the first linearisation
         self.E, self.k = len(i), 6 if group.dim == 3 else 3
         self._buffers: dict[str, np.ndarray] = {}
@@ -52,16 +55,8 @@ class EdgeBlocks:
         if self.group.dim != 3:
             return self.group.inverse(poses[self.i]) @ poses[self.j]
         E = self.E
-        Xi = self._buffer("Xi", (E, 4, 4))
-        Xj = self._buffer("Xj", (E, 4, 4))
-        np.take(poses, self.i, axis=0, out=Xi)
-        np.take(poses, self.j, axis=0, out=Xj)
-        # X_i^-1 X_j = [R_i^T R_j, R_i^T (t_j - t_i)]: one 3x4 product after moving t_j by -t_i.
-        Xj[:, :3, 3] -= Xi[:, :3, 3]
-        D = self._buffer("D", (E, 4, 4))
-        np.matmul(np.swapaxes(Xi[:, :3, :3], 1, 2), Xj[:, :3, :], out=D[:, :3, :])
-        D[:, 3, 3] = 1.0
-        return D
+        Xi, Xj, D = (self._buffer(name, (E, 4, 4)) for name in ("Xi", "Xj", "D"))
+        return _relative_poses_into(poses, self.i, self.j, Xi, Xj, D)
 
     def errors(self, D: np.ndarray) -> np.ndarray:
         """Errors e = Log(Z^-1 D) (E, k) (a new array) from relative poses D (E, d, d)."""
@@ -71,35 +66,41 @@ class EdgeBlocks:
         np.matmul(self.Z_inv, D, out=M)
         return se3_log_fast(M)
 
-    def orient(self, flipped: np.ndarray) -> None:
+    def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Errors e = Log(Z^-1 X_i^-1 X_j) (E, k) and squared whitened errors e^T Ω e (E,) at poses (N, d, d), in
+        this object's edge order (new arrays). All edges at once: in chunks (as `blocks`) the ~25 numpy calls per
+        chunk cost more than the cache gains (parking-garage 2.1 vs 1.7 ms per cost)."""
+        e = self.errors(self.relative_poses(poses))
+        return e, quadratic_forms(self.information, e)
+
+    def orient(self, flipped: np.ndarray, order: np.ndarray) -> None:
         """Use the edges where flipped (E,) is True reversed (the assembly wants every edge oriented one way,
-        `NormalEquations.flipped`), as the SAME cost term: (j, i) with measurement Z^-1 has the matrix
-        Z X_j^-1 X_i = Z E^-1 Z^-1, so its error is e' = -Ad(Z) e exactly, and information
-        Ω' = Ad(Z^-1)^T Ω Ad(Z^-1) gives e'^T Ω' e' = e^T Ω e."""
-        if not np.any(flipped):
-            return
-        self.i, self.j = np.where(flipped, self.j, self.i), np.where(flipped, self.i, self.j)
-        Z_inv_f = self.Z_inv[flipped]
-        Ad = self.group.adjoint(Z_inv_f)  # Ad(Z^-1)
-        self.Z_inv = self.Z_inv.copy()
-        self.Z_inv[flipped] = self.group.inverse(Z_inv_f)
-        self.information = self.information.copy()
-        self.information[flipped] = np.swapaxes(Ad, 1, 2) @ self.information[flipped] @ Ad
-        self._flipped, self._unflip = flipped, -Ad  # e = -Ad(Z^-1) e'
+        `NormalEquations.flipped`): the same cost term seen from j, whose Jacobians are those of (i, j) exchanged.
+        Edges are kept in `order` (E,), all those used as given first: errors then come in that order
+        (`public` restores the given one), and each chunk of `blocks` is all given or all reversed."""
+        self._order = np.asarray(order)
+        self.num_forward = int(len(flipped) - np.count_nonzero(flipped))
+        self.i, self.j = self.i[order], self.j[order]
+        self.Z_inv, self.information = self.Z_inv[order], self.information[order]
         self._minus_ad_z_inv = None
 
-    def public_errors(self, e: np.ndarray) -> np.ndarray:
-        """Errors (E, k) of the edges as given, from those of the oriented edges."""
-        if self._flipped is None:
-            return e
-        out = e.copy()
-        out[self._flipped] = (self._unflip @ e[self._flipped][:, :, None])[:, :, 0]
+    def public(self, x: np.ndarray) -> np.ndarray:
+        """Per-edge values (E, ...) in the edges' given order, from values in this object's order (`orient`)."""
+        if self._order is None:
+            return x
+        out = np.empty_like(x)
+        out[self._order] = x
         return out
 
-    def blocks(self, e: np.ndarray, omega: np.ndarray) -> np.ndarray:
-        """Each edge's normal-equation blocks at errors e (E, k) with information Ω (E, k, k), in one buffer
-        W (E, 3k + 2, k) of k-rows: the rows of H_ji and H_jj interleaved, g_i^T, g_j^T, then the rows of H_ii
-        (the layout `NormalEquations.assemble_edge_blocks` reads).
+    def internal(self, x: np.ndarray) -> np.ndarray:
+        """Per-edge values (E, ...) in this object's order (`orient`), from values in the given order."""
+        return x if self._order is None else x[self._order]
+
+    def blocks(self, e: np.ndarray, omega: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+        """Each edge's normal-equation blocks at errors e (E, k) with information Ω (E, k, k), chunk by chunk:
+        (first edge, W (C, 3k + 2, k)) of k-rows: the rows of H_ji and H_jj interleaved, g_i^T, g_j^T, then the
+        rows of H_ii (the layout `NormalEquations.assemble_edge_blocks` reads). W is one buffer, overwritten by
+        the next chunk: consume each chunk before asking for the next.
 
         Ji = -Jr^-1(e) Ad(X_j^-1 X_i) = -Jl^-1(e) Ad(Z^-1), because X_j^-1 X_i = Exp(-e) Z^-1 and
         Jr^-1(e) Ad(Exp(-e)) = Jl^-1(e): Ad(Z^-1) is a constant of the edge, and Jl^-1(e) comes with Jr^-1(e) from
@@ -112,27 +113,34 @@ class EdgeBlocks:
         E = self.E
         if self._minus_ad_z_inv is None:
             self._minus_ad_z_inv = -self.group.adjoint(self.Z_inv)
-        W = self._buffer("W", (E, 3 * self.k + 2, self.k))
-        for c0 in range(0, E, CHUNK_EDGES):
-            c1 = min(E, c0 + CHUNK_EDGES)
-            self._chunk_blocks(e[c0:c1], omega[c0:c1], self._minus_ad_z_inv[c0:c1], W[c0:c1])
-        return W
+        W = self._buffer("W", (min(E, CHUNK_EDGES), 3 * self.k + 2, self.k))
+        for start, stop, reversed_ in ((0, self.num_forward, False), (self.num_forward, E, True)):
+            for c0 in range(start, stop, CHUNK_EDGES):
+                c1 = min(stop, c0 + CHUNK_EDGES)
+                self._chunk_blocks(e[c0:c1], omega[c0:c1], self._minus_ad_z_inv[c0:c1], W[: c1 - c0], reversed_)
+                yield c0, W[: c1 - c0]
 
-    def _chunk_blocks(self, e: np.ndarray, omega: np.ndarray, minus_ad_z_inv: np.ndarray, W: np.ndarray) -> None:
-        """`blocks` of a chunk of edges: errors (C, k), information and -Ad(Z^-1) (C, k, k), into W (C, 3k + 2, k)."""
+    def _chunk_blocks(
+        self, e: np.ndarray, omega: np.ndarray, minus_ad_z_inv: np.ndarray, W: np.ndarray,
+        reversed_: bool = False,
+    ) -> None:
+        """`blocks` of a chunk of edges: errors (C, k), information and -Ad(Z^-1) (C, k, k), into W (C, 3k + 2, k);
+        reversed_: the chunk's edges are used reversed (`orient`): J = [Jj | Ji], so the blocks below are those of
+        (j, i), i.e. the rows of H_ij interleaved with those of H_ii, g_j, g_i, then the rows of H_jj."""
         C, k = len(e), self.k
         rows = min(self.E, CHUNK_EDGES)
-        J = self._buffer("J", (rows, k, 2 * k + 1))[:C]  # [Ji | Jj | e]
+        J = self._buffer("J", (rows, k, 2 * k + 1))[:C]  # [Ji | Jj | e], reversed: [Jj | Ji | e]
+        ji, jj = (slice(k, 2 * k), slice(0, k)) if reversed_ else (slice(0, k), slice(k, 2 * k))
         OJ = self._buffer("OJ", (rows, k, 2 * k))[:C]
         Jl = OJ.reshape(-1)[: C * k * k].reshape(C, k, k)  # OJ's memory, free until Ji is computed
         if self.group.dim == 3:
             # W is free until the products below: its memory doubles as the series' three work arrays.
             work = W.reshape(-1)[: 3 * C * 36].reshape(3, C, 6, 6)
-            se3_right_jacobian_inverse_into(e, work[0], work[1], work[2], J[:, :, k: 2 * k], out_left=Jl)
+            se3_right_jacobian_inverse_into(e, work[0], work[1], work[2], J[:, :, jj], out_left=Jl)
         else:
-            J[:, :, k: 2 * k] = self.group.jr_inverse(e)
+            J[:, :, jj] = self.group.jr_inverse(e)
             Jl[:] = self.group.jr_inverse(-e)
-        np.matmul(Jl, minus_ad_z_inv, out=J[:, :, :k])
+        np.matmul(Jl, minus_ad_z_inv, out=J[:, :, ji])
         J[:, :, 2 * k] = e
         # [Jj | e]^T Ω [Ji | Jj] = [[H_ji, H_jj], [g_i^T, g_j^T]] and H_ii = Ji^T (Ω Ji): with Ji, four batched
         # products in all (numpy's per-matrix overhead, not the flops, dominates these 6x6 products).
@@ -140,3 +148,23 @@ class EdgeBlocks:
         top = W.reshape(C, -1)[:, : (2 * k + 2) * k].reshape(C, k + 1, 2 * k)  # a view: splits contiguous rows
         np.matmul(np.swapaxes(J[:, :, k:], 1, 2), OJ, out=top)
         np.matmul(np.swapaxes(J[:, :, :k], 1, 2), OJ[:, :, :k], out=W[:, 2 * k + 2:])
+
+
+def _relative_poses_into(
+    poses: np.ndarray, i: np.ndarray, j: np.ndarray, Xi: np.ndarray, Xj: np.ndarray, D: np.ndarray
+) -> np.ndarray:
+    """D = X_i^-1 X_j (E, 4, 4) for SE(3) poses (N, 4, 4) and node indices i, j (E,), through work arrays Xi, Xj."""
+    np.take(poses, i, axis=0, out=Xi)
+    np.take(poses, j, axis=0, out=Xj)
+    # X_i^-1 X_j = [R_i^T R_j, R_i^T (t_j - t_i)]: one 3x4 product after moving t_j by -t_i.
+    Xj[:, :3, 3] -= Xi[:, :3, 3]
+    np.matmul(np.swapaxes(Xi[:, :3, :3], 1, 2), Xj[:, :3, :], out=D[:, :3, :])
+    D[:, 3, :3] = 0.0
+    D[:, 3, 3] = 1.0
+    return D
+
+
+def quadratic_forms(omega: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """e^T Ω e per edge (E,) for information (E, k, k) and errors (E, k): batched matmuls, (1 x k)(k x k)(k x 1)
+    (parking-garage 0.25 ms, against 0.47 for a product and a row sum, several ms for einsum)."""
+    return (e[:, None, :] @ omega @ e[:, :, None])[:, 0, 0]

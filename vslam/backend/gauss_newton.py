@@ -103,6 +103,7 @@ class PoseGraphProblem:
         self._system: NormalEquations | None = None
         self.edge_blocks = EdgeBlocks(self.group, self.i, self.j, self.Z_inv, self.information)
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._edge_is_loop = self.is_loop  # in edge_blocks' order (`system` may reorder the edges)
 
     @property
     def system(self) -> NormalEquations:
@@ -111,31 +112,32 @@ class PoseGraphProblem:
             self._system = NormalEquations(
                 self.graph.num_nodes, self.k, self.i, self.j, self.fixed, self.linear_solver
             )
-            self.edge_blocks.orient(self._system.flipped)
-            self._cache = None  # errors of the edges as they were oriented
+            self.edge_blocks.orient(self._system.flipped, self._system.edge_order)
+            self._edge_is_loop = self.edge_blocks.internal(self.is_loop)
+            self._cache = None  # errors in the edges' new order
         return self._system
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e (E, k) and squared whitened errors s = e^T Ω e (E,) at poses (N, d, d)."""
         e, s = self._squared_errors(poses)
-        return self.edge_blocks.public_errors(e), s
+        return self.edge_blocks.public(e), self.edge_blocks.public(s)
 
     def _squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Errors and squared whitened errors of the edges as `edge_blocks` orients them (s is the same)."""
-        D = self.edge_blocks.relative_poses(poses)  # X_i^-1 X_j (a buffer)
-        e = self.edge_blocks.errors(D)
-        s = _quadratic_forms(self.edge_blocks.information, e)
+        """Errors and squared whitened errors in `edge_blocks`' edge order, kept for a linearisation there."""
+        e, s = self.edge_blocks.squared_errors(poses)
         # Kept for a linearisation at the same poses (the accepted step's cost check precedes it).
         self._cache = (poses, e, s)
         return e, s
 
     def losses_and_weights(self, s: np.ndarray, edge_weights: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Per-edge robust losses and IRLS weights (E,), times fixed edge weights (GNC) when given."""
+        """Per-edge robust losses and IRLS weights (E,), times fixed edge weights (GNC, in the edges' given order)
+        when given, for squared errors s (E,) and results in `edge_blocks`' edge order."""
         if self.robust:
-            loss, w = edge_losses_and_weights(s, self.is_loop, self.kernels)
+            loss, w = edge_losses_and_weights(s, self._edge_is_loop, self.kernels)
         else:
             loss, w = 0.5 * s, None
         if edge_weights is not None:
+            edge_weights = self.edge_blocks.internal(np.asarray(edge_weights, dtype=np.float64))
             loss = loss * edge_weights
             w = edge_weights if w is None else w * edge_weights
         return loss, w
@@ -149,7 +151,7 @@ class PoseGraphProblem:
         self, poses: np.ndarray, edge_weights: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:
         """CSC data of H (nnz,) and gradient g (n,) of the IRLS-weighted normal equations at poses."""
-        system = self.system  # first: building it may reorient the edges (and drop the cache)
+        system = self.system
         cache = self._cache
         if cache is None or cache[0] is not poses:
             self._squared_errors(poses)
@@ -167,11 +169,6 @@ class PoseGraphProblem:
         free = self.system.free_nodes
         out[free] = self.group.retract(poses[free], step)
         return out
-
-
-def _quadratic_forms(omega: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """e^T Ω e per edge (E,) for information (E, k, k) and errors (E, k) (matmul: much faster than einsum)."""
-    return np.sum((omega @ e[:, :, None])[:, :, 0] * e, axis=1)
 
 
 def graph_cost(graph: PoseGraph, kernel: KernelSpec = None) -> float:
@@ -206,7 +203,7 @@ def optimize(
     start = time.perf_counter()
     problem = problem if problem is not None else PoseGraphProblem(graph, kernel)
     poses = (graph.poses if initial_poses is None else np.asarray(initial_poses, dtype=np.float64)).copy()
-    problem.system  # noqa: B018 - set-up first: it orients the edges, which the first cost's cache depends on
+    problem.system  # noqa: B018 - set-up first: it orders the edges, which the first cost's cache depends on
     cost = problem.cost(poses, edge_weights)
     initial_cost = cost
     damping = initial_damping if solver == "lm" else 0.0

@@ -29,9 +29,16 @@ Each iteration then factorises the already permuted matrix in its natural order,
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
+
+try:  # scipy's own sparse x dense kernel, called directly to add into a kept buffer
+    from scipy.sparse._sparsetools import csc_matvecs as _csc_matvecs
+except ImportError:  # pragma: no cover - private module: fall back to the public product
+    _csc_matvecs = None
 
 try:
     from sksparse import cholmod
@@ -146,67 +153,86 @@ class NormalEquations:
         # `flipped` ones reversed, as the same cost term (`EdgeBlocks.orient`).
         self.flipped = pi < pj
         pi, pj = np.where(self.flipped, pj, pi), np.where(self.flipped, pi, pj)
+        # Assembly order of the edges: those used as given first, then the reversed ones (stable), so that every
+        # chunk of `EdgeBlocks.blocks` is all one or the other (no per-edge swap of Jacobians).
+        self.edge_order = np.argsort(self.flipped, kind="stable")
+        self.num_forward = int(len(pi) - np.count_nonzero(self.flipped))
         # Block pattern of the LOWER triangle (H is symmetric; CHOLMOD reads only the lower part): every diagonal
         # block, stored whole, plus one block per edge between free nodes, at block row pi, block column pj.
+        # key = block_col * M + block_row, sorted = block CSC order; one stable sort gives both the distinct blocks
+        # and each edge's block (no np.unique + searchsorted: 0.2 vs 1 ms on parking-garage).
         both = (pi >= 0) & (pj >= 0) & (pi != pj)
-        keys = np.unique(np.concatenate([
-            np.arange(M, dtype=np.int64) * (M + 1), pj[both] * M + pi[both],
-        ]))  # key = block_col * M + block_row, sorted = block CSC order
+        all_keys = np.concatenate([np.arange(M, dtype=np.int64) * (M + 1), np.where(both, pj * M + pi, -1)])
+        sort = np.argsort(all_keys, kind="stable")
+        sorted_keys = all_keys[sort]
+        first = np.empty(len(sorted_keys), dtype=bool)
+        first[:1] = True
+        np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+        first &= sorted_keys >= 0  # key -1: edges without an off-diagonal block
+        block_of_sorted = np.cumsum(first) - 1
+        keys = sorted_keys[first]
+        block_of_key = np.empty(len(all_keys), dtype=np.int64)
+        block_of_key[sort] = block_of_sorted
         bcol, brow = np.divmod(keys, M)
         T = len(keys)
         bptr = np.zeros(M + 1, dtype=np.int64)
         np.cumsum(np.bincount(bcol, minlength=M), out=bptr[1:])
         count = np.diff(bptr)  # blocks per block column
         rank = np.arange(T) - bptr[bcol]
-        # Scalar CSC: column J*k+b holds count[J]*k rows; block t at (brow, bcol) puts entry (a, b) at
-        # k^2 bptr[J] + b count[J] k + rank k + a. Built directly (no (T, k, k) position array): column J*k+b
-        # lists the rows brow*k + a of block column J's blocks, the same list for each of its k columns.
+        # Scalar CSC: column J*k+b holds count[J]*k rows, the rows brow*k + a of block column J's blocks (the same
+        # list for each of its k columns). Block t at (brow, bcol) puts entry (a, b) at
+        # k^2 bptr[J] + b count[J] k + rank k + a: column b of block t is the k contiguous entries from
+        # k (k bptr[J] + rank + b count[J]), a multiple of k. Viewed as rows of k, the CSC data is one row per block
+        # column, and so is the gradient (rows nnz/k + block). Each edge contributes 3k + 2 such rows
+        # (`EdgeBlocks.blocks`): the rows of H_ji (= the columns of H_ij, stored as is at block (pi, pj))
+        # interleaved with those of H_jj (= its columns, symmetric), g_i, g_j, then the rows of H_ii. Rows of fixed
+        # nodes and of self-loop edges (whose blocks sum to zero exactly: Ji = -Jj when X_i = X_j) go to one dropped
+        # row. Diagonal blocks are added whole: CHOLMOD reads only the lower triangle of its (lower-stored) input,
+        # so their upper halves are never read.
         r = np.arange(k)
         self.nnz = int(k * k * T)
-        col_len = np.repeat(count * k, k)  # (n,)
-        indptr = np.zeros(self.n + 1, dtype=np.int64)
-        np.cumsum(col_len, out=indptr[1:])
-        rows_of_blocks = (brow[:, None] * k + r).ravel()  # (T k,) in block CSC order
-        seg_start = np.repeat(bptr[:-1] * k, k)  # start of each scalar column's list in rows_of_blocks
-        gather = np.arange(self.nnz) + np.repeat(seg_start - indptr[:-1], col_len)
-        self._indices = rows_of_blocks[gather].astype(np.int32)
-        self._indptr = indptr.astype(np.int32)
-        # Column b of block t is the k contiguous entries from k^2 bptr[J] + rank k + b count[J] k, a multiple of
-        # k: viewed as rows of k, the CSC data is one row per block column, and so is the gradient (rows nnz/k +
-        # block). Each edge contributes 3k + 2 such rows (`EdgeBlocks.blocks`): the rows of H_ji (= the columns of
-        # H_ij, stored as is at block (pi, pj)) interleaved with those of H_jj (= its columns, symmetric), g_i,
-        # g_j, then the rows of H_ii. Rows of fixed nodes and of self-loop edges (whose blocks sum to zero exactly:
-        # Ji = -Jj when X_i = X_j) go to one dropped row. Diagonal blocks are added whole: CHOLMOD reads only the
-        # lower triangle of its (lower-stored) input, so their upper halves are never read.
         seg_rows = self.nnz // k
         drop = seg_rows + M
         self._rows = drop + 1
-        base = np.append(k * bptr[bcol] + rank, drop)  # first segment row of each block (T + 1,)
-        stride = np.append(count[bcol], 0)  # segment rows between its columns
+        # Segment row of column b of every block (T + 1, k), the last row a sentinel block in the dropped row.
+        seg = np.empty((T + 1, k), dtype=np.int64)
+        np.add((k * bptr[bcol] + rank)[:, None], r * count[bcol][:, None], out=seg[:T])
+        seg[T] = drop
+        # The row indices, written per segment (k entries) instead of gathered per entry from nnz-sized index
+        # arrays: 0.3 vs 2.7 ms and ~1500 fewer page faults on parking-garage.
+        indices = np.empty((seg_rows, k), dtype=np.int32)
+        indices[seg[:T]] = (brow * k).astype(np.int32)[:, None, None] + r.astype(np.int32)
+        self._indices = indices.reshape(-1)
+        self._indptr = np.zeros(self.n + 1, dtype=np.int32)
+        np.cumsum(np.repeat(count * k, k), out=self._indptr[1:])
         diag_t = bptr[:-1]  # lower triangle: the diagonal block is the first (smallest row) of its column
-        self._diag_pos = ((base[diag_t, None] + r * stride[diag_t, None]) * k + r).ravel()  # block = scalar order
+        self._diag_pos = (seg[diag_t] * k + r).ravel()  # block = scalar order
         diag_or_sentinel = np.append(diag_t, T)  # indexed by -1 (fixed node): the sentinel block
         t_ii = np.where(pi != pj, diag_or_sentinel[pi], T)
         t_jj = np.where(pi != pj, diag_or_sentinel[pj], T)
-        t_ij = np.where(both, np.searchsorted(keys, np.where(both, pj * M + pi, 0)), T)
+        t_ij = np.where(both, block_of_key[M:], T)
         E = len(pi)
         target = np.empty((E, 3 * k + 2), dtype=np.int32)
-        target[:, 0: 2 * k: 2] = base[t_ij, None] + r * stride[t_ij, None]
-        target[:, 1: 2 * k: 2] = base[t_jj, None] + r * stride[t_jj, None]
+        target[:, 0: 2 * k: 2] = seg[t_ij]
+        target[:, 1: 2 * k: 2] = seg[t_jj]
         target[:, 2 * k] = np.where(pi >= 0, seg_rows + pi, drop)
         target[:, 2 * k + 1] = np.where(pj >= 0, seg_rows + pj, drop)
-        target[:, 2 * k + 2:] = base[t_ii, None] + r * stride[t_ii, None]
-        # One non-zero per column: the CSC matrix that adds each edge row into its target row.
-        ncols = target.size
-        self._segment_sum = sp.csc_matrix(
-            (np.ones(ncols), target.ravel(), np.arange(ncols + 1, dtype=np.int32)), shape=(self._rows, ncols)
-        )
+        target[:, 2 * k + 2:] = seg[t_ii]
+        # Assembly (`assemble_edge_blocks`): row n of the edge rows goes to row target[n], i.e. a sparse matrix with
+        # one unit non-zero per column times the rows, applied chunk by chunk.
+        self._target = target[self.edge_order].reshape(-1)  # rows in assembly order (`edge_order`)
+        self._out: np.ndarray | None = None  # (rows, k) assembly output, allocated on the first assembly
+        self._unit_ptr: np.ndarray | None = None  # column pointers and values of one chunk's unit matrix
+        self._units: np.ndarray | None = None
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
         self._factor = None
         if self.linear_solver == "cholmod" and self.n > 0:
             # Symbolic analysis of the pattern alone, reused by every numeric factorisation.
-            self._factor = cholmod.analyze(self._lower(np.ones(self.nnz)), mode="auto", ordering_method="natural")
+            # The values are not read: the (still unused) assembly buffer serves, rather than nnz fresh ones.
+            self._out = np.zeros((self._rows, k))
+            pattern = self._lower(self._out[: self.nnz // k].reshape(-1))
+            self._factor = cholmod.analyze(pattern, mode="auto", ordering_method="natural")
 
     def _lower(self, data: np.ndarray) -> sp.csc_matrix:
         """Lower triangle of H (n, n) as CSC, plus the (unread) upper halves of the diagonal blocks."""
@@ -219,16 +245,37 @@ class NormalEquations:
         L = sp.tril(self._lower(data), format="csc")  # the diagonal blocks' upper halves are not maintained
         return (L + sp.tril(L, k=-1, format="csc").T).tocsc()
 
-    def assemble_edge_blocks(self, W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """CSC data of H (nnz,) and g (n,) from each (oriented, see `flipped`) edge's k-rows (E, 3k + 2, k): the
-        rows of H_ji and H_jj interleaved, g_i^T, g_j^T, the rows of H_ii (`EdgeBlocks.blocks`).
+    def assemble_edge_blocks(self, chunks: Iterable[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and g (n,) from chunks (first edge in `edge_order`, rows (C, 3k + 2, k)) of each
+        (oriented, see `flipped`) edge's k-rows: the rows of H_ji and H_jj interleaved, g_i^T, g_j^T, the rows of H_ii
+        (`EdgeBlocks.blocks`). Both are views of one buffer, overwritten by the next assembly.
 
-        Every row is a contiguous k-run of the CSC data (or of g), so assembly is one sparse (one non-zero per
-        column) times dense (rows of k) product, scipy's csc_matvecs: measured on parking-garage 0.75 ms against
-        1.3 ms for `np.bincount` over the same values one scalar at a time, and a pattern 6x smaller to build.
+        Every row is a contiguous k-run of the CSC data (or of g), so assembly is a sparse (one unit non-zero per
+        column) times dense (rows of k) product, scipy's csc_matvecs (parking-garage 0.75 ms against 1.3 ms for
+        `np.bincount` one scalar at a time), here added chunk by chunk into a buffer kept for the optimisation:
+        the edge rows then only ever exist for one chunk (1 MB, in cache, instead of 6 MB for all edges) and the
+        2.3 MB output is paged in once, not per linearisation (parking-garage: ~2600 fewer page faults, 2-3 ms).
         """
-        out = self._segment_sum @ W.reshape(-1, self.k)
-        return out[: self.nnz // self.k].ravel(), out[self.nnz // self.k: self._rows - 1].ravel()
+        k, width = self.k, 3 * self.k + 2
+        if self._out is None:
+            self._out = np.zeros((self._rows, k))
+        else:
+            self._out.fill(0.0)
+        out = self._out
+        for first_edge, rows in chunks:
+            cols = len(rows) * width
+            target = self._target[first_edge * width: first_edge * width + cols]
+            if _csc_matvecs is not None:
+                if self._unit_ptr is None or len(self._unit_ptr) < cols + 1:
+                    self._unit_ptr = np.arange(cols + 1, dtype=np.int32)
+                    self._units = np.ones(cols)
+                # out += S rows, S (rows, cols) with S[target[c], c] = 1: scipy's kernel, without its fresh output.
+                _csc_matvecs(self._rows, cols, k, self._unit_ptr[: cols + 1], target, self._units[:cols],
+                             rows.reshape(-1), out.reshape(-1))
+            else:  # pragma: no cover - scipy without its private kernels
+                S = sp.csc_matrix((np.ones(cols), target, np.arange(cols + 1)), shape=(self._rows, cols))
+                out += S @ rows.reshape(cols, k)
+        return out[: self.nnz // k].reshape(-1), out[self.nnz // k: self._rows - 1].reshape(-1)
 
     def diagonal(self, data: np.ndarray) -> np.ndarray:
         """Diagonal (n,) of H given its CSC data."""

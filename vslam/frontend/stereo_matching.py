@@ -115,11 +115,19 @@ def subpixel_right_column(
     strip = right_img[rows, (ur0[idx, None] + np.arange(-w - L, w + L + 1))[:, None, :]].astype(np.float32)
     left -= left.mean(axis=(1, 2), keepdims=True)
     n_off = 2 * L + 1
-    sad = np.empty((len(idx), n_off), np.float32)
+    n = len(idx)
+    sad = np.empty((n, n_off), np.float32)
     size = 2 * w + 1
+    # Mean of every candidate patch from cumulated column sums of the strip; then one reused buffer per offset.
+    cols = np.zeros((n, strip.shape[2] + 1), np.float32)
+    np.cumsum(strip.sum(axis=1), axis=1, out=cols[:, 1:])
+    means = (cols[:, size:] - cols[:, :-size]) / (size * size)
+    tmp = np.empty((n, size, size), np.float32)
     for o in range(n_off):  # loop over offsets (9), not over features
-        patch = strip[:, :, o : o + size]
-        sad[:, o] = np.abs(left - (patch - patch.mean(axis=(1, 2), keepdims=True))).sum(axis=(1, 2))
+        np.subtract(strip[:, :, o : o + size], left, out=tmp)
+        tmp -= means[:, o, None, None]
+        np.abs(tmp, out=tmp)
+        sad[:, o] = tmp.reshape(n, -1).sum(axis=1)
     j = np.argmin(sad, axis=1)
     interior = (j > 0) & (j < n_off - 1)
     jc = np.clip(j, 1, n_off - 2)
