@@ -74,6 +74,53 @@ def test_assembled_system_equals_dense_jacobian_products(solver: str) -> None:
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
+def test_reordered_edges_keep_errors_kernels_and_weights_in_given_order(solver: str) -> None:
+    # The assembly reorders and reverses edges internally (`NormalEquations.edge_order`, `EdgeBlocks.orient`);
+    # errors, kernels by edge kind and GNC edge weights must still refer to the edges as given. Oracle: dense
+    # J^T W Ω J and J^T W Ω e with W = IRLS weight x edge weight per edge, all in the given order.
+    from vslam.backend.kernels import edge_losses_and_weights
+
+    graph = noisy_graph(num_nodes=40, num_loops=60, seed=3)
+    e_all = graph.edges()
+    is_loop = np.zeros(len(e_all.i), dtype=bool)
+    is_loop[39:] = True  # the chain first, then the random loops
+    g2 = PoseGraph(dim=3)
+    g2.add_nodes(np.arange(40), graph.poses)
+    g2.add_edges(e_all.i, e_all.j, e_all.measurements, e_all.information, np.where(is_loop, "loop", "odometry"))
+    g2.fix(0)
+    problem = PoseGraphProblem(g2, kernel={"odometry": None, "loop": "cauchy"}, linear_solver=solver)
+    flipped = problem.system.flipped
+    assert flipped.any() and not flipped.all()  # the test needs both orientations
+    rng = np.random.default_rng(4)
+    weights = rng.uniform(0.1, 1.0, len(problem.i))
+    e, Ji, Jj = between_errors_and_jacobians(problem.group, g2.poses, problem.i, problem.j, problem.Z_inv)
+    s = np.einsum("ea,eab,eb->e", e, problem.information, e)
+    got_e, got_s = problem.squared_errors(g2.poses)
+    np.testing.assert_allclose(got_e, e, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(got_s, s, rtol=1e-12, atol=0)
+    loss, irls = edge_losses_and_weights(s, problem.is_loop, problem.kernels)
+    assert problem.cost(g2.poses, weights) == pytest.approx(float(np.sum(weights * loss)), rel=1e-12)
+    data, grad = problem.linearize(g2.poses, weights)
+    E, k, N = len(e), problem.k, g2.num_nodes
+    A = np.zeros((E * k, N * k))
+    Wd = np.zeros((E * k, E * k))
+    for n, (i, j) in enumerate(zip(problem.i, problem.j)):
+        rows = slice(n * k, (n + 1) * k)
+        A[rows, i * k:(i + 1) * k] += Ji[n]
+        A[rows, j * k:(j + 1) * k] += Jj[n]
+        Wd[rows, rows] = weights[n] * irls[n] * problem.information[n]
+    free = (problem.system.free_nodes[:, None] * k + np.arange(k)).ravel()
+    order = problem.system._node_pos.ravel()
+    H_dense = (A.T @ Wd @ A)[np.ix_(free, free)]
+    g_dense = (A.T @ Wd @ e.ravel())[free]
+    H = problem.system.matrix(data).toarray()[np.ix_(order, order)]
+    assert np.allclose(H, H_dense, rtol=1e-10, atol=1e-8 * np.abs(H_dense).max())
+    assert np.allclose(grad[order], g_dense, rtol=1e-10, atol=1e-8 * np.abs(g_dense).max())
+    # The shared work arrays (relative poses / linearisation) leave the next cost exact.
+    assert problem.cost(g2.poses, weights) == pytest.approx(float(np.sum(weights * loss)), rel=1e-12)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
 @pytest.mark.parametrize("damping", [0.0, 1e-3])
 def test_solver_matches_a_dense_solve(solver: str, damping: float) -> None:
     graph = noisy_graph()
@@ -211,3 +258,18 @@ def test_chunked_linearisation_equals_one_chunk(dim: int, monkeypatch: pytest.Mo
     data_c, grad_c = PoseGraphProblem(graph).linearize(graph.poses)
     np.testing.assert_allclose(data_c, data, rtol=1e-11, atol=1e-12 * np.abs(data).max())
     np.testing.assert_allclose(grad_c, grad, rtol=1e-11, atol=1e-12 * np.abs(grad).max())
+
+
+@needs_cholmod
+def test_cholmod_calls_run_openmp_serially_and_restore_the_setting() -> None:
+    # CHOLMOD's compiled-in num_threads(4) regions are made inactive only around its calls (`_serial_openmp`).
+    gomp = linear_system._GOMP
+    if gomp is None:
+        pytest.skip("CHOLMOD here does not use GNU OpenMP")
+    before = gomp.omp_get_max_active_levels()
+    with linear_system._serial_openmp():
+        assert gomp.omp_get_max_active_levels() == 0
+    assert gomp.omp_get_max_active_levels() == before
+    graph = noisy_graph(num_nodes=12, num_loops=4)
+    steps_of(PoseGraphProblem(graph, linear_solver="cholmod"), 0.0)
+    assert gomp.omp_get_max_active_levels() == before

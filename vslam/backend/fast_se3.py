@@ -9,10 +9,9 @@ import numpy as np
 from vslam.geometry.so3 import so3_log
 
 
-def se3_log_fast(T: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+def se3_log_fast(T: np.ndarray) -> np.ndarray:
     """Tangent vectors (E, 6) [omega, v] of poses (E, 4, 4), equal to `se3_log` (same SO(3) log, V^-1 t by cross
-    products instead of 3x3 matrices: V^-1 t = t - (w x t)/2 + d w x (w x t), d = 1/t^2 - (1+cos t)/(2 t sin t)),
-    written into out (E, 6) when given."""
+    products instead of 3x3 matrices: V^-1 t = t - (w x t)/2 + d w x (w x t), d = 1/t^2 - (1+cos t)/(2 t sin t))."""
     w = so3_log(T[:, :3, :3])
     t = T[:, :3, 3]
     theta2 = np.einsum("ij,ij->i", w, w)
@@ -22,7 +21,7 @@ def se3_log_fast(T: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.where(small, 1.0 / 12.0 + theta2 / 720.0, (1.0 - half / np.tan(half)) / (theta * theta))
     wt = _cross(w, t)
-    out = np.empty((len(T), 6)) if out is None else out
+    out = np.empty((len(T), 6))
     out[:, :3] = w
     out[:, 3:] = t - 0.5 * wt + d[:, None] * _cross(w, wt)
     return out
@@ -63,4 +62,3 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
     out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
     return out
-

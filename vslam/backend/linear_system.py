@@ -4,9 +4,10 @@ The pattern (which scalar entries of H are non-zero, and where each edge's block
 edges and fixed nodes, so it is built once (`NormalEquations`). Only the lower triangle of the symmetric H is
 stored, in CSC; every column of a k x k block is a contiguous run of k entries starting at a multiple of k, so the
 CSC data viewed as rows of k holds one row per block column, and the gradient one row per node. Each edge's blocks
-come as such rows (`EdgeBlocks.blocks`, edges oriented so that their off-diagonal block is stored as computed), and
-assembly is one product of a sparse matrix with one non-zero per column (which row goes where) with those rows:
-no COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
+come as such rows (`EdgeBlocks.blocks`, a chunk of edges at a time, edges oriented so that their off-diagonal block
+is stored as computed, in `edge_order`), and assembly adds each chunk by a product of a sparse matrix with one
+non-zero per column (which row goes where) with those rows, into one buffer kept for the optimisation: no
+COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node), expanded to the k scalars of each node:
 - with CHOLMOD, its AMD on the block graph (~1 ms), plus SuperLU's minimum degree on A^T + A (4-6 ms) when AMD's
@@ -21,7 +22,9 @@ Each iteration then factorises the already permuted matrix in its natural order,
   which measured right on all five benchmark graphs) is done once on the pattern, then each iteration only
   refactorises numerically. Same H, loaded 2-core machine, OpenBLAS: sphere2500 40 ms vs SuperLU's 99 ms,
   parking-garage 10 vs 23 ms, M3500 4.5 vs 15 ms. With Debian's reference BLAS the supernodal factor is 3x slower
-  (148 ms on sphere2500), so an optimised BLAS (libopenblas0) matters. scikit-sparse 0.5 needs SuiteSparse >= 7;
+  (148 ms on sphere2500), so an optimised BLAS (libopenblas0) matters. CHOLMOD's own OpenMP loops are run on the
+  calling thread (`_serial_openmp`): parking-garage 6-7.5 ms per factorisation instead of 9-22 ms, sphere2500 26
+  instead of 40-107 ms (the range: how busy the other core is). scikit-sparse 0.5 needs SuiteSparse >= 7;
   0.4.16 builds against Debian 12's libsuitesparse-dev (5.12).
 - SuperLU (scipy, the fallback) in symmetric mode without pivoting on the mirrored full matrix, a full
   factorisation every iteration.
@@ -29,7 +32,10 @@ Each iteration then factorises the already permuted matrix in its natural order,
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import ctypes
+import os
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import scipy.sparse as sp
@@ -46,6 +52,40 @@ except ImportError:  # optional: `pip install vslam[fast]` with SuiteSparse's he
     cholmod = None
 
 LINEAR_SOLVERS = ("auto", "cholmod", "superlu")
+
+
+def _loaded_libgomp() -> ctypes.CDLL | None:
+    """GNU OpenMP runtime if this process has already loaded it (CHOLMOD links it), else None (never loads it)."""
+    try:
+        return ctypes.CDLL("libgomp.so.1", mode=os.RTLD_NOLOAD)
+    except (OSError, AttributeError):  # not loaded, not Linux/glibc
+        return None
+
+
+_GOMP = _loaded_libgomp() if cholmod is not None else None
+
+
+@contextmanager
+def _serial_openmp() -> Iterator[None]:
+    """Run the enclosed CHOLMOD calls with every OpenMP parallel region inactive (one thread), then restore.
+
+    SuiteSparse 5's CHOLMOD opens tiny `omp parallel for num_threads(4)` loops per supernode (zeroing it, clearing
+    maps), a thread count compiled in, so OMP_NUM_THREADS does not change it. On a 2-core machine each region
+    wakes three sleeping threads through futexes: ~1000 context switches per parking-garage factorisation, which
+    then takes 11-22 ms instead of 7.5 ms (measured in one process, same factor, same matrix; the 22 ms when the
+    other core is busy). max-active-levels 0 makes every region run on the calling thread; it is a process-wide
+    setting, so it is only held for the duration of the calls."""
+    if _GOMP is None:
+        yield
+        return
+    levels = _GOMP.omp_get_max_active_levels()
+    _GOMP.omp_set_max_active_levels(0)
+    try:
+        yield
+    finally:
+        _GOMP.omp_set_max_active_levels(levels)
+
+
 _SUPERLU_SPD = dict(diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
 
 
@@ -77,8 +117,9 @@ def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray, k:
          (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
         shape=(num_blocks, num_blocks),
     )
-    factor = cholmod.analyze(L, mode="simplicial", ordering_method="amd")
-    factor.cholesky_inplace(L)
+    with _serial_openmp():
+        factor = cholmod.analyze(L, mode="simplicial", ordering_method="amd")
+        factor.cholesky_inplace(L)
     order, flops = factor.P(), _flops(np.diff(factor.L().indptr), k)
     if flops > 1e8:
         mmd_order, mmd_counts = _mmd_ordering(num_blocks, a, b)
@@ -156,11 +197,10 @@ class NormalEquations:
         # Assembly order of the edges: those used as given first, then the reversed ones (stable), so that every
         # chunk of `EdgeBlocks.blocks` is all one or the other (no per-edge swap of Jacobians).
         self.edge_order = np.argsort(self.flipped, kind="stable")
-        self.num_forward = int(len(pi) - np.count_nonzero(self.flipped))
         # Block pattern of the LOWER triangle (H is symmetric; CHOLMOD reads only the lower part): every diagonal
         # block, stored whole, plus one block per edge between free nodes, at block row pi, block column pj.
         # key = block_col * M + block_row, sorted = block CSC order; one stable sort gives both the distinct blocks
-        # and each edge's block (no np.unique + searchsorted: 0.2 vs 1 ms on parking-garage).
+        # and each edge's block (no np.unique + searchsorted: 0.25 vs 1 ms on parking-garage, line profiler).
         both = (pi >= 0) & (pj >= 0) & (pi != pj)
         all_keys = np.concatenate([np.arange(M, dtype=np.int64) * (M + 1), np.where(both, pj * M + pi, -1)])
         sort = np.argsort(all_keys, kind="stable")
@@ -199,7 +239,7 @@ class NormalEquations:
         np.add((k * bptr[bcol] + rank)[:, None], r * count[bcol][:, None], out=seg[:T])
         seg[T] = drop
         # The row indices, written per segment (k entries) instead of gathered per entry from nnz-sized index
-        # arrays: 0.3 vs 2.7 ms and ~1500 fewer page faults on parking-garage.
+        # arrays: 0.7 vs 2.7 ms (line profiler) and ~900 fewer page faults on parking-garage.
         indices = np.empty((seg_rows, k), dtype=np.int32)
         indices[seg[:T]] = (brow * k).astype(np.int32)[:, None, None] + r.astype(np.int32)
         self._indices = indices.reshape(-1)
@@ -232,7 +272,8 @@ class NormalEquations:
             # The values are not read: the (still unused) assembly buffer serves, rather than nnz fresh ones.
             self._out = np.zeros((self._rows, k))
             pattern = self._lower(self._out[: self.nnz // k].reshape(-1))
-            self._factor = cholmod.analyze(pattern, mode="auto", ordering_method="natural")
+            with _serial_openmp():
+                self._factor = cholmod.analyze(pattern, mode="auto", ordering_method="natural")
 
     def _lower(self, data: np.ndarray) -> sp.csc_matrix:
         """Lower triangle of H (n, n) as CSC, plus the (unread) upper halves of the diagonal blocks."""
@@ -254,7 +295,8 @@ class NormalEquations:
         column) times dense (rows of k) product, scipy's csc_matvecs (parking-garage 0.75 ms against 1.3 ms for
         `np.bincount` one scalar at a time), here added chunk by chunk into a buffer kept for the optimisation:
         the edge rows then only ever exist for one chunk (1 MB, in cache, instead of 6 MB for all edges) and the
-        2.3 MB output is paged in once, not per linearisation (parking-garage: ~2600 fewer page faults, 2-3 ms).
+        2.3 MB output is paged in once, not per linearisation (parking-garage, interleaved with GTSAM as in the
+        benchmark: ~1300 fewer page faults per optimisation, the first two linearisations 2.8 ms faster).
         """
         k, width = self.k, 3 * self.k + 2
         if self._out is None:
@@ -291,11 +333,12 @@ class NormalEquations:
             # Marquardt scaling, floored so that zero-curvature directions are damped too.
             data[self._diag_pos] = diag + damping * np.maximum(diag, 1e-9 * max(diag.max(), 1.0))
         if self._factor is not None:
-            try:
-                self._factor.cholesky_inplace(self._lower(data))
-            except cholmod.CholmodError as exc:  # not positive definite
-                raise np.linalg.LinAlgError(str(exc)) from exc
-            x = self._factor.solve_A(-grad)
+            with _serial_openmp():
+                try:
+                    self._factor.cholesky_inplace(self._lower(data))
+                except cholmod.CholmodError as exc:  # not positive definite
+                    raise np.linalg.LinAlgError(str(exc)) from exc
+                x = self._factor.solve_A(-grad)
         else:
             try:
                 lu = sla.splu(self.matrix(data), permc_spec="NATURAL", **_SUPERLU_SPD)
