@@ -27,8 +27,9 @@ from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.frontend.motion import pose_jacobian
 from vslam.frontend.params import DisparityOffsetParams, StereoParams
-from vslam.frontend.stereo_matching import StereoDepth
+from vslam.frontend.stereo_matching import StereoDepth, depth_from_disparity
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
@@ -75,14 +76,8 @@ def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params
         return depth
     d = depth.disparity + delta
     valid = depth.valid & (d >= params.min_disparity_px)
-    d = np.where(valid, d, np.nan)
-    u_right = np.where(valid, depth.u_right - delta, np.nan)
-    z = np.full(len(d), np.inf)
-    z[valid] = camera.bf / d[valid]
-    sigma = np.full(len(d), np.inf)
-    sigma[valid] = z[valid] ** 2 / camera.bf * params.disparity_sigma_px
-    far = valid & (z > params.far_baselines * camera.baseline)
-    return StereoDepth(u_right, d, z, sigma, valid, far)
+    return depth_from_disparity(np.where(valid, depth.u_right - delta, np.nan), np.where(valid, d, np.nan), camera,
+                                params)
 
 
 @dataclass
@@ -155,12 +150,7 @@ def _jacobians(prob: OffsetProblem, poses: np.ndarray, X: np.ndarray, camera: St
     Jx[:, 1, 2] = -camera.fy * X[:, 1] * iz * iz / s
     Jx[:, 2, 2] = np.where(stereo, -camera.bf * iz * iz / sd, 0.0)
     # X_c(T Exp(xi)) = Exp(-xi) X_c -> dX_c/d[w, v] = [[X_c]x, -I]; dX_c/dX_w = R_c_w.
-    Jc = np.empty((len(X), 3, 6))
-    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
-    Jc[:, :, 0] = Jx[:, :, 1] * z - Jx[:, :, 2] * y
-    Jc[:, :, 1] = Jx[:, :, 2] * x - Jx[:, :, 0] * z
-    Jc[:, :, 2] = Jx[:, :, 0] * y - Jx[:, :, 1] * x
-    Jc[:, :, 3:] = -Jx
+    Jc = pose_jacobian(Jx, X)
     R_c_w = np.swapaxes(poses[:, :3, :3], 1, 2)[prob.kf]
     Jp = Jx @ R_c_w
     Jd = np.zeros((len(X), 3))

@@ -13,7 +13,7 @@ import numpy as np
 from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
-from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, whitening
+from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, pose_jacobian, whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
@@ -82,12 +82,7 @@ def _jacobians(
     WJ[:, :, 2] = (W[:, :, 2] * (camera.bf * iz)[:, None] - WJ[:, :, 0] * X[:, None, 0] - WJ[:, :, 1] * X[:, None, 1]) * iz[:, None]
     # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w.
     # Row a of WJ times [X]x is (a x X): a cross product instead of a batched 3x3 product.
-    Jc = np.empty((len(X), 3, 6))
-    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
-    Jc[:, :, 0] = WJ[:, :, 1] * z - WJ[:, :, 2] * y
-    Jc[:, :, 1] = WJ[:, :, 2] * x - WJ[:, :, 0] * z
-    Jc[:, :, 2] = WJ[:, :, 0] * y - WJ[:, :, 1] * x
-    Jc[:, :, 3:] = -WJ
+    Jc = pose_jacobian(WJ, X)
     Jp = np.empty_like(WJ)
     for k, sl in enumerate(blocks):
         Jp[sl] = WJ[sl] @ R[k]

@@ -120,8 +120,9 @@ def whitening(
     return W
 
 
-def _whitened_pose_jacobian(WJp: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """Whitened Jacobians (M, 3, 6) w.r.t. [rot, trans] from W Jp (M, 3, 3) and camera-frame points X (M, 3):
+def pose_jacobian(WJp: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Whitened pose Jacobians (M, 3, 6), tangent [rot, trans] (right perturbation of T_w_c), from the whitened
+    point Jacobians W Jp (M, 3, 3) of camera-frame points X (M, 3, metres):
     W Jp [ [X]x, -I ], where row a of W Jp times [X]x is the cross product a x X."""
     J = np.empty((len(X), 3, 6))
     x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
@@ -161,7 +162,7 @@ def refine_pose(
                     cov_c = R_cw @ point_cov_w @ R_cw.T
                 W = whitening(S_meas, stereo, Jp, cov_c)
             rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))
-            Jw = _whitened_pose_jacobian(W @ Jp, X)
+            Jw = pose_jacobian(W @ Jp, X)
             e = np.sqrt(np.sum(rw * rw, axis=1))
             w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
             if inl.sum() < 3:
@@ -184,7 +185,7 @@ def refine_pose(
         chi2 = np.sum(rw * rw, axis=1)
         inl = (chi2 <= chi2_thr) & (X[:, 2] > 0)
     _, Jp, X = stereo_projection(T, pos_w, camera)
-    Jw = _whitened_pose_jacobian(W @ Jp, X)
+    Jw = pose_jacobian(W @ Jp, X)
     Jf = Jw[inl].reshape(-1, 6)
     H = Jf.T @ Jf
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")

@@ -154,7 +154,7 @@ def match_stereo(
     u_right = np.full(n, np.nan)
     disparity = np.full(n, np.nan)
     if n == 0 or len(right) == 0:
-        return _depth_from(u_right, disparity, camera, params)
+        return depth_from_disparity(u_right, disparity, camera, params)
     max_d = params.max_disparity_px or camera.bf / params.min_depth
     qi, ti = band_pairs(left.uv[:, 1], params.row_tolerance * scales[left.octave], right.uv[:, 1])
     d = left.uv[qi, 0] - right.uv[ti, 0]
@@ -175,10 +175,14 @@ def match_stereo(
     disparity[q] = disp[good]
     # The measurement keeps the disparity; the right column is expressed at the keypoint's own left column.
     u_right[q] = left.uv[q, 0] - disp[good]
-    return _depth_from(u_right, disparity, camera, params)
+    return depth_from_disparity(u_right, disparity, camera, params)
 
 
-def _depth_from(u_right: np.ndarray, disparity: np.ndarray, camera: StereoCamera, params: StereoParams) -> StereoDepth:
+def depth_from_disparity(
+    u_right: np.ndarray, disparity: np.ndarray, camera: StereoCamera, params: StereoParams
+) -> StereoDepth:
+    """StereoDepth from right columns and disparities (N,) px (nan: no match): z = fx b / d (m), its first-order
+    sigma, validity and the far flag (beyond params.far_baselines)."""
     valid = np.isfinite(disparity)
     depth = np.full(len(disparity), np.inf)
     depth[valid] = camera.bf / disparity[valid]
