@@ -132,10 +132,11 @@ def test_output_files(raw_run):
 
 
 @pytest.mark.slow
-def test_runs_are_deterministic(tmp_path):
-    """Same input and config give the same trajectory (RANSAC seeded from the config)."""
-    _, a = _run(KITTI_S2, tmp_path / "a", max_frames=8)
-    _, b = _run(KITTI_S2, tmp_path / "b", max_frames=8)
+def test_runs_are_deterministic(s2_run, tmp_path):
+    """Same input and config give the same trajectory (RANSAC seeded from the config), whatever the timing of the
+    local-mapping thread, through S2's disparity-offset adoptions (first one at keyframe 9)."""
+    _, a = s2_run
+    _, b = _run(KITTI_S2, tmp_path / "b")
     np.testing.assert_array_equal(a.trajectory.poses, b.trajectory.poses)
 
 
