@@ -48,22 +48,17 @@ def steps_of(problem: PoseGraphProblem, damping: float) -> np.ndarray:
     return problem.system.solve(data, grad, damping)
 
 
-@pytest.mark.parametrize("solver", SOLVERS)
-def test_assembled_system_equals_dense_jacobian_products(solver: str) -> None:
-    graph = noisy_graph()
-    graph.add_edge(5, 5, se3_exp(np.full(6, 0.01)), np.eye(6))  # a self-loop: constant error, no curvature
-    problem = PoseGraphProblem(graph, linear_solver=solver)
-    data, grad = problem.linearize(graph.poses)
-    # Oracle: dense J^T Ω J and J^T Ω e from the per-edge Jacobians, over all nodes, then the free ones.
-    e, Ji, Jj = between_errors_and_jacobians(problem.group, graph.poses, problem.i, problem.j, problem.Z_inv)
-    E, k, N = len(e), problem.k, graph.num_nodes
+def assert_system_equals_dense(problem: PoseGraphProblem, data, grad, e, Ji, Jj, omega) -> None:
+    """Oracle: the assembled H and g equal dense J^T Ω J and J^T Ω e built from per-edge Jacobians (E, k, k) and
+    information (E, k, k), over all nodes, then restricted to the free ones in our coordinate order."""
+    E, k, N = len(e), problem.k, problem.graph.num_nodes
     A = np.zeros((E * k, N * k))
     W = np.zeros((E * k, E * k))
     for n, (i, j) in enumerate(zip(problem.i, problem.j)):
         rows = slice(n * k, (n + 1) * k)
         A[rows, i * k:(i + 1) * k] += Ji[n]
         A[rows, j * k:(j + 1) * k] += Jj[n]
-        W[rows, rows] = problem.information[n]
+        W[rows, rows] = omega[n]
     free = (problem.system.free_nodes[:, None] * k + np.arange(k)).ravel()
     H_dense = (A.T @ W @ A)[np.ix_(free, free)]
     g_dense = (A.T @ W @ e.ravel())[free]
@@ -71,6 +66,16 @@ def test_assembled_system_equals_dense_jacobian_products(solver: str) -> None:
     H = problem.system.matrix(data).toarray()[np.ix_(order, order)]
     assert np.allclose(H, H_dense, rtol=1e-10, atol=1e-8 * np.abs(H_dense).max())
     assert np.allclose(grad[order], g_dense, rtol=1e-10, atol=1e-8 * np.abs(g_dense).max())
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_assembled_system_equals_dense_jacobian_products(solver: str) -> None:
+    graph = noisy_graph()
+    graph.add_edge(5, 5, se3_exp(np.full(6, 0.01)), np.eye(6))  # a self-loop: constant error, no curvature
+    problem = PoseGraphProblem(graph, linear_solver=solver)
+    data, grad = problem.linearize(graph.poses)
+    e, Ji, Jj = between_errors_and_jacobians(problem.group, graph.poses, problem.i, problem.j, problem.Z_inv)
+    assert_system_equals_dense(problem, data, grad, e, Ji, Jj, problem.information)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
@@ -101,21 +106,8 @@ def test_reordered_edges_keep_errors_kernels_and_weights_in_given_order(solver: 
     loss, irls = edge_losses_and_weights(s, problem.is_loop, problem.kernels)
     assert problem.cost(g2.poses, weights) == pytest.approx(float(np.sum(weights * loss)), rel=1e-12)
     data, grad = problem.linearize(g2.poses, weights)
-    E, k, N = len(e), problem.k, g2.num_nodes
-    A = np.zeros((E * k, N * k))
-    Wd = np.zeros((E * k, E * k))
-    for n, (i, j) in enumerate(zip(problem.i, problem.j)):
-        rows = slice(n * k, (n + 1) * k)
-        A[rows, i * k:(i + 1) * k] += Ji[n]
-        A[rows, j * k:(j + 1) * k] += Jj[n]
-        Wd[rows, rows] = weights[n] * irls[n] * problem.information[n]
-    free = (problem.system.free_nodes[:, None] * k + np.arange(k)).ravel()
-    order = problem.system._node_pos.ravel()
-    H_dense = (A.T @ Wd @ A)[np.ix_(free, free)]
-    g_dense = (A.T @ Wd @ e.ravel())[free]
-    H = problem.system.matrix(data).toarray()[np.ix_(order, order)]
-    assert np.allclose(H, H_dense, rtol=1e-10, atol=1e-8 * np.abs(H_dense).max())
-    assert np.allclose(grad[order], g_dense, rtol=1e-10, atol=1e-8 * np.abs(g_dense).max())
+    omega = (weights * irls)[:, None, None] * problem.information
+    assert_system_equals_dense(problem, data, grad, e, Ji, Jj, omega)
     # The shared work arrays (relative poses / linearisation) leave the next cost exact.
     assert problem.cost(g2.poses, weights) == pytest.approx(float(np.sum(weights * loss)), rel=1e-12)
 
