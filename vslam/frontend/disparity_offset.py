@@ -27,10 +27,9 @@ from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
-from vslam.frontend.motion import pose_jacobian
 from vslam.frontend.params import DisparityOffsetParams, StereoParams
 from vslam.frontend.stereo_matching import StereoDepth, depth_from_disparity
-from vslam.geometry.camera import StereoCamera
+from vslam.geometry.camera import StereoCamera, pose_jacobian
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
 CHI2_3 = 7.815  # chi-square 95 % quantiles (3 and 2 dof): outlier thresholds and Huber widths

@@ -13,8 +13,8 @@ import numpy as np
 from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
-from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, pose_jacobian, whitening
-from vslam.geometry.camera import StereoCamera
+from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, whitening
+from vslam.geometry.camera import StereoCamera, pose_jacobian
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
 

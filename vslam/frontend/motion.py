@@ -14,7 +14,7 @@ import numpy as np
 
 from vslam.frontend.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
 from vslam.frontend.params import MotionParams
-from vslam.geometry.camera import StereoCamera
+from vslam.geometry.camera import StereoCamera, pose_jacobian
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
 from vslam.geometry.so3 import hat
 
@@ -118,19 +118,6 @@ def whitening(
     W = cholesky_upper_3x3(info)
     W[~stereo, 2, :] = 0.0
     return W
-
-
-def pose_jacobian(WJp: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """Whitened pose Jacobians (M, 3, 6), tangent [rot, trans] (right perturbation of T_w_c), from the whitened
-    point Jacobians W Jp (M, 3, 3) of camera-frame points X (M, 3, metres):
-    W Jp [ [X]x, -I ], where row a of W Jp times [X]x is the cross product a x X."""
-    J = np.empty((len(X), 3, 6))
-    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
-    J[:, :, 0] = WJp[:, :, 1] * z - WJp[:, :, 2] * y
-    J[:, :, 1] = WJp[:, :, 2] * x - WJp[:, :, 0] * z
-    J[:, :, 2] = WJp[:, :, 0] * y - WJp[:, :, 1] * x
-    J[:, :, 3:] = -WJp
-    return J
 
 
 def refine_pose(

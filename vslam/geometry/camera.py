@@ -78,3 +78,16 @@ def stereo_jacobian(p_c: np.ndarray, fx: float, fy: float, bf: float) -> np.ndar
     J[:, 2, 0] = fx * iz
     J[:, 2, 2] = -(fx * x - bf) * iz * iz
     return J
+
+
+def pose_jacobian(WJp: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """Pose Jacobians (M, 3, 6), tangent [rot, trans], right perturbation T Exp(d) of the pose T_w_c, from the
+    (whitened) point Jacobians W Jp (M, 3, 3) of camera-frame points X (M, 3, metres): X_c(T Exp(d)) = Exp(-d) X_c
+    gives W Jp [ [X]x, -I ], and row a of W Jp times [X]x is the cross product a x X."""
+    J = np.empty((len(X), 3, 6))
+    x, y, z = X[:, None, 0], X[:, None, 1], X[:, None, 2]
+    J[:, :, 0] = WJp[:, :, 1] * z - WJp[:, :, 2] * y
+    J[:, :, 1] = WJp[:, :, 2] * x - WJp[:, :, 0] * z
+    J[:, :, 2] = WJp[:, :, 0] * y - WJp[:, :, 1] * x
+    J[:, :, 3:] = -WJp
+    return J

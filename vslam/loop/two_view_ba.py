@@ -12,9 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from vslam.geometry.camera import stereo_jacobian as camera_stereo_jacobian
+from vslam.geometry.camera import pose_jacobian, stereo_jacobian as camera_stereo_jacobian
 from vslam.geometry.se3 import se3_exp
-from vslam.geometry.so3 import hat
 
 
 def stereo_project(p: np.ndarray, K: np.ndarray, baseline: float) -> np.ndarray:
@@ -59,7 +58,7 @@ def residuals_and_jacobians(
     r_j = (stereo_project(q, K, baseline) - m_j) * mask_j
     Ji_Y = stereo_jacobian(Y, K, baseline) * mask_i[:, :, None]
     Jq = stereo_jacobian(q, K, baseline) * mask_j[:, :, None]
-    Jj_d = Jq @ np.concatenate([hat(q), np.broadcast_to(-np.eye(3), (len(q), 3, 3))], axis=2)
+    Jj_d = pose_jacobian(Jq, q)
     Jj_Y = Jq @ R.T
     return r_i, r_j, Ji_Y, Jj_d, Jj_Y, q[:, 2]
 
