@@ -23,3 +23,18 @@ def data_path(*parts: str) -> Path:
 def data_dir() -> Path:
     """The reference data folder; skips when absent."""
     return data_path()
+
+
+def run_quietly(seq_path: Path, out: Path, gt: Path | None = None, max_frames: int = 0, loop_closure: bool = True):
+    """(sequence, RunSummary) of `vslam run` with the default config, no progress bar, optionally fewer frames or
+    without loop closure."""
+    from vslam.config import Config
+    from vslam.datasets import open_sequence
+    from vslam.pipeline import run_pipeline
+
+    seq = open_sequence(seq_path, gt=gt)
+    cfg = Config()
+    cfg.run.progress = False
+    cfg.run.max_frames = max_frames
+    cfg.run.loop_closure = loop_closure
+    return seq, run_pipeline(seq, out, cfg)

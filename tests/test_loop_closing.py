@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import run_quietly
 from vslam.config import Config, dump_config, load_config
 from vslam.errors import VslamError
 from vslam.geometry.se3 import se3_inverse, se3_log
@@ -18,14 +19,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "sequences" / "sample"
 
 
 def _run(out: Path, loop_closure: bool):
-    from vslam.datasets import open_sequence
-    from vslam.pipeline import run_pipeline
-
-    seq = open_sequence(SAMPLE)
-    cfg = Config()
-    cfg.run.progress = False
-    cfg.run.loop_closure = loop_closure
-    return seq, run_pipeline(seq, out, cfg)
+    return run_quietly(SAMPLE, out, loop_closure=loop_closure)
 
 
 @pytest.fixture(scope="module")

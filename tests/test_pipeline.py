@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import data_path
+from conftest import data_path, run_quietly
 from vslam.config import Config, config_to_dict, load_config
 
 KITTI_RAW = ("kitti_raw", "2011_09_26", "2011_09_26_drive_0001_sync")
@@ -19,14 +19,7 @@ EUROC = ("euroc", "V1_01_easy_micro")
 
 
 def _run(seq_parts, out, gt_parts=None, max_frames=0):
-    from vslam.datasets import open_sequence
-    from vslam.pipeline import run_pipeline
-
-    seq = open_sequence(data_path(*seq_parts), gt=data_path(*gt_parts) if gt_parts else None)
-    cfg = Config()
-    cfg.run.progress = False
-    cfg.run.max_frames = max_frames
-    return seq, run_pipeline(seq, out, cfg)
+    return run_quietly(data_path(*seq_parts), out, data_path(*gt_parts) if gt_parts else None, max_frames)
 
 
 @pytest.fixture(scope="module")
