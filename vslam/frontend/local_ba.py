@@ -14,7 +14,7 @@ from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
 from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, whitening
-from vslam.geometry.camera import StereoCamera, pose_jacobian
+from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
 
@@ -48,64 +48,103 @@ class BundleResult:
     cost_after: float
 
 
-def _camera_points(
-    blocks: list[slice], poses: np.ndarray, points_obs: np.ndarray
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Camera-frame points (O, 3) of observations sorted by keyframe (`blocks[k]` is keyframe k's run), from the
-    observed world points (O, 3); and the rotations R_c_w (K, 3, 3)."""
-    T_c_w = se3_inverse(poses)
+def _upper_entries(W: np.ndarray) -> np.ndarray:
+    """The six upper-triangle entries (6, O) of upper-triangular 3x3 whitening matrices W (O, 3, 3), in the order
+    w00, w01, w02, w11, w12, w22, each a contiguous row."""
+    return np.ascontiguousarray(W[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].T)
+
+
+def _camera_points(blocks: list[slice], T_c_w: np.ndarray, points_obs: np.ndarray) -> np.ndarray:
+    """Camera-frame points (3, O) of observations sorted by keyframe (`blocks[k]` is keyframe k's run), from the
+    observed world points (3, O) and the inverse poses T_c_w (K, 4, 4)."""
     X = np.empty_like(points_obs)
     for k, sl in enumerate(blocks):  # K keyframes: one small matrix product each
-        X[sl] = points_obs[sl] @ T_c_w[k, :3, :3].T + T_c_w[k, :3, 3]
-    return X, T_c_w[:, :3, :3]
+        X[:, sl] = T_c_w[k, :3, :3] @ points_obs[:, sl] + T_c_w[k, :3, 3:]
+    return X
 
 
 def _whitened_residuals(meas: np.ndarray, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
-    """Whitened residuals (O, 3) of camera-frame points X (O, 3): W (meas - predicted (u_l, v, u_r))."""
-    z = np.maximum(X[:, 2], 1e-6)
-    u = camera.fx * X[:, 0] / z + camera.cx
-    r = np.nan_to_num(meas - np.stack([u, camera.fy * X[:, 1] / z + camera.cy, u - camera.bf / z], axis=1))
-    return np.einsum("oij,oj->oi", W, r)
+    """Whitened residuals (3, O) of camera-frame points X (3, O): W (meas - predicted (u_l, v, u_r)), with meas
+    (3, O) (u_r = 0 where it is not used: W has no weight there) and W's upper entries (6, O)."""
+    iz = 1.0 / np.maximum(X[2], 1e-6)
+    u = camera.fx * X[0] * iz + camera.cx
+    r0 = meas[0] - u
+    r1 = meas[1] - (camera.fy * X[1] * iz + camera.cy)
+    r2 = meas[2] - (u - camera.bf * iz)
+    out = np.empty_like(X)
+    out[0] = W[0] * r0 + W[1] * r1 + W[2] * r2
+    out[1] = W[3] * r1 + W[4] * r2
+    out[2] = W[5] * r2
+    return out
 
 
 def _jacobians(
-    X: np.ndarray, R: np.ndarray, blocks: list[slice], camera: StereoCamera, W: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Whitened Jacobians of observations sorted by keyframe: pose [rot, trans] (O, 3, 6), world point (O, 3, 3)."""
-    # W @ Jproj with the projection Jacobian's six non-zeros written out (columns of d(u_l, v, u_r)/dX_c):
-    # d/dx = (fx/z, 0, fx/z), d/dy = (0, fy/z, 0), d/dz = -(fx x, fy y, fx x - bf) / z^2.
-    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
-    fxz, fyz = (camera.fx * iz)[:, None], (camera.fy * iz)[:, None]
-    WJ = np.empty_like(W)
-    WJ[:, :, 0] = (W[:, :, 0] + W[:, :, 2]) * fxz
-    WJ[:, :, 1] = W[:, :, 1] * fyz
-    WJ[:, :, 2] = (W[:, :, 2] * (camera.bf * iz)[:, None] - WJ[:, :, 0] * X[:, None, 0] - WJ[:, :, 1] * X[:, None, 1]) * iz[:, None]
+    X: np.ndarray, R: np.ndarray, blocks: list[slice], camera: StereoCamera, W: np.ndarray, rw: np.ndarray
+) -> np.ndarray:
+    """Whitened Jacobians of observations sorted by keyframe beside their residuals, one contiguous row per entry:
+    J (3, 10, O) = [pose (rot, trans) 0:6 | whitened residual 6 | world point 7:10], from camera-frame points
+    X (3, O), rotations R_c_w (K, 3, 3), W's upper entries (6, O) and whitened residuals rw (3, O). (The residual
+    column makes each normal-equation block and its gradient one product.)"""
+    # W @ Jproj, with Jproj = d(u_l, v, u_r)/dX_c = [[a, 0, c0], [0, b, c1], [a, 0, c2]],
+    # a = fx/z, b = fy/z, c0 = -fx x/z^2, c1 = -fy y/z^2, c2 = c0 + bf/z^2.
+    x, y, z = X
+    iz = 1.0 / np.maximum(z, 1e-6)
+    a, b = camera.fx * iz, camera.fy * iz
+    c0 = -a * x * iz
+    c1 = -b * y * iz
+    c2 = c0 + camera.bf * iz * iz
+    w00, w01, w02, w11, w12, w22 = W
+    J = np.empty((3, 10, len(x)))
+    WJ = J[:, 3:6]  # -(W Jproj), so that the translation columns need no extra pass
+    WJ[0, 0] = -(w00 + w02) * a
+    WJ[0, 1] = -w01 * b
+    WJ[0, 2] = -(w00 * c0 + w01 * c1 + w02 * c2)
+    WJ[1, 0] = -w12 * a
+    WJ[1, 1] = -w11 * b
+    WJ[1, 2] = -(w11 * c1 + w12 * c2)
+    WJ[2, 0] = -w22 * a
+    WJ[2, 1] = 0.0
+    WJ[2, 2] = -w22 * c2
     # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w.
-    # Row a of WJ times [X]x is (a x X): a cross product instead of a batched 3x3 product.
-    Jc = pose_jacobian(WJ, X)
-    Jp = np.empty_like(WJ)
+    # Row q of W Jproj times [X]x is the cross product q x X (here of -WJ).
+    J[:, 0] = WJ[:, 2] * y - WJ[:, 1] * z
+    J[:, 1] = WJ[:, 0] * z - WJ[:, 2] * x
+    J[:, 2] = WJ[:, 1] * x - WJ[:, 0] * y
+    J[:, 6] = rw
     for k, sl in enumerate(blocks):
-        Jp[sl] = WJ[sl] @ R[k]
-    return Jc, Jp
+        # Jp[q] = (W Jproj)[q] R  ->  row-wise R^T (W Jproj)[q]^T, three (3, 3) x (3, n) products
+        np.matmul(-R[k].T, WJ[:, :, sl], out=J[:, 7:10, sl])
+    return J
 
 
-def _robust_weights(rw: np.ndarray, stereo: np.ndarray, huber: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Per-observation Huber weights (O,) and chi2 values (O,) of whitened residuals."""
-    chi2 = np.sum(rw * rw, axis=1)
-    if not huber:
-        return np.ones(len(chi2)), chi2
-    delta = np.where(stereo, np.sqrt(CHI2_STEREO), np.sqrt(CHI2_MONO))
+def _robust_weights(chi2: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Per-observation Huber weights (O,) of chi2 values (O,) with thresholds delta (O,) on sqrt(chi2)."""
     e = np.sqrt(chi2)
-    return np.where(e > delta, delta / np.maximum(e, 1e-12), 1.0), chi2
+    return np.where(e > delta, delta / np.maximum(e, 1e-12), 1.0)
 
 
-def _cost(rw: np.ndarray, stereo: np.ndarray, inl: np.ndarray) -> float:
-    """Huber cost of the inlier observations."""
-    chi2 = np.sum(rw * rw, axis=1)
-    delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
-    e = np.sqrt(chi2)
-    rho = np.where(chi2 <= delta2, chi2, 2.0 * np.sqrt(delta2) * e - delta2)
+def _cost(chi2: np.ndarray, delta2: np.ndarray, inl: np.ndarray) -> float:
+    """Huber cost of the inlier observations from chi2 values (O,) and squared thresholds delta2 (O,)."""
+    rho = np.where(chi2 <= delta2, chi2, 2.0 * np.sqrt(delta2 * chi2) - delta2)
     return float(np.sum(rho[inl]))
+
+
+def _chi2(rw: np.ndarray) -> np.ndarray:
+    """Squared norms (O,) of whitened residuals (3, O)."""
+    return rw[0] * rw[0] + rw[1] * rw[1] + rw[2] * rw[2]
+
+
+# In the (3, 4) per-observation product Jp^T [rw | Jp]: where the gradient and the 3x3 block entries sit.
+_GRAD = np.array([0, 4, 8])
+_BLOCK = np.array([1, 2, 3, 5, 6, 7, 9, 10, 11])
+
+
+def _point_blocks(J: np.ndarray, Jw: np.ndarray, sum_pt: sparse.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
+    """Per point the normal-equation block sum_o w Jp^T Jp (P, 3, 3) and the gradient sum_o w Jp^T rw (P, 3), from
+    J (3, 10, O) and its weighted copy Jw (3, 10, O) (see _jacobians)."""
+    per_obs = np.einsum("qin,qjn->ijn", Jw[:, 7:10], J[:, 6:10]).reshape(12, -1)
+    acc = sum_pt @ per_obs.T
+    return acc[:, _BLOCK].reshape(-1, 3, 3), acc[:, _GRAD]
 
 
 def _aggregator(index: np.ndarray, n: int) -> sparse.csr_matrix:
@@ -123,10 +162,14 @@ def solve_bundle(
     K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
     poses, points = prob.poses.copy(), prob.points.copy()
     # Observations sorted by keyframe, those of free keyframes first: each keyframe's are one contiguous run
-    # (plain products per keyframe) and the pose unknowns touch only the leading n_free observations.
+    # (plain products per keyframe) and the pose unknowns touch only the leading n_free observations. Per-
+    # observation quantities are stored one contiguous row per component (3, O), (3, 6, O): the element-wise
+    # passes then run over long unit-stride rows.
     key = prob.fixed[prob.kf] * K + prob.kf
     order = np.argsort(key, kind="stable")
-    kf, pt, meas, stereo = prob.kf[order], prob.pt[order], prob.meas[order], prob.stereo[order]
+    kf, pt, stereo = prob.kf[order], prob.pt[order], prob.stereo[order]
+    meas = np.ascontiguousarray(prob.meas[order].T)
+    meas[2] = np.where(stereo, meas[2], 0.0)  # no u_r where W does not weigh it (nan for mono)
     key_sorted = key[order]
     kf_key = prob.fixed * K + np.arange(K)
     lo, hi = np.searchsorted(key_sorted, kf_key, "left"), np.searchsorted(key_sorted, kf_key, "right")
@@ -139,38 +182,37 @@ def solve_bundle(
     # Free-keyframe slot of each observation (-1: fixed keyframe, no pose unknowns).
     free_slot = np.full(K, -1)
     free_slot[free] = np.arange(F)
-    obs_free = free_slot[kf]
-    on_free = obs_free >= 0
+    obs_free = free_slot[kf[:n_free]]
     free_blocks = [blocks[k] for k in free]
-    # Flat positions in the (F, 6, P, 3) Schur block layout of each free observation's 6x3 block Jc^T Jp.
-    i6, j3 = np.arange(6)[None, :, None], np.arange(3)[None, None, :]
-    wt_flat = (((obs_free[on_free, None, None] * 6 + i6) * P + pt[on_free, None, None]) * 3 + j3).reshape(-1)
-    W = whitening(measurement_covariance(prob.sigma[order], prob.sigma_d, stereo), stereo)
-    X, R = _camera_points(blocks, poses, points[pt])
+    # Flat positions in the (F, 6, P, 3) Schur block layout of each free observation's 6x3 block Jc^T Jp, in the
+    # (6, 3, n_free) order in which those blocks are computed.
+    i6, j3 = np.arange(6)[:, None, None], np.arange(3)[None, :, None]
+    wt_flat = (((obs_free[None, None, :] * 6 + i6) * P + pt[None, None, :n_free]) * 3 + j3).reshape(-1)
+    W = _upper_entries(whitening(measurement_covariance(prob.sigma[order], prob.sigma_d, stereo), stereo))
+    delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
+    delta = np.sqrt(delta2)
+    T_c_w = se3_inverse(poses)
+    X = _camera_points(blocks, T_c_w, points.T[:, pt])
     rw = _whitened_residuals(meas, X, camera, W)
-    Jc, Jp = _jacobians(X, R, blocks, camera, W)
-    cost_before = _cost(rw, stereo, inl)
+    chi2 = _chi2(rw)
+    J = _jacobians(X, T_c_w[:, :3, :3], blocks, camera, W, rw)
+    cost_before = _cost(chi2, delta2, inl)
     cost = cost_before
     sum_pt = _aggregator(pt, P)
     eye3, eye6 = np.eye(3), np.eye(6)
     for _rnd in range(rounds):
         for _ in range(iterations):
-            w, _ = _robust_weights(rw, stereo, huber=True)
-            w = w * inl
-            # Per-observation normal-equation blocks, each product C-contiguous (scipy's sparse sums need that).
-            JcT = np.swapaxes(Jc[:n_free], 1, 2) * w[:n_free, None, None]
-            JpT = np.swapaxes(Jp, 1, 2) * w[:, None, None]
-            # A keyframe's 6x6 block and gradient are one (6, 3n) x (3n, 6) product over its observations.
+            w = _robust_weights(chi2, delta) * inl
+            Jw = J * w
+            # A keyframe's 6x6 block and gradient: one (6, 3n) x (3n, 7) product over its observations' rows.
             Hcc = np.empty((F, 6, 6))
             bc = np.empty((F, 6))
             for k, sl in enumerate(free_blocks):
-                A = JcT[sl].transpose(1, 0, 2).reshape(6, -1)
-                Hcc[k] = A @ Jc[sl].reshape(-1, 6)
-                bc[k] = A @ rw[sl].reshape(-1)
+                Hb = np.tensordot(Jw[:, 0:6, sl], J[:, 0:7, sl], axes=([0, 2], [0, 2]))
+                Hcc[k], bc[k] = Hb[:, :6], Hb[:, 6]
             bc = bc.reshape(-1)
-            Hcp = JcT @ Jp[:n_free]
-            Hpp = (sum_pt @ (JpT @ Jp).reshape(O, 9)).reshape(P, 3, 3)
-            bp = sum_pt @ np.einsum("oij,oj->oi", JpT, rw)
+            Hcp = np.einsum("qin,qjn->ijn", Jw[:, 0:6, :n_free], J[:, 7:10, :n_free])
+            Hpp, bp = _point_blocks(J, Jw, sum_pt)
             # Each point has at most one observation per keyframe: Wt[k, :, p, :] = Jc^T Jp of that observation,
             # laid out (6F, P, 3) so that the Schur products below are plain matrix products.
             Wf = np.zeros(F6 * 3 * P)
@@ -201,27 +243,28 @@ def solve_bundle(
                 new_poses = poses @ se3_exp(dxc)
                 new_points = points + dxp
                 # Trial steps need only the residuals; Jacobians are evaluated once a step is accepted.
-                X_new, R_new = _camera_points(blocks, new_poses, new_points[pt])
+                T_c_w = se3_inverse(new_poses)
+                X_new = _camera_points(blocks, T_c_w, new_points.T[:, pt])
                 rw_new = _whitened_residuals(meas, X_new, camera, W)
-                new_cost = _cost(rw_new, stereo, inl)
+                chi2_new = _chi2(rw_new)
+                new_cost = _cost(chi2_new, delta2, inl)
                 if new_cost < cost:
                     converged = cost - new_cost < min_gain * cost
-                    poses, points, rw, cost = new_poses, new_points, rw_new, new_cost
-                    Jc, Jp = _jacobians(X_new, R_new, blocks, camera, W)
+                    poses, points, chi2, cost = new_poses, new_points, chi2_new, new_cost
+                    J = _jacobians(X_new, T_c_w[:, :3, :3], blocks, camera, W, rw_new)
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break
                 lam *= 10.0
             if not improved or converged:
                 break
-        _, chi2 = _robust_weights(rw, stereo, huber=False)
-        new_inl = chi2 <= np.where(stereo, CHI2_STEREO, CHI2_MONO)
+        new_inl = chi2 <= delta2
         changed = bool(np.any(new_inl != inl))
         inl = new_inl
-        cost = _cost(rw, stereo, inl)
+        cost = _cost(chi2, delta2, inl)
         if not changed:
             break
-    Hpp = (sum_pt @ (inl[:, None] * (np.swapaxes(Jp, 1, 2) @ Jp).reshape(O, 9))).reshape(P, 3, 3)
+    Hpp, _ = _point_blocks(J, J * inl, sum_pt)
     inliers = np.empty(O, bool)
     inliers[order] = inl
     return BundleResult(poses, points, Hpp, inliers, cost_before, cost)
