@@ -7,7 +7,8 @@ reference figures measured on a 2-core machine (../shared/data/README.md), as ra
 Figures are indicative when other processes load the machine (the load average is printed with them).
 Stages overlap: the right image's ORB and the stereo matching run in a worker thread while the main thread extracts
 the left image and tracks the map, so "orb" is the left extraction and "stereo" the wait for the worker; the
-stage medians do not add up to the frame median.
+windowed BA of the previous keyframe runs in a child process meanwhile, and "ba" is the wait for it plus applying
+it; the stage medians do not add up to the frame median.
 """
 
 from __future__ import annotations
@@ -51,11 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(args.config)
     vo = StereoOdometry(seq.camera, cfg.frontend)
     frame_ms, cpu_ms, stage_ms = [], [], {s: [] for s in STAGES}
+    worker = vo.bundle_worker  # the child process solving the windowed BA (None: solved in this process)
+    worker_cpu = worker.cpu_seconds if worker is not None else (lambda: 0.0)
     for f in frames:
-        t, c = time.perf_counter(), time.process_time()
+        t, c, cw = time.perf_counter(), time.process_time(), worker_cpu()
         res = vo.process(f.index, f.left, f.right)
         frame_ms.append((time.perf_counter() - t) * 1e3)
-        cpu_ms.append((time.process_time() - c) * 1e3)
+        cpu_ms.append((time.process_time() - c + worker_cpu() - cw) * 1e3)
         for s in STAGES:
             stage_ms[s].append(res.timings.get(s, 0.0))
     vo.close()
@@ -71,8 +74,10 @@ def main(argv: list[str] | None = None) -> int:
         a = np.asarray(stage_ms[s])
         print(f"{s:<10}{np.median(a):>10.1f}{np.mean(a):>10.1f}")
     print(f"{'frame':<10}{med:>10.1f}{np.mean(frame_ms):>10.1f}   ({1000.0 / med:.1f} fps)")
-    # CPU time of this process (all its threads): what the frame costs, whatever else runs on the machine.
-    print(f"{'frame CPU':<10}{np.median(cpu_ms):>10.1f}{np.mean(cpu_ms):>10.1f}   (process CPU time, load-independent)")
+    # CPU time of this process (all its threads) and of the BA child process: what the frame costs, whatever else
+    # runs on the machine.
+    print(f"{'frame CPU':<10}{np.median(cpu_ms):>10.1f}{np.mean(cpu_ms):>10.1f}   (CPU time of the process and its BA "
+          "child, load-independent)")
     print(f"goal {GOAL_MS:.0f} ms: ratio {med / GOAL_MS:.2f}")
     for name, ref in PEERS_MS.items():
         print(f"vs {name} {ref:.0f} ms: ratio {med / ref:.2f}")

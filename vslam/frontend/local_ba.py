@@ -21,15 +21,15 @@ from vslam.geometry.se3 import se3_exp, se3_inverse
 @dataclass
 class BundleProblem:
     """Observations of a window: keyframe slot (O,), point slot (O,), measurement (O, 3) with nan u_right for mono,
-    stereo flag (O,), keypoint sigma (O,) px, disparity sigma (px); initial poses (K, 4, 4) and points (P, 3);
-    `fixed` (K,) bool."""
+    stereo flag (O,), keypoint sigma (O,) px, disparity sigma (px; one, or one per observation (O,)); initial poses
+    (K, 4, 4) and points (P, 3); `fixed` (K,) bool."""
 
     kf: np.ndarray
     pt: np.ndarray
     meas: np.ndarray
     stereo: np.ndarray
     sigma: np.ndarray
-    sigma_d: float
+    sigma_d: float | np.ndarray
     poses: np.ndarray
     points: np.ndarray
     fixed: np.ndarray
@@ -188,7 +188,7 @@ def solve_bundle(
     # (6, 3, n_free) order in which those blocks are computed.
     i6, j3 = np.arange(6)[:, None, None], np.arange(3)[None, :, None]
     wt_flat = (((obs_free[None, None, :] * 6 + i6) * P + pt[None, None, :n_free]) * 3 + j3).reshape(-1)
-    W = _upper_entries(whitening(measurement_covariance(prob.sigma[order], prob.sigma_d, stereo), stereo))
+    W = _upper_entries(whitening(measurement_covariance(prob.sigma[order], np.broadcast_to(prob.sigma_d, (O,))[order], stereo), stereo))
     delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     delta = np.sqrt(delta2)
     T_c_w = se3_inverse(poses)

@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from vslam.frontend.batched_3x3 import condition_number_spd_3x3
+from vslam.frontend.bundle_worker import BundleWorker
 from vslam.frontend.disparity_offset import DisparityOffset
 from vslam.frontend.features import Features, OrbExtractor
 from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
@@ -98,7 +99,10 @@ class StereoOdometry:
         # Local mapping: the windowed bundle adjustment of keyframe k runs in its own thread while frame k+1 is
         # tracked, and is applied at one fixed point of frame k+1 (after its motion estimate, before its keyframe
         # decision), so runs stay deterministic whatever the thread timing.
-        self._ba_pool = ThreadPoolExecutor(max_workers=1) if self.params.map.ba_async else None
+        # The thread only waits for the child process that solves the adjustment (map.ba_process).
+        mp = self.params.map
+        self._ba_pool = ThreadPoolExecutor(max_workers=1) if mp.ba_async else None
+        self.bundle_worker = BundleWorker(mp.ba_nice) if mp.ba_async and mp.ba_process else None
         self._ba_pending: tuple[_BundleJob, Future] | None = None
         # Self-calibration of a constant stereo disparity offset: corrects every frame's depths (worker thread) and
         # re-estimates from keyframe windows at the end of process().
@@ -418,8 +422,11 @@ class StereoOdometry:
         return _BundleJob(prob, window, kf_slot, feat, uniq)
 
     def _run_bundle(self, job: "_BundleJob") -> BundleResult:
-        """Solve a prepared bundle adjustment (reads only the job: safe in the local-mapping thread)."""
+        """Solve a prepared bundle adjustment (reads only the job: safe in the local-mapping thread), in the
+        worker process when there is one."""
         mp = self.params.map
+        if self.bundle_worker is not None:
+            return self.bundle_worker.solve(job.problem, self.camera, mp.ba_iterations, mp.ba_min_gain)
         return solve_bundle(job.problem, self.camera, iterations=mp.ba_iterations, min_gain=mp.ba_min_gain)
 
     def _solve_bundle(self, job: "_BundleJob") -> None:
@@ -472,3 +479,5 @@ class StereoOdometry:
         self._pool.shutdown(wait=True)
         if self._ba_pool is not None:
             self._ba_pool.shutdown(wait=True)
+        if self.bundle_worker is not None:
+            self.bundle_worker.close()

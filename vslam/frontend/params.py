@@ -96,6 +96,9 @@ class MapParams:
     ba_min_gain: float = 0.01  # a round stops once an accepted step lowers the cost by less than this fraction
     # (1 % gives the accuracy of 0.1 % on KITTI raw 0001 and S2 with about a third fewer iterations)
     ba_async: bool = True  # run the bundle adjustment in a local-mapping thread, applied one frame later
+    ba_process: bool = True  # ... solved in a child process: no interpreter lock shared with tracking
+    # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; results identical)
+    ba_nice: int = 10  # OS priority increment of that process, so it takes the cores' idle time first
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
 
