@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 
 from conftest import data_path
-from vslam.frontend.features import OrbExtractor, bucket_select, hamming
+from vslam.frontend.features import OrbExtractor, bucket_select, hamming, hamming_pairs
 from vslam.frontend.params import FeatureParams
 
 
@@ -20,6 +20,11 @@ def test_hamming_matches_bit_count_oracle():
     assert hamming(a[0], b[0]) == cv2.norm(a[0], b[0], cv2.NORM_HAMMING)
     # Broadcasting: every pair.
     assert hamming(a[:, None, :], b[None, :, :]).shape == (50, 50)
+    # Indexed pairs (repeated and unordered indices) against OpenCV's norm of each pair.
+    ia, ib = rng.integers(0, 50, 200), rng.integers(0, 50, 200)
+    expected = [cv2.norm(a[i], b[j], cv2.NORM_HAMMING) for i, j in zip(ia, ib)]
+    np.testing.assert_array_equal(hamming_pairs(a, ia, b, ib), expected)
+    assert hamming_pairs(a, ia[:0], b, ib[:0]).shape == (0,)
 
 
 def test_bucket_select_spreads_budget_over_cells():

@@ -1,7 +1,7 @@
 """Windowed bundle adjustments solved in a child Python process, so the local mapping shares no interpreter lock
 with tracking and runs at a lower OS priority (it fills the cores' idle time first).
 
-The child is `python -m vslam.frontend.bundle_worker`: it reads pickled (problem, camera, iterations, min_gain)
+The child runs `vslam.frontend.bundle_worker.main` in a fresh interpreter: it reads pickled (problem, camera, iterations, min_gain)
 requests from its stdin and writes pickled BundleResults to its stdout, one at a time. Being a plain child
 process (not multiprocessing), it never re-imports the caller's main script. If the child cannot be started or
 dies, the adjustments are solved in the calling thread instead (same code, same results).
@@ -56,7 +56,9 @@ class BundleWorker:
             env[var] = "1"  # the window's products are small: BLAS threads would only spin
         try:
             self._proc = subprocess.Popen(
-                [sys.executable, "-m", "vslam.frontend.bundle_worker", str(int(nice))],
+                # (-c rather than -m: the package imports this module, and runpy warns when it runs an imported one)
+                [sys.executable, "-c", "import sys; from vslam.frontend.bundle_worker import main; sys.exit(main())",
+                 str(int(nice))],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
             )
         except OSError as exc:
@@ -131,5 +133,3 @@ def main(argv: list[str] | None = None) -> int:
         _send(stdout, solve_bundle(problem, camera, iterations=iterations, min_gain=min_gain))
 
 
-if __name__ == "__main__":
-    sys.exit(main())

@@ -42,6 +42,16 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.bitwise_count(x).sum(axis=-1, dtype=np.int32)
 
 
+def hamming_pairs(a: np.ndarray, ia: np.ndarray, b: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """Hamming distances (M,) between descriptors a[ia] and b[ib] of 32-byte stacks a, b (N, 32) uint8."""
+    # Rows gathered as four uint64 words (np.take on the word view: half the time of fancy-indexing byte rows),
+    # then one popcount per word.
+    wa = np.take(np.ascontiguousarray(a).view(np.uint64), ia, axis=0)
+    wb = np.take(np.ascontiguousarray(b).view(np.uint64), ib, axis=0)
+    cnt = np.bitwise_count(np.bitwise_xor(wa, wb, out=wa), out=wa)
+    return (cnt[:, 0] + cnt[:, 1] + cnt[:, 2] + cnt[:, 3]).astype(np.int32)
+
+
 def bucket_select(
     uv: np.ndarray, response: np.ndarray, width: int, height: int, cell: int, n: int, strong: float
 ) -> np.ndarray:

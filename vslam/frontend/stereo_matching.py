@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.frontend.features import Features, hamming
+from vslam.frontend.features import Features, hamming_pairs
 from vslam.frontend.params import StereoParams
 from vslam.geometry.camera import StereoCamera
 
@@ -160,7 +160,7 @@ def match_stereo(
     d = left.uv[qi, 0] - right.uv[ti, 0]
     ok = (d >= 0.0) & (d <= max_d) & (np.abs(right.octave[ti] - left.octave[qi]) <= params.max_octave_gap)
     qi, ti = qi[ok], ti[ok]
-    best_t, best, second = best_two_sparse(qi, ti, hamming(left.desc[qi], right.desc[ti]), n)
+    best_t, best, second = best_two_sparse(qi, ti, hamming_pairs(left.desc, qi, right.desc, ti), n)
     q = np.flatnonzero((best_t >= 0) & (best <= params.max_hamming) & (best < params.ratio * second))
     t = best_t[q]
     keep = unique_train(q, t, best[q])

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vslam.frontend.features import Features, hamming
+from vslam.frontend.features import Features, hamming_pairs
 from vslam.frontend.params import TrackingParams
 from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, best_two, unique_train
 from vslam.geometry.camera import StereoCamera
@@ -87,7 +87,7 @@ def match_by_projection(
     ok &= np.abs(features.octave[cand] - octave_pred[:, None]) <= 1
     dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
     qi, ki = np.nonzero(ok)
-    dist[qi, ki] = hamming(desc[qi], features.desc[cand[qi, ki]])
+    dist[qi, ki] = hamming_pairs(desc, qi, features.desc, cand[qi, ki])
     j, best, second = best_two(dist)
     rows = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
     feat = cand[rows, j[rows]]
