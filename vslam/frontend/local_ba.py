@@ -14,6 +14,13 @@ from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
 from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO, measurement_covariance, whitening
+from vslam.frontend.whitened_stereo import (
+    camera_points,
+    chi2_values,
+    residual_jacobians,
+    upper_entries,
+    whitened_residuals,
+)
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
@@ -48,75 +55,6 @@ class BundleResult:
     cost_after: float
 
 
-def _upper_entries(W: np.ndarray) -> np.ndarray:
-    """The six upper-triangle entries (6, O) of upper-triangular 3x3 whitening matrices W (O, 3, 3), in the order
-    w00, w01, w02, w11, w12, w22, each a contiguous row."""
-    return np.ascontiguousarray(W[:, [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].T)
-
-
-def _camera_points(blocks: list[slice], T_c_w: np.ndarray, points_obs: np.ndarray) -> np.ndarray:
-    """Camera-frame points (3, O) of observations sorted by keyframe (`blocks[k]` is keyframe k's run), from the
-    observed world points (3, O) and the inverse poses T_c_w (K, 4, 4)."""
-    X = np.empty_like(points_obs)
-    for k, sl in enumerate(blocks):  # K keyframes: one small matrix product each
-        X[:, sl] = T_c_w[k, :3, :3] @ points_obs[:, sl] + T_c_w[k, :3, 3:]
-    return X
-
-
-def _whitened_residuals(meas: np.ndarray, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
-    """Whitened residuals (3, O) of camera-frame points X (3, O): W (meas - predicted (u_l, v, u_r)), with meas
-    (3, O) (u_r = 0 where it is not used: W has no weight there) and W's upper entries (6, O)."""
-    iz = 1.0 / np.maximum(X[2], 1e-6)
-    u = camera.fx * X[0] * iz + camera.cx
-    r0 = meas[0] - u
-    r1 = meas[1] - (camera.fy * X[1] * iz + camera.cy)
-    r2 = meas[2] - (u - camera.bf * iz)
-    out = np.empty_like(X)
-    out[0] = W[0] * r0 + W[1] * r1 + W[2] * r2
-    out[1] = W[3] * r1 + W[4] * r2
-    out[2] = W[5] * r2
-    return out
-
-
-def _jacobians(
-    X: np.ndarray, R: np.ndarray, blocks: list[slice], camera: StereoCamera, W: np.ndarray, rw: np.ndarray
-) -> np.ndarray:
-    """Whitened Jacobians of observations sorted by keyframe beside their residuals, one contiguous row per entry:
-    J (3, 10, O) = [pose (rot, trans) 0:6 | whitened residual 6 | world point 7:10], from camera-frame points
-    X (3, O), rotations R_c_w (K, 3, 3), W's upper entries (6, O) and whitened residuals rw (3, O). (The residual
-    column makes each normal-equation block and its gradient one product.)"""
-    # W @ Jproj, with Jproj = d(u_l, v, u_r)/dX_c = [[a, 0, c0], [0, b, c1], [a, 0, c2]],
-    # a = fx/z, b = fy/z, c0 = -fx x/z^2, c1 = -fy y/z^2, c2 = c0 + bf/z^2.
-    x, y, z = X
-    iz = 1.0 / np.maximum(z, 1e-6)
-    a, b = camera.fx * iz, camera.fy * iz
-    c0 = -a * x * iz
-    c1 = -b * y * iz
-    c2 = c0 + camera.bf * iz * iz
-    w00, w01, w02, w11, w12, w22 = W
-    J = np.empty((3, 10, len(x)))
-    WJ = J[:, 3:6]  # -(W Jproj), so that the translation columns need no extra pass
-    WJ[0, 0] = -(w00 + w02) * a
-    WJ[0, 1] = -w01 * b
-    WJ[0, 2] = -(w00 * c0 + w01 * c1 + w02 * c2)
-    WJ[1, 0] = -w12 * a
-    WJ[1, 1] = -w11 * b
-    WJ[1, 2] = -(w11 * c1 + w12 * c2)
-    WJ[2, 0] = -w22 * a
-    WJ[2, 1] = 0.0
-    WJ[2, 2] = -w22 * c2
-    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ];  dX_c/dX_w = R_c_w.
-    # Row q of W Jproj times [X]x is the cross product q x X (here of -WJ).
-    J[:, 0] = WJ[:, 2] * y - WJ[:, 1] * z
-    J[:, 1] = WJ[:, 0] * z - WJ[:, 2] * x
-    J[:, 2] = WJ[:, 1] * x - WJ[:, 0] * y
-    J[:, 6] = rw
-    for k, sl in enumerate(blocks):
-        # Jp[q] = (W Jproj)[q] R  ->  row-wise R^T (W Jproj)[q]^T, three (3, 3) x (3, n) products
-        np.matmul(-R[k].T, WJ[:, :, sl], out=J[:, 7:10, sl])
-    return J
-
-
 def _robust_weights(chi2: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """Per-observation Huber weights (O,) of chi2 values (O,) with thresholds delta (O,) on sqrt(chi2)."""
     e = np.sqrt(chi2)
@@ -129,11 +67,6 @@ def _cost(chi2: np.ndarray, delta2: np.ndarray, inl: np.ndarray) -> float:
     return float(np.sum(rho[inl]))
 
 
-def _chi2(rw: np.ndarray) -> np.ndarray:
-    """Squared norms (O,) of whitened residuals (3, O)."""
-    return rw[0] * rw[0] + rw[1] * rw[1] + rw[2] * rw[2]
-
-
 # In the (3, 4) per-observation product Jp^T [rw | Jp]: where the gradient and the 3x3 block entries sit.
 _GRAD = np.array([0, 4, 8])
 _BLOCK = np.array([1, 2, 3, 5, 6, 7, 9, 10, 11])
@@ -141,7 +74,7 @@ _BLOCK = np.array([1, 2, 3, 5, 6, 7, 9, 10, 11])
 
 def _point_blocks(J: np.ndarray, Jw: np.ndarray, sum_pt: sparse.csr_matrix) -> tuple[np.ndarray, np.ndarray]:
     """Per point the normal-equation block sum_o w Jp^T Jp (P, 3, 3) and the gradient sum_o w Jp^T rw (P, 3), from
-    J (3, 10, O) and its weighted copy Jw (3, 10, O) (see _jacobians)."""
+    J (3, 10, O) and its weighted copy Jw (3, 10, O) (see residual_jacobians)."""
     per_obs = np.einsum("qin,qjn->ijn", Jw[:, 7:10], J[:, 6:10]).reshape(12, -1)
     acc = sum_pt @ per_obs.T
     return acc[:, _BLOCK].reshape(-1, 3, 3), acc[:, _GRAD]
@@ -188,14 +121,14 @@ def solve_bundle(
     # (6, 3, n_free) order in which those blocks are computed.
     i6, j3 = np.arange(6)[:, None, None], np.arange(3)[None, :, None]
     wt_flat = (((obs_free[None, None, :] * 6 + i6) * P + pt[None, None, :n_free]) * 3 + j3).reshape(-1)
-    W = _upper_entries(whitening(measurement_covariance(prob.sigma[order], np.broadcast_to(prob.sigma_d, (O,))[order], stereo), stereo))
+    W = upper_entries(whitening(measurement_covariance(prob.sigma[order], np.broadcast_to(prob.sigma_d, (O,))[order], stereo), stereo))
     delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     delta = np.sqrt(delta2)
     T_c_w = se3_inverse(poses)
-    X = _camera_points(blocks, T_c_w, points.T[:, pt])
-    rw = _whitened_residuals(meas, X, camera, W)
-    chi2 = _chi2(rw)
-    J = _jacobians(X, T_c_w[:, :3, :3], blocks, camera, W, rw)
+    X = camera_points(blocks, T_c_w, points.T[:, pt])
+    rw = whitened_residuals(meas, X, camera, W)
+    chi2 = chi2_values(rw)
+    J = residual_jacobians(X, T_c_w[:, :3, :3], blocks, camera, W, rw)
     cost_before = _cost(chi2, delta2, inl)
     cost = cost_before
     sum_pt = _aggregator(pt, P)
@@ -244,14 +177,14 @@ def solve_bundle(
                 new_points = points + dxp
                 # Trial steps need only the residuals; Jacobians are evaluated once a step is accepted.
                 T_c_w = se3_inverse(new_poses)
-                X_new = _camera_points(blocks, T_c_w, new_points.T[:, pt])
-                rw_new = _whitened_residuals(meas, X_new, camera, W)
-                chi2_new = _chi2(rw_new)
+                X_new = camera_points(blocks, T_c_w, new_points.T[:, pt])
+                rw_new = whitened_residuals(meas, X_new, camera, W)
+                chi2_new = chi2_values(rw_new)
                 new_cost = _cost(chi2_new, delta2, inl)
                 if new_cost < cost:
                     converged = cost - new_cost < min_gain * cost
                     poses, points, chi2, cost = new_poses, new_points, chi2_new, new_cost
-                    J = _jacobians(X_new, T_c_w[:, :3, :3], blocks, camera, W, rw_new)
+                    J = residual_jacobians(X_new, T_c_w[:, :3, :3], blocks, camera, W, rw_new)
                     lam = max(lam / 3.0, 1e-7)
                     improved = True
                     break

@@ -14,7 +14,16 @@ import numpy as np
 
 from vslam.frontend.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
 from vslam.frontend.params import MotionParams
-from vslam.geometry.camera import StereoCamera, pose_jacobian
+from vslam.frontend.whitened_stereo import (
+    POSE,
+    RESIDUAL,
+    camera_points,
+    chi2_values,
+    residual_jacobians,
+    upper_entries,
+    whitened_residuals,
+)
+from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
 from vslam.geometry.so3 import hat
 
@@ -136,30 +145,41 @@ def refine_pose(
     huber = np.where(stereo, params.huber_stereo, params.huber_mono)
     S_meas = measurement_covariance(sigma_px, sigma_d, stereo)
     T = T_w_c.copy()
+    # One contiguous row per component (see whitened_stereo); u_r = 0 where W gives it no weight (nan for mono).
+    pts = np.ascontiguousarray(pos_w.T, dtype=np.float64)
+    z_meas = np.ascontiguousarray(meas.T, dtype=np.float64)
+    z_meas[2] = np.where(stereo, z_meas[2], 0.0)
+    run = [slice(0, m)]
     chi2 = np.zeros(m)
-    W = np.zeros((m, 3, 3))
+    W = np.zeros((6, m))
+
+    def linearise(T: np.ndarray, new_weights: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Camera-frame points (3, m), whitened residuals (3, m) and [pose | residual] rows (3, 7, m) at T."""
+        nonlocal W
+        T_c_w = se3_inverse(T)[None]
+        X = camera_points(run, T_c_w, pts)
+        if new_weights:
+            cov_c = None
+            if point_cov_w is not None:
+                R_cw = T_c_w[0, :3, :3]
+                cov_c = R_cw @ point_cov_w @ R_cw.T
+            Jproj = camera.stereo_jacobian(np.column_stack([X[0], X[1], np.maximum(X[2], 1e-6)]))
+            W = upper_entries(whitening(S_meas, stereo, Jproj, cov_c))
+        rw = whitened_residuals(z_meas, X, camera, W)
+        return X, rw, residual_jacobians(X, T_c_w[:, :3, :3], run, camera, W, rw, points=False)
+
     for rnd in range(params.refine_rounds):
         robust = rnd < params.refine_rounds - 1
         for it in range(params.refine_iterations):
-            pred, Jp, X = stereo_projection(T, pos_w, camera)
-            if it == 0:
-                cov_c = None
-                if point_cov_w is not None:
-                    R_cw = T[:3, :3].T
-                    cov_c = R_cw @ point_cov_w @ R_cw.T
-                W = whitening(S_meas, stereo, Jp, cov_c)
-            rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))
-            Jw = pose_jacobian(W @ Jp, X)
-            e = np.sqrt(np.sum(rw * rw, axis=1))
+            _, rw, J = linearise(T, it == 0)
+            e = np.sqrt(chi2_values(rw))
             w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
             if inl.sum() < 3:
                 break
-            Jf = Jw.reshape(-1, 6)
-            wf = np.repeat(w, 3)
-            H = Jf.T @ (wf[:, None] * Jf)
-            g = Jf.T @ (wf * rw.reshape(-1))
+            # H and the gradient J^T W r in one (6, 3m) x (3m, 7) product.
+            Hg = np.tensordot(J[:, POSE] * w, J, axes=([0, 2], [0, 2]))
             try:
-                delta = np.linalg.solve(H + 1e-9 * np.eye(6), g)
+                delta = np.linalg.solve(Hg[:, :6] + 1e-9 * np.eye(6), Hg[:, RESIDUAL])
             except np.linalg.LinAlgError:
                 break
             T = T @ se3_exp(delta)
@@ -167,13 +187,10 @@ def refine_pose(
             # converged_step the pose is within ~converged_step^2 of the optimum.
             if np.linalg.norm(delta) < params.converged_step:
                 break
-        pred, _, X = stereo_projection(T, pos_w, camera)
-        rw = np.einsum("nij,nj->ni", W, np.nan_to_num(meas - pred))
-        chi2 = np.sum(rw * rw, axis=1)
-        inl = (chi2 <= chi2_thr) & (X[:, 2] > 0)
-    _, Jp, X = stereo_projection(T, pos_w, camera)
-    Jw = pose_jacobian(W @ Jp, X)
-    Jf = Jw[inl].reshape(-1, 6)
-    H = Jf.T @ Jf
+        X, rw, J = linearise(T, False)
+        chi2 = chi2_values(rw)
+        inl = (chi2 <= chi2_thr) & (X[2] > 0)
+    Jf = J[:, POSE][:, :, inl]
+    H = np.tensordot(Jf, Jf, axes=([0, 2], [0, 2]))
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")
     return PoseEstimate(T, H, inl, mean_chi2)
