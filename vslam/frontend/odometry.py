@@ -408,16 +408,24 @@ class StereoOdometry:
         uniq, pt_slot = np.unique(pid, return_inverse=True)
         meas = np.zeros((len(pid), 3))
         stereo = np.zeros(len(pid), bool)
+        far = np.zeros(len(pid), bool)
         sigma = np.zeros(len(pid))
         for slot, kf in enumerate(window):
             sel = np.flatnonzero(kf_slot == slot)
             f = feat[sel]
             meas[sel] = np.column_stack([kf.features.uv[f], kf.stereo.u_right[f]])
-            stereo[sel] = kf.stereo.valid[f] & ~kf.stereo.far[f]
+            stereo[sel] = kf.stereo.valid[f]
+            far[sel] = kf.stereo.far[f]
             sigma[sel] = self.params.motion.pixel_sigma * self.scales[kf.features.octave[f]]
+        # Far points' disparities enter with a wider sigma (or not at all, as in tracking, with a factor of 0).
+        sigma_d = np.full(len(pid), self.params.stereo.disparity_sigma_px)
+        if mp.ba_far_disparity_factor > 0:
+            sigma_d[far] *= mp.ba_far_disparity_factor
+        else:
+            stereo &= ~far
         fixed = np.zeros(len(window), bool)
         fixed[0] = True
-        prob = BundleProblem(kf_slot, pt_slot, meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
+        prob = BundleProblem(kf_slot, pt_slot, meas, stereo, sigma, sigma_d,
                              np.array([kf.pose for kf in window]), pts.pos[uniq].copy(), fixed)
         return _BundleJob(prob, window, kf_slot, feat, uniq)
 
