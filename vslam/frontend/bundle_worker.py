@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import struct
 import subprocess
 import sys
 import threading
 import warnings
+from pathlib import Path
 from typing import BinaryIO
 
 from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
@@ -54,6 +56,9 @@ class BundleWorker:
         env = dict(os.environ)
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env[var] = "1"  # the window's products are small: BLAS threads would only spin
+        # The child imports this very vslam, wherever the caller found it (an installed one or a source tree).
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
         try:
             self._proc = subprocess.Popen(
                 # (-c rather than -m: the package imports this module, and runpy warns when it runs an imported one)
@@ -119,6 +124,9 @@ class BundleWorker:
 def main(argv: list[str] | None = None) -> int:
     """Child side: lower this process's priority by argv[0] (nice increment), then answer requests until EOF."""
     args = sys.argv[1:] if argv is None else argv
+    # Ctrl-C reaches the whole process group: the caller handles it (and still collects the pending answer); the
+    # child ends when its input does.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if args:
         try:
             os.nice(int(args[0]))
