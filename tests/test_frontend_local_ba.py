@@ -11,8 +11,9 @@ from vslam.geometry.se3 import se3_exp, se3_inverse, se3_log
 CAM = StereoCamera(718.856, 718.856, 607.19, 185.22, 0.537, 1241, 376)
 
 
-def window(rng, n_kf=4, n_pts=300, noise=0.0):
-    """Keyframes driving forward 1 m apart (turning slightly) and points seen by all of them."""
+def window(rng, n_kf=4, n_pts=300, noise=0.0, far_mono=True):
+    """Keyframes driving forward 1 m apart (turning slightly) and points seen by all of them; points beyond 40
+    baselines are flagged not stereo, and their u_right is nan when far_mono."""
     poses = np.array([se3_exp(np.array([0.0, 0.01 * k, 0.0, 0.0, 0.0, 1.0 * k])) for k in range(n_kf)])
     uv = np.column_stack([rng.uniform(200, 1040, n_pts), rng.uniform(60, 320, n_pts)])
     z = rng.uniform(8.0, 60.0, n_pts)
@@ -30,7 +31,8 @@ def window(rng, n_kf=4, n_pts=300, noise=0.0):
     kf, pt, meas = np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
     depth = np.tile(z, n_kf)
     stereo = depth < 40 * CAM.baseline  # far points: (u, v) only
-    meas[~stereo, 2] = np.nan
+    if far_mono:
+        meas[~stereo, 2] = np.nan
     return poses, X, kf, pt, meas, stereo
 
 
@@ -71,3 +73,31 @@ def test_bundle_with_noise_improves_poses_and_rejects_outliers():
     seen = np.bincount(pt[res.inliers], minlength=len(X)) >= 2
     assert seen.mean() > 0.9
     assert np.all(np.linalg.eigvalsh(res.point_info[seen]) > 0)
+
+
+def test_per_observation_disparity_sigma():
+    rng = np.random.default_rng(2)
+    poses, X, kf, pt, meas, stereo = window(rng, noise=0.5)
+    fixed = np.array([True, False, False, False])
+    start = poses.copy()
+    for k in (1, 2, 3):
+        start[k] = poses[k] @ se3_exp(rng.normal(0, [0.002] * 3 + [0.03] * 3))
+    start_pts = X + rng.normal(0, 0.1, X.shape)
+    sigma = np.full(len(kf), 0.5)
+    sd = rng.uniform(0.1, 0.5, len(kf))
+    # One disparity sigma per observation follows its observation: shuffling the observations changes nothing but
+    # the order of the sums.
+    a = solve_bundle(BundleProblem(kf, pt, meas, stereo, sigma, sd, start, start_pts, fixed), CAM)
+    p = rng.permutation(len(kf))
+    b = solve_bundle(BundleProblem(kf[p], pt[p], meas[p], stereo[p], sigma[p], sd[p], start, start_pts, fixed), CAM)
+    np.testing.assert_allclose(a.poses, b.poses, atol=1e-9)
+    np.testing.assert_allclose(a.points, b.points, atol=1e-7)
+    c = solve_bundle(BundleProblem(kf, pt, meas, stereo, sigma, sd[p], start, start_pts, fixed), CAM)
+    assert np.abs(c.points - a.points).max() > 1e-4  # (the test can tell the sigmas apart)
+    # Far points' disparities given with a wide sigma (as the front-end does) on an exact window: still exact.
+    poses, X, kf, pt, meas, stereo = window(np.random.default_rng(0), far_mono=False)
+    start_pts = X + rng.normal(0, 0.2, X.shape)
+    sd = np.where(stereo, 0.35, 1.4)
+    prob = BundleProblem(kf, pt, meas, np.ones(len(kf), bool), np.ones(len(kf)), sd, poses, start_pts, fixed)
+    res = solve_bundle(prob, CAM, iterations=20)
+    np.testing.assert_allclose(res.points, X, atol=1e-6)
