@@ -36,9 +36,10 @@ def test_static_euroc_frames_and_lost_frame_reporting():
 
 
 
-def _track(seq, n: int, ba_async: bool) -> np.ndarray:
+def _track(seq, n: int, ba_async: bool, ba_process: bool = True) -> np.ndarray:
     params = FrontendParams()
     params.map.ba_async = ba_async
+    params.map.ba_process = ba_process
     vo = StereoOdometry(seq.camera, params)
     poses = np.array([vo.process(i, seq[i].left, seq[i].right).pose for i in range(n)])
     vo.close()
@@ -65,6 +66,9 @@ def test_local_mapping_thread_tracks_kitti_and_keeps_poses_rigid():
         R = poses[:, :3, :3]
         assert np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max() < 1e-9
     np.testing.assert_array_equal(_track(seq, n, True), poses)
+    # The adjustment solved in the child process or in a thread of this one: the same poses, to rounding (the
+    # child always runs one BLAS thread, this process may run several, which sum in another order).
+    np.testing.assert_allclose(_track(seq, n, True, ba_process=False), poses, rtol=0, atol=1e-9)
     # 60 frames, ~65 m: both schedules within the clip's 0.10 m target (gt noise is a few cm).
     assert errors[True] < 0.10 and errors[False] < 0.10, errors
     assert abs(errors[True] - errors[False]) < 0.03, errors
