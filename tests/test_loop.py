@@ -9,7 +9,8 @@ from conftest import data_path
 from vslam.errors import VslamError
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
-from vslam.loop.hamming import hamming_distance, pairwise_hamming
+from vslam.frontend.features import hamming
+from vslam.loop.hamming import pairwise_hamming
 from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
 from vslam.loop.verification import KeyframeFeatures, match_descriptors, verify_relative_pose
 
@@ -31,7 +32,7 @@ def test_hamming_matches_bit_count():
     b = rng.integers(0, 256, (40, 32), dtype=np.uint8)
     ref = np.unpackbits(a[:, None, :] ^ b[None, :, :], axis=2).sum(axis=2)
     np.testing.assert_array_equal(pairwise_hamming(a, b, chunk=7), ref)
-    np.testing.assert_array_equal(hamming_distance(a[:40], b), ref[np.arange(40), np.arange(40)])
+    np.testing.assert_array_equal(hamming(a[:40], b), ref[np.arange(40), np.arange(40)])
 
 
 def _descriptor_sets(rng, n_sets=6, n=400):

@@ -14,7 +14,7 @@ import numpy as np
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
-from vslam.loop.hamming import hamming_distance
+from vslam.frontend.features import hamming_pairs
 from vslam.loop.two_view_ba import (
     residuals_and_jacobians,
     stereo_measurements,
@@ -89,7 +89,7 @@ def match_descriptors(
         cnt = np.searchsorted(g_sorted, groups_query, "right") - lo
         qi = np.repeat(np.arange(len(desc_query)), cnt)
         ti = order_t[np.repeat(lo, cnt) + np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
-        d = hamming_distance(desc_query[qi], desc_train[ti]).astype(np.float64)
+        d = hamming_pairs(desc_query, qi, desc_train, ti).astype(np.float64)
         o = np.lexsort((d, qi))
         qs, ts, ds = qi[o], ti[o], d[o]
         best = np.flatnonzero(np.r_[True, qs[1:] != qs[:-1]][: len(qs)])

@@ -16,7 +16,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from vslam.errors import VslamError
-from vslam.loop.hamming import hamming_distance, pairwise_hamming
+from vslam.frontend.features import hamming
+from vslam.loop.hamming import pairwise_hamming
 
 _FILE_KEYS = ("centroids", "children", "word_of_node", "idf", "meta")
 
@@ -25,7 +26,7 @@ def _kmeanspp_seeds(desc: np.ndarray, k: int, rng: np.random.Generator) -> np.nd
     """Indices of k initial centres chosen by k-means++ (probability proportional to squared Hamming distance)."""
     first = int(rng.integers(len(desc)))
     seeds = [first]
-    dmin = hamming_distance(desc, desc[first][None, :]).astype(np.float64)
+    dmin = hamming(desc, desc[first][None, :]).astype(np.float64)
     for _ in range(1, k):
         w = dmin * dmin
         total = w.sum()
@@ -33,7 +34,7 @@ def _kmeanspp_seeds(desc: np.ndarray, k: int, rng: np.random.Generator) -> np.nd
             break
         nxt = int(rng.choice(len(desc), p=w / total))
         seeds.append(nxt)
-        dmin = np.minimum(dmin, hamming_distance(desc, desc[nxt][None, :]))
+        dmin = np.minimum(dmin, hamming(desc, desc[nxt][None, :]))
     return np.asarray(seeds)
 
 
@@ -157,7 +158,7 @@ class BinaryVocabulary:
             active = ch[:, 0] >= 0
             if active.any():
                 cha = ch[active]
-                dist = hamming_distance(desc[active][:, None, :], self.centroids[np.maximum(cha, 0)])
+                dist = hamming(desc[active][:, None, :], self.centroids[np.maximum(cha, 0)])
                 dist[cha < 0] = np.iinfo(np.int32).max
                 node[active] = cha[np.arange(len(cha)), np.argmin(dist, axis=1)]
             if level == node_level:
