@@ -89,8 +89,10 @@ def match_descriptors(
         cnt = np.searchsorted(g_sorted, groups_query, "right") - lo
         qi = np.repeat(np.arange(len(desc_query)), cnt)
         ti = order_t[np.repeat(lo, cnt) + np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
-        d = hamming_pairs(desc_query, qi, desc_train, ti).astype(np.float64)
-        o = np.lexsort((d, qi))
+        d = hamming_pairs(desc_query, qi, desc_train, ti)
+        # By query, then distance (stable): np.lexsort((d, qi)) on one integer key, several times faster.
+        o = np.argsort(qi * (8 * desc_query.shape[1] + 1) + d, kind="stable")
+        d = d.astype(np.float64)
         qs, ts, ds = qi[o], ti[o], d[o]
         best = np.flatnonzero(np.r_[True, qs[1:] != qs[:-1]][: len(qs)])
         has_second = (best + 1 < len(qs)) & (qs[np.minimum(best + 1, len(qs) - 1)] == qs[best])
@@ -98,6 +100,22 @@ def match_descriptors(
         d2 = np.where(has_second, ds[np.minimum(best + 1, len(qs) - 1)], np.inf)
     good = (d1 <= max_distance) & (d1 < ratio * d2)
     return _one_to_one(q[good], t[good], d1[good])
+
+
+RANSAC_CONFIDENCE = 0.999
+_EPNP_SAMPLE = 5  # points per OpenCV EPnP RANSAC hypothesis
+
+
+def pnp_ransac_iterations(n_matches: int, min_inliers: int, cap: int) -> int:
+    """RANSAC iterations (at most `cap`) that find, with RANSAC_CONFIDENCE, a pose supported by min_inliers of
+    n_matches: any acceptable loop has an inlier ratio >= min_inliers / n_matches. (OpenCV stops earlier by itself
+    once it has a good model; this bounds the search when there is none, as for most candidates.)"""
+    w = min(1.0, min_inliers / max(n_matches, 1))
+    p_clean = w**_EPNP_SAMPLE
+    if p_clean >= 1.0:
+        return 1
+    n = np.log(1.0 - RANSAC_CONFIDENCE) / np.log1p(-p_clean)
+    return int(min(cap, max(1, np.ceil(n))))
 
 
 def translation_std(information: np.ndarray) -> float:
@@ -150,12 +168,16 @@ def verify_relative_pose(
     cv2.setRNGSeed(seed)  # RANSAC sampling: same input and seed, same pose
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         cand.points_c[ci[with_3d]].astype(np.float64), query.keypoints_uv[qi[with_3d]].astype(np.float64), K, None,
-        iterationsCount=ransac_iterations, reprojectionError=reprojection_px, confidence=0.999,
-        flags=cv2.SOLVEPNP_EPNP,
+        iterationsCount=pnp_ransac_iterations(int(with_3d.sum()), min_inliers, ransac_iterations),
+        reprojectionError=reprojection_px, confidence=RANSAC_CONFIDENCE, flags=cv2.SOLVEPNP_EPNP,
     )
     if not ok or inl is None or len(inl) < min_inliers:
         return None
     T = se3_inverse(make_pose(cv2.Rodrigues(rvec)[0], tvec.reshape(3)))  # PnP gives T_ji (candidate -> query)
+    if np.linalg.norm(T[:3, 3]) > 2.0 * max_translation:
+        # The same place seen from far away (a long straight road): rejected below after the refinement anyway,
+        # which cannot move a pose that hundreds of inliers fix by metres.
+        return None
 
     m_i, has_i = stereo_measurements(cand.keypoints_uv[ci], cand.points_c[ci], K, b)
     m_j, has_j = stereo_measurements(query.keypoints_uv[qi], query.points_c[qi], K, b)
