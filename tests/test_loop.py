@@ -12,7 +12,7 @@ from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.frontend.features import hamming
 from vslam.loop.hamming import pairwise_hamming
 from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
-from vslam.loop.verification import KeyframeFeatures, match_descriptors, verify_relative_pose
+from vslam.loop.verification import KeyframeFeatures, match_descriptors, pnp_ransac_iterations, verify_relative_pose
 
 CAM = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.53716, width=1241, height=376)
 
@@ -122,6 +122,16 @@ def test_grouped_matching_equals_brute_force_in_one_group_and_finds_true_pairs()
 
 
 # ---------------------------------------------------------------- verification Jacobians
+
+
+def test_pnp_ransac_iterations_find_an_acceptable_pose_with_999_confidence():
+    # 50 matches, 40 inliers needed: ratio >= 0.8, 5-point EPnP samples; the smallest N with 1 - (1 - 0.8^5)^N >= 0.999.
+    assert pnp_ransac_iterations(50, 40, 300) == 18
+    for n in (40, 45, 60, 100, 133):
+        N, w = pnp_ransac_iterations(n, 40, 10**6), 40 / n
+        assert 1 - (1 - w**5) ** N >= 0.999 > 1 - (1 - w**5) ** (N - 1) or N == 1
+    assert pnp_ransac_iterations(40, 40, 300) == 1  # every match must be an inlier
+    assert pnp_ransac_iterations(1000, 40, 300) == 300  # the cap
 
 
 def test_two_view_jacobians_match_numeric():
