@@ -121,7 +121,8 @@ def solve_bundle(
     # (6, 3, n_free) order in which those blocks are computed.
     i6, j3 = np.arange(6)[:, None, None], np.arange(3)[None, :, None]
     wt_flat = (((obs_free[None, None, :] * 6 + i6) * P + pt[None, None, :n_free]) * 3 + j3).reshape(-1)
-    W = upper_entries(whitening(measurement_covariance(prob.sigma[order], np.broadcast_to(prob.sigma_d, (O,))[order], stereo), stereo))
+    sigma_d = np.broadcast_to(prob.sigma_d, (O,))[order]
+    W = upper_entries(whitening(measurement_covariance(prob.sigma[order], sigma_d, stereo), stereo))
     delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     delta = np.sqrt(delta2)
     T_c_w = se3_inverse(poses)
