@@ -1,10 +1,10 @@
 """Windowed bundle adjustments solved in a child Python process, so the local mapping shares no interpreter lock
 with tracking and runs at a lower OS priority (it fills the cores' idle time first).
 
-The child runs `vslam.frontend.bundle_worker.main` in a fresh interpreter: it reads pickled
-(problem, camera, iterations, min_gain) requests from its stdin and writes pickled BundleResults to its stdout, one at a time. Being a plain child
-process (not multiprocessing), it never re-imports the caller's main script. If the child cannot be started or
-dies, the adjustments are solved in the calling thread instead (same code, same results).
+The child runs `vslam.frontend.bundle_worker.main` in a fresh interpreter: it reads pickled (problem, camera,
+iterations, min_gain) requests from its stdin and writes pickled BundleResults to its stdout, one at a time. Being
+a plain child process (not multiprocessing), it never re-imports the caller's main script. If the child cannot be
+started or dies, the adjustments are solved in the calling thread instead (same code, same results).
 """
 
 from __future__ import annotations
