@@ -101,3 +101,39 @@ def test_per_observation_disparity_sigma():
     prob = BundleProblem(kf, pt, meas, np.ones(len(kf), bool), np.ones(len(kf)), sd, poses, start_pts, fixed)
     res = solve_bundle(prob, CAM, iterations=20)
     np.testing.assert_allclose(res.points, X, atol=1e-6)
+
+
+def test_whitened_jacobians_match_central_differences():
+    """Every row of residual_jacobians (pose, offset, point) is minus the derivative of the whitened residual."""
+    from vslam.frontend.motion import measurement_covariance, whitening
+    from vslam.frontend.whitened_stereo import (
+        OFFSET, POINT, POSE, camera_points, residual_jacobians, upper_entries, whitened_residuals,
+    )
+
+    rng = np.random.default_rng(3)
+    poses, X, kf, pt, meas, stereo = window(rng, n_kf=2, n_pts=40, noise=0.5)
+    sel = kf == 1
+    pts_w, z, st = X[pt[sel]].T.copy(), np.nan_to_num(meas[sel].T), stereo[sel]
+    W = upper_entries(whitening(measurement_covariance(np.full(sel.sum(), 0.7), 0.3, st), st))
+    T, off, blocks = poses[1], 0.2, [slice(0, int(sel.sum()))]
+
+    def res(T, pts, off):
+        Tcw = se3_inverse(T)[None]
+        return whitened_residuals(z, camera_points(blocks, Tcw, pts), CAM, W, off)
+
+    Tcw = se3_inverse(T)[None]
+    Xc = camera_points(blocks, Tcw, pts_w)
+    J = residual_jacobians(Xc, Tcw[:, :3, :3], blocks, CAM, W, res(T, pts_w, off))
+    h = 1e-6
+    for i in range(6):
+        d = np.zeros(6)
+        d[i] = h
+        num = (res(T @ se3_exp(d), pts_w, off) - res(T @ se3_exp(-d), pts_w, off)) / (2 * h)
+        np.testing.assert_allclose(-J[:, POSE][:, i], num, rtol=1e-5, atol=1e-5)
+    num = (res(T, pts_w, off + h) - res(T, pts_w, off - h)) / (2 * h)
+    np.testing.assert_allclose(-J[:, OFFSET], num, rtol=1e-6, atol=1e-8)
+    for j in range(3):
+        d = np.zeros((3, 1))
+        d[j] = h
+        num = (res(T, pts_w + d, off) - res(T, pts_w - d, off)) / (2 * h)
+        np.testing.assert_allclose(-J[:, POINT][:, j], num, rtol=1e-5, atol=1e-5)

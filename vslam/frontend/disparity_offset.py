@@ -23,17 +23,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import sparse
 
 from vslam.frontend.batched_3x3 import inverse_sym_3x3
+from vslam.frontend.local_ba import BundleProblem, solve_bundle
 from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.frontend.params import DisparityOffsetParams, StereoParams
 from vslam.frontend.stereo_matching import StereoDepth, depth_from_disparity
-from vslam.geometry.camera import StereoCamera, pose_jacobian
-from vslam.geometry.se3 import se3_exp, se3_inverse
-
-CHI2_3 = 7.815  # chi-square 95 % quantiles (3 and 2 dof): outlier thresholds and Huber widths
-CHI2_2 = 5.991
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse
 
 
 @dataclass
@@ -112,174 +109,24 @@ class OffsetSolution:
     ok: bool = True
 
 
-def _residuals(prob: OffsetProblem, poses: np.ndarray, points: np.ndarray, delta: float, camera: StereoCamera):
-    """Whitened residuals (O, 3) of (u, v, d) and the camera-frame points (O, 3)."""
-    T_c_w = se3_inverse(poses)[prob.kf]
-    X = np.einsum("oij,oj->oi", T_c_w[:, :3, :3], points[prob.pt]) + T_c_w[:, :3, 3]
-    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
-    r = np.empty((len(X), 3))
-    r[:, 0] = (prob.uv[:, 0] - (camera.fx * X[:, 0] * iz + camera.cx)) / prob.sigma
-    r[:, 1] = (prob.uv[:, 1] - (camera.fy * X[:, 1] * iz + camera.cy)) / prob.sigma
-    # Measured disparity = true disparity - delta.
-    r[:, 2] = np.nan_to_num((prob.disparity - (camera.bf * iz - delta)) / prob.sigma_d)
-    behind = X[:, 2] <= 1e-3
-    r[behind] = 1e3  # a point behind the camera: a large finite error (Huber-bounded), so steps there are rejected
-    return r, X
-
-
-def _robust(r: np.ndarray, stereo: np.ndarray, inl: np.ndarray) -> tuple[np.ndarray, float]:
-    """Huber weights (O,) and the Huber cost of the inlier observations."""
-    chi2 = np.sum(r * r, axis=1)
-    d2 = np.where(stereo, CHI2_3, CHI2_2)
-    e = np.sqrt(chi2)
-    w = np.where(chi2 > d2, np.sqrt(d2) / np.maximum(e, 1e-12), 1.0) * inl
-    rho = np.where(chi2 <= d2, chi2, 2.0 * np.sqrt(d2) * e - d2)
-    return w, float(np.sum(rho[inl]))
-
-
-def _jacobians(prob: OffsetProblem, poses: np.ndarray, X: np.ndarray, camera: StereoCamera):
-    """Whitened Jacobians of the predictions: pose [rot, trans] (O, 3, 6), world point (O, 3, 3), delta (O, 3)."""
-    iz = 1.0 / np.maximum(X[:, 2], 1e-6)
-    s, sd = prob.sigma, prob.sigma_d
-    stereo = np.isfinite(prob.disparity)
-    Jx = np.zeros((len(X), 3, 3))  # d(u, v, d)/dX_c, whitened
-    Jx[:, 0, 0] = camera.fx * iz / s
-    Jx[:, 0, 2] = -camera.fx * X[:, 0] * iz * iz / s
-    Jx[:, 1, 1] = camera.fy * iz / s
-    Jx[:, 1, 2] = -camera.fy * X[:, 1] * iz * iz / s
-    Jx[:, 2, 2] = np.where(stereo, -camera.bf * iz * iz / sd, 0.0)
-    # X_c(T Exp(xi)) = Exp(-xi) X_c -> dX_c/d[w, v] = [[X_c]x, -I]; dX_c/dX_w = R_c_w.
-    Jc = pose_jacobian(Jx, X)
-    R_c_w = np.swapaxes(poses[:, :3, :3], 1, 2)[prob.kf]
-    Jp = Jx @ R_c_w
-    Jd = np.zeros((len(X), 3))
-    Jd[:, 2] = np.where(stereo, -1.0 / sd, 0.0)
-    return Jc, Jp, Jd
-
-
-def _aggregator(index: np.ndarray, n: int) -> sparse.csr_matrix:
-    """Sparse (n, O) matrix summing per-observation rows into their group (a fast np.add.at)."""
-    return sparse.csr_matrix((np.ones(len(index)), (index, np.arange(len(index)))), shape=(n, len(index)))
-
-
-def _normal_equations(prob: OffsetProblem, Jc, Jp, Jd, r, w, K: int, P: int, by_kf, by_pt):
-    """Reduced-camera blocks: camera unknowns c = [6 per free keyframe (slots 1..K-1), delta]; returns Hcc (C, C),
-    bc (C,), the flattened (C, 3P) coupling Wf, Hpp (P, 3, 3), bp (P, 3). `by_kf`, `by_pt` sum observations per
-    keyframe slot and per point."""
-    C = 6 * (K - 1) + 1
-    O = len(r)
-    JcTw = np.swapaxes(Jc, 1, 2) * w[:, None, None]  # (O, 6, 3)
-    Jdw = Jd * w[:, None]
-    Hkk = (by_kf @ (JcTw @ Jc).reshape(O, 36)).reshape(K, 6, 6)
-    Hkd = by_kf @ np.einsum("oij,oj->oi", JcTw, Jd)
-    bk = by_kf @ np.einsum("oij,oj->oi", JcTw, r)
-    Hcc = np.zeros((C, C))
-    for k in range(1, K):  # a handful of keyframes
-        sl = slice(6 * (k - 1), 6 * k)
-        Hcc[sl, sl] = Hkk[k]
-        Hcc[sl, -1] = Hcc[-1, sl] = Hkd[k]
-    Hcc[-1, -1] = float(np.sum(Jdw * Jd))
-    bc = np.concatenate([bk[1:].reshape(-1), [float(np.sum(Jdw * r))]])
-    # Coupling W (C, 3P): each free observation's 6x3 pose-point block, plus the delta row summed per point.
-    free = np.flatnonzero(prob.kf > 0)
-    Hcp = JcTw[free] @ Jp[free]  # (F, 6, 3)
-    rows = 6 * (prob.kf[free] - 1)[:, None, None] + np.arange(6)[None, :, None]
-    cols = 3 * prob.pt[free][:, None, None] + np.arange(3)[None, None, :]
-    Wf = np.bincount((rows * (3 * P) + cols).reshape(-1), weights=Hcp.reshape(-1), minlength=C * 3 * P)
-    Wf = Wf.reshape(C, 3 * P)
-    Wf[-1] = (by_pt @ np.einsum("oj,ojk->ok", Jdw, Jp)).reshape(-1)
-    JpTw = np.swapaxes(Jp, 1, 2) * w[:, None, None]
-    Hpp = (by_pt @ (JpTw @ Jp).reshape(O, 9)).reshape(P, 3, 3)
-    bp = by_pt @ np.einsum("oij,oj->oi", JpTw, r)
-    return Hcc, bc, Wf, Hpp, bp
-
-
-def _schur(Hcc, Wf, Hpp_inv, P: int) -> tuple[np.ndarray, np.ndarray]:
-    """Reduced camera matrix S = Hcc - W Hpp^-1 W^T and Y = W Hpp^-1 (C, 3P)."""
-    C = len(Hcc)
-    Y = np.einsum("cpa,pab->cpb", Wf.reshape(C, P, 3), Hpp_inv, optimize=True).reshape(C, 3 * P)
-    return Hcc - Y @ Wf.T, Y
-
-
 def solve_offset_problem(
     prob: OffsetProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2
 ) -> OffsetSolution:
-    """Levenberg-Marquardt on poses (slot 0 fixed), points and delta with a Huber kernel; after each round,
-    observations above the chi-square 95 % quantile are dropped. Returns the solution and delta's marginal sigma."""
-    K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
-    poses, points, delta = prob.poses.copy(), prob.points.copy(), float(prob.delta)
+    """Levenberg-Marquardt on poses (slot 0 fixed), points and delta with a Huber kernel (the windowed bundle
+    adjustment with one shared offset); after each round, observations above the chi-square 95 % quantile are
+    dropped. Returns the solution and delta's marginal sigma, scaled up by the reduced chi2 when above 1."""
+    fixed = np.zeros(len(prob.poses), bool)
+    fixed[0] = True
     stereo = np.isfinite(prob.disparity)
-    inl = np.ones(O, bool)
-    C = 6 * (K - 1) + 1
-    lam = 1e-4
-    r, X = _residuals(prob, poses, points, delta, camera)
-    by_kf, by_pt = _aggregator(prob.kf, K), _aggregator(prob.pt, P)
-
-    def prior_terms(dl: float) -> tuple[float, float, float]:
-        """(information, gradient, cost) of the prior on delta at dl."""
-        if prob.prior is None:
-            return 0.0, 0.0, 0.0
-        mu, s = prob.prior
-        return 1.0 / s**2, (mu - dl) / s**2, (mu - dl) ** 2 / s**2
-
-    w, cost = _robust(r, stereo, inl)
-    cost += prior_terms(delta)[2]
-    for _rnd in range(rounds):
-        for _it in range(iterations):
-            Jc, Jp, Jd = _jacobians(prob, poses, X, camera)
-            Hcc, bc, Wf, Hpp, bp = _normal_equations(prob, Jc, Jp, Jd, r, w, K, P, by_kf, by_pt)
-            hp, gp, _ = prior_terms(delta)
-            Hcc[-1, -1] += hp
-            bc[-1] += gp
-            improved = converged = False
-            for _try in range(6):
-                Hpp_d = Hpp + np.eye(3) * (lam * np.einsum("pii->pi", Hpp)[:, :, None] + 1e-9)
-                Hpp_inv = inverse_sym_3x3(Hpp_d)
-                S, Y = _schur(Hcc + np.diag(lam * np.diag(Hcc) + 1e-12), Wf, Hpp_inv, P)
-                try:
-                    dc = np.linalg.solve(S, bc - Y @ bp.reshape(-1))
-                except np.linalg.LinAlgError:
-                    lam *= 10.0
-                    continue
-                dp = np.einsum("pab,pb->pa", Hpp_inv, bp - (dc @ Wf).reshape(P, 3))
-                xi = np.zeros((K, 6))
-                xi[1:] = dc[:-1].reshape(K - 1, 6)
-                new_poses, new_points, new_delta = poses @ se3_exp(xi), points + dp, delta + dc[-1]
-                r_new, X_new = _residuals(prob, new_poses, new_points, new_delta, camera)
-                w_new, c_new = _robust(r_new, stereo, inl)
-                c_new += prior_terms(new_delta)[2]
-                if c_new < cost:
-                    converged = cost - c_new < 1e-5 * cost
-                    poses, points, delta, r, X, w, cost = new_poses, new_points, new_delta, r_new, X_new, w_new, c_new
-                    lam = max(lam / 3.0, 1e-8)
-                    improved = True
-                    break
-                lam *= 10.0
-            if not improved or converged:
-                break
-        chi2 = np.sum(r * r, axis=1)
-        new_inl = chi2 <= np.where(stereo, CHI2_3, CHI2_2)
-        changed = bool(np.any(new_inl != inl))
-        inl = new_inl
-        w, cost = _robust(r, stereo, inl)
-        cost += prior_terms(delta)[2]
-        if not changed:
-            break
-    # Marginal covariance of delta: the last entry of the inverse reduced Hessian at the solution (no damping).
-    Jc, Jp, Jd = _jacobians(prob, poses, X, camera)
-    Hcc, _, Wf, Hpp, _ = _normal_equations(prob, Jc, Jp, Jd, r, w, K, P, by_kf, by_pt)
-    Hcc[-1, -1] += prior_terms(delta)[0]
-    S, _ = _schur(Hcc, Wf, inverse_sym_3x3(Hpp + np.eye(3) * 1e-9), P)
-    n_res = int(np.sum(np.where(stereo, 3, 2)[inl]))
-    dof = max(n_res - 3 * P - (C - 1) - 1, 1)
-    chi2_red = float(np.sum((w * np.sum(r * r, axis=1))[inl]) / dof)
-    try:
-        var = float(np.linalg.inv(S)[-1, -1])
-        ok = np.isfinite(var) and var > 0
-    except np.linalg.LinAlgError:
-        var, ok = np.inf, False
-    sigma = float(np.sqrt(var * max(1.0, chi2_red))) if ok else np.inf
-    return OffsetSolution(poses, points, float(delta), sigma, inl, chi2_red, ok)
+    meas = np.column_stack([prob.uv, prob.uv[:, 0] - prob.disparity])  # u_r = u_l - d (nan: mono)
+    res = solve_bundle(
+        BundleProblem(prob.kf, prob.pt, meas, stereo, prob.sigma, prob.sigma_d, prob.poses, prob.points, fixed,
+                      offset=float(prob.delta), offset_prior=prob.prior),
+        camera, iterations=iterations, rounds=rounds, lam=1e-4, min_gain=1e-5,
+    )
+    ok = bool(np.isfinite(res.offset_sigma))
+    sigma = res.offset_sigma * np.sqrt(max(1.0, res.reduced_chi2)) if ok else np.inf
+    return OffsetSolution(res.poses, res.points, res.offset, float(sigma), res.inliers, res.reduced_chi2, ok)
 
 
 class DisparityOffset:

@@ -154,7 +154,7 @@ def refine_pose(
     W = np.zeros((6, m))
 
     def linearise(T: np.ndarray, new_weights: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Camera-frame points (3, m), whitened residuals (3, m) and [pose | residual] rows (3, 7, m) at T."""
+        """Camera-frame points (3, m), whitened residuals (3, m) and [pose | residual | offset] rows (3, 8, m) at T."""
         nonlocal W
         T_c_w = se3_inverse(T)[None]
         X = camera_points(run, T_c_w, pts)
@@ -177,7 +177,7 @@ def refine_pose(
             if inl.sum() < 3:
                 break
             # H and the gradient J^T W r in one (6, 3m) x (3m, 7) product.
-            Hg = np.tensordot(J[:, POSE] * w, J, axes=([0, 2], [0, 2]))
+            Hg = np.tensordot(J[:, POSE] * w, J[:, : RESIDUAL + 1], axes=([0, 2], [0, 2]))
             try:
                 delta = np.linalg.solve(Hg[:, :6] + 1e-9 * np.eye(6), Hg[:, RESIDUAL])
             except np.linalg.LinAlgError:

@@ -14,7 +14,8 @@ from vslam.geometry.camera import StereoCamera
 # Rows of the Jacobian stack returned by residual_jacobians.
 POSE = slice(0, 6)
 RESIDUAL = 6
-POINT = slice(7, 10)
+OFFSET = 7
+POINT = slice(8, 11)
 
 
 def upper_entries(W: np.ndarray) -> np.ndarray:
@@ -32,14 +33,17 @@ def camera_points(blocks: list[slice], T_c_w: np.ndarray, points_obs: np.ndarray
     return X
 
 
-def whitened_residuals(meas: np.ndarray, X: np.ndarray, camera: StereoCamera, W: np.ndarray) -> np.ndarray:
+def whitened_residuals(
+    meas: np.ndarray, X: np.ndarray, camera: StereoCamera, W: np.ndarray, offset: float = 0.0
+) -> np.ndarray:
     """Whitened residuals (3, O) of camera-frame points X (3, O): W (meas - predicted (u_l, v, u_r)), with meas
-    (3, O) px (u_r = 0 where it is not used: W has no weight there) and W's upper entries (6, O)."""
+    (3, O) px (u_r = 0 where it is not used: W has no weight there) and W's upper entries (6, O). A disparity
+    offset (px) is one the measured disparities lack: measured d = fx b / z - offset, so u_r = u_l - d."""
     iz = 1.0 / np.maximum(X[2], 1e-6)
     u = camera.fx * X[0] * iz + camera.cx
     r0 = meas[0] - u
     r1 = meas[1] - (camera.fy * X[1] * iz + camera.cy)
-    r2 = meas[2] - (u - camera.bf * iz)
+    r2 = meas[2] - (u - camera.bf * iz + offset)
     out = np.empty_like(X)
     out[0] = W[0] * r0 + W[1] * r1 + W[2] * r2
     out[1] = W[3] * r1 + W[4] * r2
@@ -51,11 +55,11 @@ def residual_jacobians(
     X: np.ndarray, R: np.ndarray, blocks: list[slice], camera: StereoCamera, W: np.ndarray, rw: np.ndarray,
     points: bool = True,
 ) -> np.ndarray:
-    """Whitened Jacobians of the predictions beside the residuals, observations sorted by keyframe: J (3, 10, O) =
-    [pose (rot, trans) | whitened residual | world point] (rows POSE, RESIDUAL, POINT; (3, 7, O) without the
-    point rows when `points` is False), from camera-frame points X (3, O), rotations R_c_w (K, 3, 3), W's upper
-    entries (6, O) and whitened residuals rw (3, O). The residual row makes each normal-equation block and its
-    gradient one product."""
+    """Whitened Jacobians of the predictions beside the residuals, observations sorted by keyframe: J (3, 11, O) =
+    [pose (rot, trans) | whitened residual | disparity offset | world point] (rows POSE, RESIDUAL, OFFSET, POINT;
+    (3, 8, O) without the point rows when `points` is False), from camera-frame points X (3, O), rotations R_c_w
+    (K, 3, 3), W's upper entries (6, O) and whitened residuals rw (3, O). The residual row makes each
+    normal-equation block and its gradient one product."""
     # W @ Jproj, with Jproj = d(u_l, v, u_r)/dX_c = [[a, 0, c0], [0, b, c1], [a, 0, c2]],
     # a = fx/z, b = fy/z, c0 = -fx x/z^2, c1 = -fy y/z^2, c2 = c0 + bf/z^2.
     x, y, z = X
@@ -65,7 +69,7 @@ def residual_jacobians(
     c1 = -b * y * iz
     c2 = c0 + camera.bf * iz * iz
     w00, w01, w02, w11, w12, w22 = W
-    J = np.empty((3, 10 if points else 7, len(x)))
+    J = np.empty((3, 11 if points else 8, len(x)))
     WJ = J[:, 3:6]  # -(W Jproj): the translation rows, dX_c/dv = -I
     WJ[0, 0] = -(w00 + w02) * a
     WJ[0, 1] = -w01 * b
@@ -82,6 +86,8 @@ def residual_jacobians(
     J[:, 1] = WJ[:, 0] * z - WJ[:, 2] * x
     J[:, 2] = WJ[:, 1] * x - WJ[:, 0] * y
     J[:, RESIDUAL] = rw
+    # The offset moves the predicted u_r by +1 px: column 2 of W.
+    J[0, OFFSET], J[1, OFFSET], J[2, OFFSET] = w02, w12, w22
     if points:
         for k, sl in enumerate(blocks):
             # Jp[q] = (W Jproj)[q] R  ->  row-wise R^T (W Jproj)[q]^T, three (3, 3) x (3, n) products
