@@ -93,8 +93,10 @@ class MapParams:
     # more accuracy: KITTI has only ~300 stereo points nearer than 40 baselines per frame, so the close-point rule
     # fires on every frame; switching it off or waiting 2 frames between keyframes gives S2 0.89-1.3 m.)
     ba_iterations: int = 5  # Levenberg-Marquardt iterations per outlier round (2 rounds)
-    ba_min_gain: float = 0.01  # a round stops once an accepted step lowers the cost by less than this fraction
-    # (1 % gives the accuracy of 0.1 % on KITTI raw 0001 and S2 with about a third fewer iterations)
+    ba_min_gain: float = 0.02  # a round stops once an accepted step lowers the cost by less than this fraction
+    # (1 % gave the accuracy of 0.1 % on KITTI raw 0001 and S2 with about a third fewer iterations; with far
+    # disparities in the BA, 2 % gives APE raw 0.0500 / S2 0.4498 / sample 0.0352 m against 0.0498 / 0.4514 /
+    # 0.0352 at 1 %, with 4.4 instead of 4.95 linearisations, BA 8.6 -> 7.3 ms; 5 %: 0.0504 / 0.4556 m, 6.2 ms)
     ba_async: bool = True  # run the bundle adjustment in a local-mapping thread, applied one frame later
     ba_process: bool = True  # ... solved in a child process: no interpreter lock shared with tracking
     # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; results identical)
