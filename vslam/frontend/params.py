@@ -12,7 +12,9 @@ class FeatureParams:
     n_features: int = 2000  # kept per image after bucketing
     pool_factor: float = 2.0  # ORB detects pool_factor * n_features candidates before bucketing
     scale_factor: float = 1.2
-    n_levels: int = 8
+    n_levels: int = 7  # (8, ORB-SLAM's: APE raw 0001 / S2 / sample 0.0500 / 0.4498 / 0.0352 m; 7: 0.0478 / 0.4296 /
+    # 0.0341; 6: 0.0470 / 0.4359 / 0.0379. The coarsest level's corners are localised worst (sigma x 3.6), and
+    # keyframes at every frame need little scale range; EuRoC static unchanged, speed unchanged)
     fast_threshold: int = 20  # strong corners, preferred in every cell
     fast_threshold_low: int = 14  # accepted only where a cell has too few strong corners
     # (14 instead of 7: ORB detection ~5 ms/image cheaper; APE raw 0001 0.059 -> 0.060 m, S2 0.825 -> 0.813 m,
