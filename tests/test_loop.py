@@ -7,9 +7,9 @@ import pytest
 
 from conftest import data_path
 from vslam.errors import VslamError
+from vslam.frontend.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
-from vslam.frontend.features import hamming
 from vslam.loop.hamming import pairwise_hamming
 from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
 from vslam.loop.verification import KeyframeFeatures, match_descriptors, pnp_ransac_iterations, verify_relative_pose

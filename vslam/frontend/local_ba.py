@@ -155,7 +155,7 @@ def solve_bundle(
     poses, points = prob.poses.copy(), prob.points.copy()
     # Observations sorted by keyframe, those of free keyframes first: each keyframe's are one contiguous run
     # (plain products per keyframe) and the pose unknowns touch only the leading n_free observations. Per-
-    # observation quantities are stored one contiguous row per component (3, O), (3, 6, O): the element-wise
+    # observation quantities are stored one contiguous row per component (3, O), (3, 11, O): the element-wise
     # passes then run over long unit-stride rows.
     key = prob.fixed[prob.kf] * K + prob.kf
     order = np.argsort(key, kind="stable")

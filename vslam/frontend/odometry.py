@@ -96,10 +96,10 @@ class StereoOdometry:
         self.frames_since_kf = 0
         self.n_lost = 0
         self._pool = ThreadPoolExecutor(max_workers=1)
-        # Local mapping: the windowed bundle adjustment of keyframe k runs in its own thread while frame k+1 is
-        # tracked, and is applied at one fixed point of frame k+1 (after its motion estimate, before its keyframe
-        # decision), so runs stay deterministic whatever the thread timing.
-        # The thread only waits for the child process that solves the adjustment (map.ba_process).
+        # Local mapping: the windowed bundle adjustment of keyframe k is solved while frame k+1 is tracked (in a
+        # child process, map.ba_process, which a thread of this one waits for), and is applied at one fixed point
+        # of frame k+1 (after its motion estimate, before its keyframe decision), so runs stay deterministic
+        # whatever the timing.
         mp = self.params.map
         self._ba_pool = ThreadPoolExecutor(max_workers=1) if mp.ba_async else None
         self.bundle_worker = BundleWorker(mp.ba_nice) if mp.ba_async and mp.ba_process else None

@@ -106,10 +106,11 @@ class MapParams:
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
     ba_far_disparity_factor: float = 4.0  # far points' disparities enter the BA with this times the disparity
-    # sigma; 0 = not at all (rotation only, as in tracking). Measured APE raw 0001 / S2 / sample (m): 0 -> 0.063 /
-    # 0.401 / 0.038; 2 -> 0.049 / 0.477 / 0.033; 4 -> 0.050 / 0.451 / 0.035; 8 -> 0.055 / 0.429 / 0.040. Far
-    # disparities pin the far points' depths (BA ~1 ms cheaper, fewer iterations), but S2's residual disparity bias
-    # (its offset is not constant along the clip) then reaches the scale.
+    # sigma; 0 = not at all (rotation only, as in tracking). Measured APE raw 0001 / S2 / sample (m), with 8 ORB
+    # levels and a 1 % BA gain: 0 -> 0.063 / 0.401 / 0.038; 2 -> 0.049 / 0.477 / 0.033; 4 -> 0.050 / 0.451 / 0.035;
+    # 8 -> 0.055 / 0.429 / 0.040; with the defaults here: 0 -> 0.061 / 0.394 / 0.038; 2 -> 0.049 / 0.462 / 0.032;
+    # 4 -> 0.048 / 0.430 / 0.034. Far disparities pin the far points' depths (BA ~1 ms cheaper, fewer iterations),
+    # but S2's residual disparity bias (its offset is not constant along the clip) then reaches the scale.
 
 
 @dataclass
