@@ -10,7 +10,6 @@ from vslam.frontend.motion import (
     measurement_covariance,
     pnp_ransac,
     refine_pose,
-    stereo_residuals,
     whitening,
 )
 from vslam.frontend.params import MotionParams
@@ -33,20 +32,6 @@ def scene(rng, n=400, T_w_c=None):
 
 def true_pose():
     return se3_exp(np.array([0.01, -0.03, 0.005, 0.2, -0.05, 1.1]))
-
-
-def test_residual_jacobian_matches_finite_differences():
-    rng = np.random.default_rng(0)
-    T = true_pose()
-    X, meas = scene(rng, 20, T)
-    r0, J, _, _ = stereo_residuals(T, X, meas, CAM)
-    eps = 1e-6
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = eps
-        r1, _, _, _ = stereo_residuals(T @ se3_exp(d), X, meas, CAM)
-        # r = meas - pred, so d r / d delta = -J
-        np.testing.assert_allclose((r1 - r0) / eps, -J[:, :, k], rtol=1e-4, atol=1e-4)
 
 
 def test_whitening_is_square_root_information():

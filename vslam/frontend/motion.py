@@ -25,7 +25,6 @@ from vslam.frontend.whitened_stereo import (
 )
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
-from vslam.geometry.so3 import hat
 
 CHI2_STEREO = 7.815  # chi-square 95 % quantile, 3 dof
 CHI2_MONO = 5.991  # 2 dof
@@ -63,36 +62,6 @@ def pnp_ransac(
     inl[idx.ravel()] = True
     R, _ = cv2.Rodrigues(rvec)
     return se3_inverse(make_pose(R, tvec.ravel())), inl
-
-
-def stereo_projection(T_w_c: np.ndarray, pos_w: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, ...]:
-    """Predicted (u_left, v, u_right) px (M, 3) of world points (M, 3) at pose T_w_c (4, 4), or one pose per point
-    (M, 4, 4); their Jacobians (M, 3, 3) w.r.t. the camera-frame point, and the camera-frame points (M, 3)."""
-    T_c_w = se3_inverse(T_w_c)
-    if T_c_w.ndim == 2:
-        X = pos_w @ T_c_w[:3, :3].T + T_c_w[:3, 3]
-    else:
-        X = np.einsum("mij,mj->mi", T_c_w[:, :3, :3], pos_w) + T_c_w[:, :3, 3]
-    pred, Jp = project_stereo_camera(X, camera)
-    return pred, Jp, X
-
-
-def project_stereo_camera(X: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted (u_left, v, u_right) px (M, 3) of camera-frame points (M, 3) and the Jacobians (M, 3, 3)."""
-    Xc = X.copy()
-    Xc[:, 2] = np.maximum(X[:, 2], 1e-6)  # points behind the camera: finite values, rejected by the caller
-    return camera.project_stereo(Xc), camera.stereo_jacobian(Xc)
-
-
-def stereo_residuals(
-    T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, camera: StereoCamera
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Residuals meas - predicted (M, 3) of (u_left, v, u_right) px (nan measurements give 0), Jacobians (M, 3, 6)
-    of the prediction w.r.t. the right perturbation [rot, trans] of T_w_c (one pose or one per point), point
-    Jacobians (M, 3, 3) w.r.t. the camera-frame point, and camera-frame points (M, 3)."""
-    pred, Jp, X = stereo_projection(T_w_c, pos_w, camera)
-    # X_c(T Exp(d)) = Exp(-d) X_c  ->  dX_c/d[w, v] = [ [X_c]x , -I ]
-    return np.nan_to_num(meas - pred), np.concatenate([Jp @ hat(X), -Jp], axis=2), Jp, X
 
 
 def measurement_covariance(sigma_px: np.ndarray, sigma_d: np.ndarray | float, stereo: np.ndarray) -> np.ndarray:
