@@ -21,8 +21,9 @@ from pathlib import Path
 
 # One BLAS thread, as `vslam run` does (must be set before numpy loads): BLAS worker threads only spin on the
 # front-end's small products.
-for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_var, "1")
+from vslam.blas_threads import single_threaded_blas  # (does not load numpy)
+
+single_threaded_blas()
 
 import numpy as np  # noqa: E402
 

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import os
+
+from vslam.blas_threads import single_threaded_blas
 
 FORMAT_CHOICES = ("kitti_odometry", "kitti_raw", "euroc", "folder")
 
@@ -39,17 +40,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
-def single_threaded_blas() -> None:
-    """Ask OpenBLAS/OpenMP for one thread unless the user chose otherwise; must run before numpy is imported.
-
-    The front-end's linear algebra is many small products: BLAS worker threads only spin (measured: about
-    twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time)."""
-    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-
-
 def main(args: argparse.Namespace) -> int:
     """Run the pipeline and print where the results are."""
+    # Before numpy loads. The front-end's linear algebra is many small products: BLAS worker threads only spin
+    # (measured: about twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time).
     single_threaded_blas()
     from vslam.config import load_config
     from vslam.datasets import open_sequence

@@ -20,6 +20,7 @@ import warnings
 from pathlib import Path
 from typing import BinaryIO
 
+from vslam.blas_threads import single_threaded_blas
 from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.camera import StereoCamera
 
@@ -50,12 +51,10 @@ class BundleWorker:
     """A child process solving one bundle adjustment at a time; call `solve` from one thread at a time."""
 
     def __init__(self, nice: int = 10):
-        self.nice = nice
         self._lock = threading.Lock()
         self._proc: subprocess.Popen | None = None
         env = dict(os.environ)
-        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-            env[var] = "1"  # the window's products are small: BLAS threads would only spin
+        single_threaded_blas(env, override=True)  # the window's products are small: BLAS threads would only spin
         # The child imports this very vslam, wherever the caller found it (an installed one or a source tree).
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
