@@ -101,7 +101,7 @@ class MapParams:
     # 0.0352 at 1 %, with 4.4 instead of 4.95 linearisations, BA 8.6 -> 7.3 ms; 5 %: 0.0504 / 0.4556 m, 6.2 ms)
     ba_async: bool = True  # run the bundle adjustment in a local-mapping thread, applied one frame later
     ba_process: bool = True  # ... solved in a child process: no interpreter lock shared with tracking
-    # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; results identical)
+    # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; APE of all three clips unchanged)
     ba_nice: int = 10  # OS priority increment of that process, so it takes the cores' idle time first
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)

@@ -109,7 +109,8 @@ _EPNP_SAMPLE = 5  # points per OpenCV EPnP RANSAC hypothesis
 def pnp_ransac_iterations(n_matches: int, min_inliers: int, cap: int) -> int:
     """RANSAC iterations (at most `cap`) that find, with RANSAC_CONFIDENCE, a pose supported by min_inliers of
     n_matches: any acceptable loop has an inlier ratio >= min_inliers / n_matches. (OpenCV stops earlier by itself
-    once it has a good model; this bounds the search when there is none, as for most candidates.)"""
+    once it has a good model; this bounds the search when there is none, as for about half the candidates on KITTI
+    raw 0001.)"""
     w = min(1.0, min_inliers / max(n_matches, 1))
     p_clean = w**_EPNP_SAMPLE
     if p_clean >= 1.0:
