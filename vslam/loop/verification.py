@@ -109,8 +109,7 @@ _EPNP_SAMPLE = 5  # points per OpenCV EPnP RANSAC hypothesis
 def pnp_ransac_iterations(n_matches: int, min_inliers: int, cap: int) -> int:
     """RANSAC iterations (at most `cap`) that find, with RANSAC_CONFIDENCE, a pose supported by min_inliers of
     n_matches: any acceptable loop has an inlier ratio >= min_inliers / n_matches. (OpenCV stops earlier by itself
-    once it has a good model; this bounds the search when there is none, as for about half the candidates on KITTI
-    raw 0001.)"""
+    once it has a good model; this bounds the search when there is none, as for every candidate on KITTI raw 0001.)"""
     w = min(1.0, min_inliers / max(n_matches, 1))
     p_clean = w**_EPNP_SAMPLE
     if p_clean >= 1.0:
@@ -175,10 +174,6 @@ def verify_relative_pose(
     if not ok or inl is None or len(inl) < min_inliers:
         return None
     T = se3_inverse(make_pose(cv2.Rodrigues(rvec)[0], tvec.reshape(3)))  # PnP gives T_ji (candidate -> query)
-    if np.linalg.norm(T[:3, 3]) > 2.0 * max_translation:
-        # The same place seen from far away (a long straight road): rejected below after the refinement anyway,
-        # which cannot move a pose that hundreds of inliers fix by metres.
-        return None
 
     m_i, has_i = stereo_measurements(cand.keypoints_uv[ci], cand.points_c[ci], K, b)
     m_j, has_j = stereo_measurements(query.keypoints_uv[qi], query.points_c[qi], K, b)
