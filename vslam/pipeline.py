@@ -18,9 +18,8 @@ from vslam.frontend.map import KeyframeLog
 from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
 from vslam.keyframe_map import KeyframeMap
 from vslam.loop_closing import LoopClosing, odometry_graph
-from vslam.geometry.so3 import rotmat_to_quat
+from vslam.outputs import FrameLog, TrajectoryWriter, keyframe_stats, timing_summary
 from vslam.trajectory.core import Trajectory
-from vslam.trajectory.io import write_trajectory
 
 TIMED_STAGES = ("load",) + STAGES
 
@@ -45,38 +44,6 @@ class RunSummary:
     disparity_offset: dict = field(default_factory=dict)  # the front-end's disparity-offset state and windows
 
 
-class TrajectoryWriter:
-    """Appends one pose a line to trajectory.kitti.txt and trajectory.tum, flushed, so an interruption loses nothing."""
-
-    def __init__(self, out_dir: Path):
-        self.kitti_path = out_dir / "trajectory.kitti.txt"
-        self.tum_path = out_dir / "trajectory.tum"
-        self._kitti = open(self.kitti_path, "w")
-        self._tum = open(self.tum_path, "w")
-
-    def append(self, timestamp: float, T_w_c: np.ndarray) -> None:
-        """Write pose T_w_c (4x4) at `timestamp` seconds in both formats."""
-        self._kitti.write(" ".join(f"{v:.17g}" for v in T_w_c[:3, :].ravel()) + "\n")
-        q = rotmat_to_quat(T_w_c[:3, :3])
-        row = np.concatenate([[timestamp], T_w_c[:3, 3], q])
-        self._tum.write(" ".join(f"{v:.17g}" for v in row) + "\n")
-        self._kitti.flush()
-        self._tum.flush()
-
-    def close(self) -> None:
-        """Close both files."""
-        self._kitti.close()
-        self._tum.close()
-
-    def rewrite(self, timestamps: np.ndarray, poses: np.ndarray) -> None:
-        """Replace both (closed) files by poses (N, 4, 4) at timestamps (N,), atomically (temporary file + rename)."""
-        traj = Trajectory(timestamps, poses)
-        for path, fmt in ((self.kitti_path, "kitti"), (self.tum_path, "tum")):
-            tmp = path.with_name(path.name + ".tmp")
-            write_trajectory(tmp, traj, fmt)
-            os.replace(tmp, path)
-
-
 def keyframe_graph(log: KeyframeLog):
     """PoseGraph of the keyframes (first one fixed) and their odometry edges (information in [rot, trans] order)."""
     return odometry_graph(log, 1.0)
@@ -96,31 +63,6 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
         raise VslamError(f"config loop.solver = {lp.solver!r}: choose 'gn' or 'lm'")
     return LoopClosing(camera, lp.detector, lp.kernel, lp.kernel_width, lp.odometry_information_scale, lp.solver,
                        lp.max_iterations, lp.accept_weight)
-
-
-def timing_summary(stage_ms: dict[str, list[float]], frame_ms: list[float]) -> dict:
-    """timing.json content: median and mean milliseconds per frame and per stage."""
-
-    def stats(values: list[float]) -> dict:
-        a = np.asarray(values, dtype=np.float64)
-        if len(a) == 0:
-            return {"median_ms": 0.0, "mean_ms": 0.0}
-        return {"median_ms": float(np.median(a)), "mean_ms": float(np.mean(a))}
-
-    return {
-        "frame": stats(frame_ms),
-        "stages": {s: stats(stage_ms[s]) for s in TIMED_STAGES},
-        "frames": len(frame_ms),
-    }
-
-
-def _keyframe_stats(values: list[float]) -> dict:
-    """Median, mean and max milliseconds per keyframe of a per-keyframe stage."""
-    a = np.asarray(values, dtype=np.float64)
-    if len(a) == 0:
-        return {"keyframe_median_ms": 0.0, "keyframe_mean_ms": 0.0, "keyframe_max_ms": 0.0}
-    return {"keyframe_median_ms": float(np.median(a)), "keyframe_mean_ms": float(np.mean(a)),
-            "keyframe_max_ms": float(np.max(a))}
 
 
 def _warn(bar, message: str) -> None:
@@ -143,6 +85,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     closing = make_loop_closing(cfg, seq.camera)
     kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     writer = TrajectoryWriter(out)
+    frame_log = FrameLog(out)
     stage_ms: dict[str, list[float]] = {s: [] for s in TIMED_STAGES}
     frame_ms: list[float] = []
     map_ms: list[float] = []  # per keyframe: collecting its map points for the exports
@@ -181,6 +124,9 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
             for s in STAGES:
                 stage_ms[s].append(res.timings.get(s, 0.0))
             writer.append(frame.timestamp, pose)
+            loop_ms = closing.stats.keyframe_ms[-1] if closing is not None and res.is_keyframe else 0.0
+            frame_log.append(i, frame.timestamp, res.status, res.is_keyframe, len(odometry.log.keyframes),
+                             res.n_matches, res.n_inliers, frame_ms[-1], loop_ms)
             timestamps.append(frame.timestamp)
             poses.append(pose)
             if res.status == "lost":
@@ -197,11 +143,12 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     finally:
         loader.shutdown(wait=True, cancel_futures=True)
         writer.close()
+        frame_log.close()
         odometry.close()
         if bar is not None:
             bar.close()
     n = len(poses)
-    paths = {"kitti": writer.kitti_path, "tum": writer.tum_path, "config": out / "config.yaml"}
+    paths = {"kitti": writer.kitti_path, "tum": writer.tum_path, "frames": frame_log.path, "config": out / "config.yaml"}
     if closing is not None and not interrupted and n:
         closing.finish(odometry.log)
         if closing.loops:
@@ -220,10 +167,10 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     timing = timing_summary(stage_ms, frame_ms)
     # Per-keyframe stages outside the front-end (their time is inside the frame times above).
     if closing is not None:
-        timing["loop_closing"] = dict(_keyframe_stats(closing.stats.keyframe_ms),
+        timing["loop_closing"] = dict(keyframe_stats(closing.stats.keyframe_ms),
                                       optimizations=closing.stats.n_optimizations)
     if kmap is not None:
-        timing["map_collection"] = _keyframe_stats(map_ms)
+        timing["map_collection"] = keyframe_stats(map_ms)
     paths["timing"] = out / "timing.json"
     paths["timing"].write_text(json.dumps(timing, indent=2) + "\n")
     traj = Trajectory(np.array(timestamps), np.array(poses).reshape(-1, 4, 4))
