@@ -80,15 +80,16 @@ class LoopClosing:
         self.stats = LoopClosingStats()
 
     # ------------------------------------------------------------------ per frame / keyframe
-    def add_keyframe(self, kf: Keyframe, log: KeyframeLog) -> int:
+    def add_keyframe(self, kf: Keyframe, log: KeyframeLog, connected: np.ndarray | None = None) -> int:
         """Feed a new keyframe (features, stereo depths) to the detector, add its loop edges and re-optimise the
-        graph when loops were found. Returns the number of loop edges added."""
+        graph when loops were found; keyframes in `connected` (sharing map points with it) are no loop candidates.
+        Returns the number of loop edges added."""
         t0 = time.perf_counter()
         uv = kf.features.uv
         pts_c = np.full((len(uv), 3), np.nan)
         ok = kf.stereo.valid & np.isfinite(kf.stereo.depth)
         pts_c[ok] = self.camera.backproject(uv[ok], kf.stereo.depth[ok])
-        new = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c)
+        new = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c, connected)
         self.loops.extend(new)
         if new:
             self.optimize(log)

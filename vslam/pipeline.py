@@ -116,9 +116,10 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
                 map_ms.append((time.perf_counter() - t_map) * 1e3)
             if closing is not None:
                 if res.is_keyframe:
-                    closing.add_keyframe(res.keyframe, odometry.log)
+                    closing.add_keyframe(res.keyframe, odometry.log, odometry.connected_keyframes(res.keyframe))
                 # The pose in the loop-corrected world, with the corrections known now.
-                pose = closing.add_frame(odometry.log.keyframes[-1], res.pose)
+                ref = res.keyframe if res.is_keyframe else odometry.reference_keyframe
+                pose = closing.add_frame(ref, res.pose)
             frame_ms.append((time.perf_counter() - t0) * 1e3)
             stage_ms["load"].append(t_load)
             for s in STAGES:

@@ -54,6 +54,8 @@ class MapPoints:
     """Growable arrays of map points: position (world, m), information (3x3, 1/m^2), descriptor, last observed
     angle/octave/distance (for orientation and scale checks), visibility counters and keyframe bookkeeping."""
 
+    OBSERVERS = 4
+
     def __init__(self, capacity: int = 8192):
         self.n = 0
         self.pos = np.zeros((capacity, 3))
@@ -67,6 +69,9 @@ class MapPoints:
         self.first_kf = np.zeros(capacity, np.int32)
         self.last_kf = np.zeros(capacity, np.int32)
         self.n_obs = np.zeros(capacity, np.int32)
+        # The last OBSERVERS keyframes that observed each point (ring buffer, -1 empty): the covisibility the
+        # local map is chosen by.
+        self.kf_obs = np.full((capacity, self.OBSERVERS), -1, np.int32)
         self.far = np.zeros(capacity, bool)
         self.alive = np.zeros(capacity, bool)
 
@@ -78,7 +83,7 @@ class MapPoints:
         new_cap = max(need, 2 * cap)
         for name, value in vars(self).items():
             if isinstance(value, np.ndarray):
-                grown = np.zeros((new_cap,) + value.shape[1:], value.dtype)
+                grown = np.full((new_cap,) + value.shape[1:], -1 if name == "kf_obs" else 0, value.dtype)
                 grown[:cap] = value
                 setattr(self, name, grown)
 
@@ -101,6 +106,8 @@ class MapPoints:
         self.first_kf[ids] = kf_id
         self.last_kf[ids] = kf_id
         self.n_obs[ids] = 1
+        self.kf_obs[ids] = -1
+        self.kf_obs[ids, 0] = kf_id
         self.far[ids] = far
         self.alive[ids] = True
         self.n += m
@@ -130,6 +137,24 @@ class MapPoints:
     def covariance(self, ids: np.ndarray) -> np.ndarray:
         """Position covariances (M, 3, 3) in m^2 of points `ids`."""
         return inverse_sym_3x3(self.info[ids])
+
+    def observe(self, ids: np.ndarray, kf_id: int) -> None:
+        """Record that keyframe `kf_id` observes points `ids` (unique): observation count, last keyframe, observers."""
+        self.kf_obs[ids, self.n_obs[ids] % self.OBSERVERS] = kf_id
+        self.n_obs[ids] += 1
+        self.last_kf[ids] = kf_id
+
+    def observed_by(self, kf_ids: np.ndarray, n_keyframes: int) -> np.ndarray:
+        """Ids of live points that one of keyframes `kf_ids` observed (among their last OBSERVERS observers)."""
+        lut = np.zeros(n_keyframes + 1, bool)  # the last slot stands for -1 (no observer)
+        lut[kf_ids] = True
+        sl = slice(0, self.n)
+        return np.flatnonzero(self.alive[sl] & lut[self.kf_obs[sl]].any(axis=1))
+
+    def observer_counts(self, ids: np.ndarray, n_keyframes: int) -> np.ndarray:
+        """Per keyframe (n_keyframes,), how many of points `ids` it observed: the covisibility of a frame."""
+        obs = self.kf_obs[ids].ravel()
+        return np.bincount(obs[obs >= 0], minlength=n_keyframes)
 
     def local_ids(self, newest_kf: int, window: int) -> np.ndarray:
         """Ids of live points observed by one of the last `window` keyframes."""

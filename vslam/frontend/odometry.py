@@ -95,6 +95,10 @@ class StereoOdometry:
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.frames_since_kf = 0
         self.n_lost = 0
+        # Covisibility of the last tracked frame (map.reuse_map): the keyframes that observed most of its inliers
+        # (the local map of the next frame) and among them the reference keyframe (the most).
+        self.covisible = np.zeros(0, np.int64)
+        self.reference_id = 0
         self._pool = ThreadPoolExecutor(max_workers=1)
         # Local mapping: the windowed bundle adjustment of keyframe k is solved while frame k+1 is tracked (in a
         # child process, map.ba_process, which a thread of this one waits for), and is applied at one fixed point
@@ -164,6 +168,7 @@ class StereoOdometry:
         self.frames_since_kf += 1
         close = depth.valid & ~depth.far
         n_close_tracked = int(close[inl_feat].sum())
+        self._update_covisibility(inl_ids)
         if self._need_keyframe(pose, len(inl_ids), n_close_tracked, int(close.sum()) - n_close_tracked, res.status):
             self._make_keyframe(index, pose, feats, depth, inl_ids, inl_feat, res.hessian)
             res.is_keyframe = True
@@ -207,12 +212,62 @@ class StereoOdometry:
         self.pose = kfs[-1].pose.copy()
         res.pose = self.pose.copy()
 
+    # ---------------------------------------------------------------- local map
+    @property
+    def reference_keyframe(self) -> Keyframe:
+        """The keyframe the last frame shares most map points with (the newest one without map reuse)."""
+        if not self.params.map.reuse_map:
+            return self.log.keyframes[-1]
+        return self.log.keyframes[min(self.reference_id, len(self.log.keyframes) - 1)]
+
+    def _local_map(self) -> np.ndarray:
+        """Map-point ids to search in a new frame: those observed by the last frame's covisible keyframes, the
+        reference's neighbours and the newest keyframes (map.reuse_map), else those seen by the last N keyframes."""
+        mp = self.params.map
+        newest = self.log.keyframes[-1].id
+        if not mp.reuse_map:
+            return self.points.local_ids(newest, mp.local_keyframes)
+        n_kf = len(self.log.keyframes)
+        r = self.reference_id
+        kfs = np.concatenate([self.covisible, np.arange(max(0, r - 2), min(n_kf, r + 3)),
+                              np.arange(max(0, newest - 2), newest + 1)])
+        return self.points.observed_by(kfs, n_kf)
+
+    def _update_covisibility(self, inlier_ids: np.ndarray) -> None:
+        """Covisible keyframes (the local map's) and the reference keyframe from a tracked frame's inlier points."""
+        if len(inlier_ids) == 0 or not self.params.map.reuse_map:
+            return
+        counts = self.points.observer_counts(inlier_ids, len(self.log.keyframes))
+        order = np.argsort(-counts, kind="stable")[: self.params.map.local_keyframes]
+        self.covisible = order[counts[order] > 0]
+        if len(self.covisible):
+            best = counts[self.covisible[0]]
+            self.reference_id = int(np.flatnonzero(counts == best)[-1])  # the newest among equals
+
+    def connected_keyframes(self, kf: Keyframe) -> np.ndarray:
+        """Ids of the keyframes that observed map points keyframe `kf` tracked (its covisible keyframes)."""
+        ids = kf.point_ids[kf.point_ids >= 0]
+        obs = np.unique(self.points.kf_obs[ids])
+        return obs[(obs >= 0) & (obs != kf.id)]
+
+    def _covered_by_old_keyframe(self, pose: np.ndarray) -> bool:
+        """Map reuse: a keyframe of an earlier pass (not among the newest local_keyframes), covisible with this
+        frame, lies within map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""
+        mp = self.params.map
+        old = self.covisible[self.covisible < len(self.log.keyframes) - mp.local_keyframes]
+        for k in old:
+            rel = se3_inverse(self.log.keyframes[int(k)].pose) @ pose
+            if (np.linalg.norm(rel[:3, 3]) < mp.redundant_translation
+                    and np.degrees(np.linalg.norm(se3_log(rel)[:3])) < mp.redundant_rotation_deg):
+                return True
+        return False
+
     # ---------------------------------------------------------------- association
     def _associate(self, T_pred: np.ndarray, feats: Features, timer: _Timer) -> tuple[np.ndarray, np.ndarray, str]:
         """Map-point ids and feature indices matched in the new image, and which search found them."""
         tp, fp = self.params.tracking, self.params.features
         pts = self.points
-        local = pts.local_ids(self.log.keyframes[-1].id, self.params.map.local_keyframes)
+        local = self._local_map()
         proj = project_points(pts.pos[local], T_pred, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
@@ -275,7 +330,7 @@ class StereoOdometry:
         (more, and more exact, associations), then refine once more from that pose."""
         tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
         pts = self.points
-        local = pts.local_ids(self.log.keyframes[-1].id, self.params.map.local_keyframes)
+        local = self._local_map()
         proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
@@ -300,6 +355,8 @@ class StereoOdometry:
         points, too few tracked close points while many close ones are untracked, many frames or large motion
         since the reference, or a lost frame (to re-seed the map)."""
         mp = self.params.map
+        if mp.reuse_map and status != "lost" and self._covered_by_old_keyframe(pose):
+            return False  # the map already has this view: track it, do not add to it
         ref = self.log.keyframes[-1]
         ref_ids = ref.point_ids[ref.point_ids >= 0]
         ref_count = int(np.sum(self.points.alive[ref_ids] & (self.points.n_obs[ref_ids] >= 2)))
@@ -330,8 +387,7 @@ class StereoOdometry:
         sig_px = self.params.motion.pixel_sigma * self.scales[feats.octave]
         # Tracked points: new observation, descriptor/angle/scale of the newest view.
         if len(ids):
-            pts.n_obs[ids] += 1
-            pts.last_kf[ids] = kf_id
+            pts.observe(ids, kf_id)
             pts.desc[ids] = feats.desc[fi]
             pts.angle[ids] = feats.angle[fi]
             pts.octave[ids] = feats.octave[fi]
@@ -373,7 +429,9 @@ class StereoOdometry:
         """Drop culled points and points no keyframe of the local map sees any more (nothing reads them again: loop
         closure keeps its own keyframe features), so memory and per-frame scans stay bounded on long runs."""
         pts, window = self.points, self.params.map.local_keyframes
-        keep = pts.alive[: pts.n] & (pts.last_kf[: pts.n] > newest_kf - window)
+        keep = pts.alive[: pts.n].copy()
+        if not self.params.map.reuse_map:
+            keep &= pts.last_kf[: pts.n] > newest_kf - window
         new_id = pts.compact(keep)
         for kf in self.log.keyframes[-max(2, self.params.map.ba_keyframes):]:
             has = kf.point_ids >= 0

@@ -77,7 +77,12 @@ class MotionParams:
 class MapParams:
     """Keyframes, map points and the local map."""
 
-    local_keyframes: int = 10  # local map = points seen by the last N keyframes
+    local_keyframes: int = 10  # local map = points seen by the N keyframes covisible with the last frame
+    reuse_map: bool = True  # keep every live map point and choose the local map by covisibility, so a revisited
+    # place is tracked against its old points (False: the local map is the points seen by the last N keyframes
+    # and older points are dropped)
+    redundant_translation: float = 1.0  # m: no keyframe where a covisible keyframe of an earlier pass lies this
+    redundant_rotation_deg: float = 5.0  # ... close and turned less than this (map reuse: keyframes grow with area)
     keyframe_tracked_ratio: float = 0.75  # new keyframe when tracked < ratio * well-observed points of the reference
     keyframe_max_frames: int = 10  # ... or after this many frames
     keyframe_min_tracked: int = 50  # ... or when fewer map points are tracked

@@ -82,15 +82,20 @@ class LoopDetector:
         self._db: BowDatabase | None = None if self.vocabulary is None else BowDatabase(self.vocabulary.size)
         self._ids: set[int] = set()
         self._groups: list[np.ndarray] = []  # vocabulary node of each feature at match_level, per keyframe
+        # Per keyframe: ids of the keyframes it is already connected to through shared map points (sorted): a loop
+        # to them (or their candidate_gap neighbours) would add nothing, so they are not candidates.
+        self._connected: list[np.ndarray] = []
 
     def __len__(self) -> int:
         return len(self._keyframes)
 
     def add_keyframe(
-        self, kf_id: int, keypoints_uv: np.ndarray, descriptors: np.ndarray, points_c: np.ndarray
+        self, kf_id: int, keypoints_uv: np.ndarray, descriptors: np.ndarray, points_c: np.ndarray,
+        connected: np.ndarray | None = None,
     ) -> list[LoopConstraint]:
         """Add a keyframe (pixels (N, 2), ORB descriptors (N, 32) uint8, camera-frame points (N, 3) metres, NaN
-        without depth) and return the verified loops it closes with older keyframes (i older, j newer).
+        without depth) and return the verified loops it closes with older keyframes (i older, j newer); keyframes
+        in `connected` (ids sharing map points with it) and their neighbours are not loop candidates.
 
         Until the vocabulary is learnt (no vocabulary file) keyframes are only buffered; the call that completes
         the training set returns the loops among all buffered keyframes.
@@ -98,6 +103,7 @@ class LoopDetector:
         kf = self._validated(kf_id, keypoints_uv, descriptors, points_c)
         self._keyframes.append(kf)
         self._ids.add(kf.kf_id)
+        self._connected.append(np.sort(np.asarray(connected if connected is not None else [], np.int64)))
         if self.vocabulary is None:
             if len(self._keyframes) < self.config.vocabulary_train_keyframes:
                 return []
@@ -156,6 +162,14 @@ class LoopDetector:
         recent = scores[max(0, pos - cfg.recent_keyframes) : pos]
         reference = max(float(recent.max()) if len(recent) else 0.0, cfg.min_reference_score)
         eta = scores[:n_cand] / reference
+        conn = self._connected[pos]
+        if len(conn):
+            cand_ids = np.array([k.kf_id for k in self._keyframes[:n_cand]], np.int64)
+            k = np.searchsorted(conn, cand_ids)
+            lo = conn[np.clip(k - 1, 0, len(conn) - 1)]
+            hi = conn[np.clip(k, 0, len(conn) - 1)]
+            near = np.minimum(np.abs(cand_ids - lo), np.abs(cand_ids - hi)) < cfg.candidate_gap
+            eta = np.where(near, 0.0, eta)
         loops: list[LoopConstraint] = []
         chosen: list[int] = []
         for c in np.argsort(-eta, kind="stable"):
