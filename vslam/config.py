@@ -11,6 +11,7 @@ from typing import Any
 from vslam.errors import VslamError
 from vslam.frontend.params import FrontendParams
 from vslam.loop.detector import LoopConfig
+from vslam.loop.events import LoopEventParams
 
 
 @dataclass
@@ -40,6 +41,8 @@ class LoopClosingParams:
     max_iterations: int = 50
     accept_weight: float = 0.5  # a loop edge counts as accepted when its final kernel weight is at least this
     map_min_observations: int = 2  # map.ply keeps map points seen by at least this many keyframes
+    events: LoopEventParams = field(default_factory=LoopEventParams)  # consistency of detections, re-solve rule
+    background: bool = True  # optimise in a background thread (applied at the next keyframe: deterministic)
 
 
 @dataclass

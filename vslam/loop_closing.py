@@ -20,6 +20,7 @@ the detector calibrated: measured/predicted variance ratio 0.55-1.21) from being
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,6 +31,7 @@ from vslam.frontend.map import Keyframe, KeyframeLog
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 from vslam.loop.detector import LoopConfig, LoopConstraint, LoopDetector
+from vslam.loop.events import LoopEventParams, LoopEvents, loop_chi2
 
 
 def odometry_graph(log: KeyframeLog, information_scale: float = 1.0) -> PoseGraph:
@@ -54,16 +56,23 @@ class LoopClosingStats:
     n_loops: int = 0  # verified loop constraints added to the graph
     n_accepted: int = 0  # loop edges whose final robust weight is >= accept_weight
     n_optimizations: int = 0
+    n_events: int = 0  # groups of consistent loop detections accepted
+    n_dropped: int = 0  # verified loops that consecutive keyframes did not confirm
     keyframe_ms: list[float] = field(default_factory=list)  # per keyframe: detection + optimisation time
 
 
 class LoopClosing:
-    """Keyframe pose graph with loop edges from LoopDetector, optimised by our Gauss-Newton when loops arrive."""
+    """Keyframe pose graph with loop edges from LoopDetector, optimised by our Gauss-Newton once per loop event.
+
+    Verified loops are accepted in events (LoopEvents: consecutive keyframes must agree), an event re-optimises
+    only while its edges disagree with the estimate, and the optimisation runs in a background thread: it is
+    submitted at keyframe k and its result applied at the next keyframe (waiting for it if needed), so results do
+    not depend on timing."""
 
     def __init__(
         self, camera: StereoCamera, detector: LoopConfig, kernel: str = "dcs", kernel_width: float = 3.0,
         odometry_information_scale: float = 0.1, solver: str = "gn", max_iterations: int = 50,
-        accept_weight: float = 0.5,
+        accept_weight: float = 0.5, events: LoopEventParams | None = None, background: bool = True,
     ) -> None:
         self.camera = camera
         self.detector = LoopDetector(detector, camera)
@@ -78,6 +87,9 @@ class LoopClosing:
         # Per frame: reference kf id, T_w_kf_odo when the frame was tracked, T_kf_odo^-1 T_f_odo.
         self._frames: list[tuple[int, np.ndarray, np.ndarray]] = []
         self.stats = LoopClosingStats()
+        self.events = LoopEvents(events)
+        self._pool = ThreadPoolExecutor(max_workers=1) if background else None
+        self._pending: tuple[Future, np.ndarray, list[int], PoseGraph] | None = None  # result, newest pose, ids, graph
 
     # ------------------------------------------------------------------ per frame / keyframe
     def add_keyframe(self, kf: Keyframe, log: KeyframeLog, connected: np.ndarray | None = None) -> int:
@@ -85,16 +97,31 @@ class LoopClosing:
         graph when loops were found; keyframes in `connected` (sharing map points with it) are no loop candidates.
         Returns the number of loop edges added."""
         t0 = time.perf_counter()
+        self._collect()
         uv = kf.features.uv
         pts_c = np.full((len(uv), 3), np.nan)
         ok = kf.stereo.valid & np.isfinite(kf.stereo.depth)
         pts_c[ok] = self.camera.backproject(uv[ok], kf.stereo.depth[ok])
-        new = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c, connected)
+        found = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c, connected)
+        # The detector's flush (vocabulary learnt) returns the loops of many keyframes at once.
+        new = self.events.push(kf.id, found) if all(c.j == kf.id for c in found) else self.events.push_many(found)
         self.loops.extend(new)
-        if new:
-            self.optimize(log)
+        if new and self._adds_information(new, log):
+            self._submit(log)
+        self._count_events()
         self.stats.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
         return len(new)
+
+    def _adds_information(self, new: list[LoopConstraint], log: KeyframeLog) -> bool:
+        """Whether an accepted loop edge disagrees with the current estimate (whitened squared error above the
+        event threshold): only then is re-optimising worth it."""
+        poses = {c.i: self.keyframe_pose(c.i, log.keyframes[c.i].pose) for c in new}
+        poses.update({c.j: self.keyframe_pose(c.j, log.keyframes[c.j].pose) for c in new})
+        return bool(np.any(loop_chi2(new, poses) > self.events.params.reoptimize_chi2))
+
+    def _count_events(self) -> None:
+        self.stats.n_events = self.events.n_events
+        self.stats.n_dropped = self.events.n_dropped
 
     def add_frame(self, ref: Keyframe, T_w_f_odo: np.ndarray) -> np.ndarray:
         """Record a frame tracked against reference keyframe `ref`; return its pose T_w_f in the corrected world."""
@@ -107,10 +134,14 @@ class LoopClosing:
     def finish(self, log: KeyframeLog) -> int:
         """End of the sequence: flush the detector (short sequences), final optimisation when there are loops.
         Returns the number of loop edges the flush added."""
-        new = self.detector.flush()
+        self._collect()
+        new = self.events.push_many(self.detector.flush())
         self.loops.extend(new)
+        self._count_events()
         if self.loops:
             self.optimize(log)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
         return len(new)
 
     # ------------------------------------------------------------------ back-end
@@ -128,8 +159,32 @@ class LoopClosing:
 
     def optimize(self, log: KeyframeLog) -> None:
         """Optimise the keyframe graph (robust kernel on loop edges, first keyframe fixed) from the current
-        corrected poses; keep the result as the keyframes' corrected poses."""
+        corrected poses now; keep the result as the keyframes' corrected poses."""
+        self._collect()
         g = self.graph(log)
+        newest = log.keyframes[-1]
+        self._apply(self._solve(g), newest.pose.copy(), [kf.id for kf in log.keyframes], g)
+
+    def _submit(self, log: KeyframeLog) -> None:
+        """Optimise the graph as it is now in the background (synchronously without a pool); applied by _collect."""
+        g = self.graph(log)
+        newest = log.keyframes[-1]
+        ids = [kf.id for kf in log.keyframes]
+        if self._pool is None:
+            self._apply(self._solve(g), newest.pose.copy(), ids, g)
+            return
+        self._pending = (self._pool.submit(self._solve, g), newest.pose.copy(), ids, g)
+
+    def _collect(self) -> None:
+        """Apply the background optimisation's result, waiting for it if it is still running."""
+        if self._pending is None:
+            return
+        fut, newest_pose, ids, g = self._pending
+        self._pending = None
+        self._apply(fut.result(), newest_pose, ids, g)
+
+    def _solve(self, g: PoseGraph):
+        """The robust optimisation of graph g (reads only g: safe in the background thread)."""
         kernels = {"odometry": None, "loop": self.kernel}
         res = optimize(g, solver=self.solver, kernel=kernels, max_iterations=self.max_iterations)
         if self.kernel is not None:
@@ -142,10 +197,14 @@ class LoopClosing:
                              initial_poses=trusted.poses)
             if res_b.final_cost < res.final_cost:
                 res = res_b
-        for kf, T in zip(log.keyframes, res.poses):
-            self.corrected[kf.id] = T
-        newest = log.keyframes[-1]
-        self._correction = res.poses[-1] @ se3_inverse(newest.pose)
+        return res
+
+    def _apply(self, res, newest_pose: np.ndarray, ids: list[int], g: PoseGraph) -> None:
+        """Keep an optimisation's poses as the corrected keyframe poses (newest_pose: the newest keyframe's
+        odometry pose when the graph was built, for the correction of the keyframes made since)."""
+        for k, T in zip(ids, res.poses):
+            self.corrected[k] = T
+        self._correction = res.poses[-1] @ se3_inverse(newest_pose)
         self.stats.n_optimizations += 1
         self.stats.n_loops = len(self.loops)
         self.stats.n_accepted = int(np.sum(self.loop_weights(g.with_poses(res.poses)) >= self.accept_weight))

@@ -62,7 +62,7 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
     if lp.solver not in ("gn", "lm"):
         raise VslamError(f"config loop.solver = {lp.solver!r}: choose 'gn' or 'lm'")
     return LoopClosing(camera, lp.detector, lp.kernel, lp.kernel_width, lp.odometry_information_scale, lp.solver,
-                       lp.max_iterations, lp.accept_weight)
+                       lp.max_iterations, lp.accept_weight, lp.events, lp.background)
 
 
 def _warn(bar, message: str) -> None:
@@ -169,7 +169,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
     # Per-keyframe stages outside the front-end (their time is inside the frame times above).
     if closing is not None:
         timing["loop_closing"] = dict(keyframe_stats(closing.stats.keyframe_ms),
-                                      optimizations=closing.stats.n_optimizations)
+                                      optimizations=closing.stats.n_optimizations,
+                                      loop_events=closing.stats.n_events, unconfirmed_loops=closing.stats.n_dropped)
     if kmap is not None:
         timing["map_collection"] = keyframe_stats(map_ms)
     paths["timing"] = out / "timing.json"
