@@ -1,6 +1,7 @@
 #!/usr/bin/env python
-"""Long runs: a clip driven forward and backward LAPS times (symlinks, no copies), `vslam run` with defaults on it,
-and per lap the cost per frame, loop closing per keyframe, keyframes added, resident memory and APE.
+"""Long runs: a clip driven forward and back LAPS times (symlinks, no copies), `vslam run` with defaults on it, and
+per lap (one forward and one backward pass) the cost per frame, loop closing per keyframe, keyframes added,
+resident memory and APE.
 
     .venv/bin/python scripts/bench_long.py [CLIP] [--gt FILE] [--laps 10] [--work DIR] [--config FILE] [--peers]
 
@@ -30,10 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def lap_bounds(n_clip: int, laps: int) -> list[tuple[int, int]]:
-    """[start, end) view-frame ranges of each lap of forward_backward_laps(n_clip, laps)."""
+    """[start, end) view-frame ranges of each lap (a forward and a backward pass) of
+    forward_backward_laps(n_clip, 2 * laps)."""
     bounds, start = [], 0
     for lap in range(laps):
-        length = n_clip if lap == 0 else n_clip - 1
+        length = 2 * n_clip - 1 if lap == 0 else 2 * (n_clip - 1)
         bounds.append((start, start + length))
         start += length
     return bounds
@@ -107,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("clip", nargs="?", default=str(clip_views.RAW_0001), help="stereo clip (default KITTI raw 0001)")
     ap.add_argument("--gt", default=None, help="ground truth of the clip (default: raw 0001's OXTS file)")
-    ap.add_argument("--laps", type=int, default=10, help="passes over the clip, alternately forward and backward")
+    ap.add_argument("--laps", type=int, default=10, help="laps: forward and back over the clip (default 10)")
     ap.add_argument("--work", default="/tmp/vslam-long", help="folder for the view and the run (default /tmp/vslam-long)")
     ap.add_argument("--config", default=None, help="YAML config for vslam run")
     ap.add_argument("--peers", action="store_true", help="also run LIBVISO2 and ORB-SLAM3 on the same frames")
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     gt = args.gt or (str(clip_views.RAW_0001_GT) if args.clip == str(clip_views.RAW_0001) else None)
     clip = clip_views.open_clip(args.clip, gt)
-    frames_idx = clip_views.forward_backward_laps(len(clip), args.laps)
+    frames_idx = clip_views.forward_backward_laps(len(clip), 2 * args.laps)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     view = clip_views.write_view(clip, work / "view", frames_idx)

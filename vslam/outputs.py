@@ -7,6 +7,7 @@ import csv
 import os
 import resource
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +48,28 @@ class TrajectoryWriter:
             write_trajectory(tmp, traj, fmt)
             os.replace(tmp, path)
 
+
+
+def array_bytes(*objects: object) -> int:
+    """Bytes held by the numpy arrays reachable from the objects through attributes and list/dict/tuple items (each
+    array once): what a structure's buffers cost."""
+    total = 0
+    stack = list(objects)
+    seen: set[int] = set()
+    while stack:
+        o = stack.pop()
+        if id(o) in seen:
+            continue
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            total += o.nbytes
+        elif isinstance(o, (list, tuple)):
+            stack.extend(o)
+        elif isinstance(o, dict):
+            stack.extend(o.values())
+        elif hasattr(o, "__dict__") and not isinstance(o, (type, types.ModuleType, types.FunctionType)):
+            stack.extend(vars(o).values())
+    return total
 
 
 def resident_mb() -> float:

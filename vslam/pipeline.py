@@ -18,7 +18,7 @@ from vslam.frontend.map import KeyframeLog
 from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
 from vslam.keyframe_map import KeyframeMap
 from vslam.loop_closing import LoopClosing, odometry_graph
-from vslam.outputs import FrameLog, TrajectoryWriter, keyframe_stats, timing_summary
+from vslam.outputs import FrameLog, TrajectoryWriter, array_bytes, keyframe_stats, timing_summary
 from vslam.trajectory.core import Trajectory
 
 TIMED_STAGES = ("load",) + STAGES
@@ -42,6 +42,7 @@ class RunSummary:
     n_loops_accepted: int = 0  # of those, kept by the robust kernel (final weight >= loop.accept_weight)
     loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
     disparity_offset: dict = field(default_factory=dict)  # the front-end's disparity-offset state and windows
+    memory: dict = field(default_factory=dict)  # MB held per structure at the end, and bytes per keyframe
 
 
 def keyframe_graph(log: KeyframeLog):
@@ -183,6 +184,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         n_loops_accepted=0 if closing is None else closing.stats.n_accepted,
         loops=[] if closing is None else closing.loop_report(odometry.log),
         disparity_offset=odometry.offset.summary(),
+        memory=memory_report(odometry, closing, kmap),
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
@@ -229,6 +231,18 @@ def _evaluate(gt: Trajectory, traj: Trajectory, out: Path, summary: RunSummary) 
     summary.paths["metrics_sim3"].write_text(json.dumps(summary.metrics_sim3, indent=2) + "\n")
 
 
+def memory_report(odometry: StereoOdometry, closing: LoopClosing | None, kmap: KeyframeMap | None) -> dict:
+    """MB of array memory held at the end of a run by the map points, the keyframes, loop closing (place database,
+    per-frame records) and the export map, and their sum per keyframe in bytes."""
+    parts = {"map_points": array_bytes(odometry.points), "keyframes": array_bytes(odometry.log),
+             "loop_closing": array_bytes(closing) if closing is not None else 0,
+             "map_export": array_bytes(kmap) if kmap is not None else 0}
+    n_kf = max(1, len(odometry.log.keyframes))
+    out = {f"{k}_mb": round(v / 1e6, 3) for k, v in parts.items()}
+    out["bytes_per_keyframe"] = int(sum(parts.values()) / n_kf)
+    return out
+
+
 def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
     d = {
         "frames": summary.n_frames,
@@ -242,6 +256,7 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
         "n_loops_accepted": summary.n_loops_accepted,
         "loops": summary.loops,
         "disparity_offset": summary.disparity_offset,
+        "memory": summary.memory,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:
