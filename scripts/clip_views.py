@@ -126,6 +126,36 @@ def write_view(
     return sdir
 
 
+def write_view_cached(
+    seq, out: str | Path, frames: SeqLike[int] | np.ndarray | None = None, transform: ImageTransform | None = None,
+    key: dict | None = None,
+) -> Path:
+    """write_view, skipped when out/view.json records the same source, frames and `key` (a JSON-able description
+    of `transform`, which cannot be compared itself); returns the sequence folder out/sequences/00."""
+    import json
+
+    out = Path(out)
+    frames = np.arange(len(seq)) if frames is None else np.asarray(frames, dtype=np.int64)
+    manifest = {
+        "source": str(getattr(seq, "path", "")) or repr(type(seq).__name__),
+        "n_source_frames": len(seq),
+        "ground_truth": getattr(seq, "ground_truth", None) is not None,
+        "frames": [int(i) for i in frames],
+        "transform": None if transform is None else (key if key is not None else "uncached"),
+    }
+    sdir = out / "sequences" / "00"
+    stamp = out / "view.json"
+    if manifest["transform"] != "uncached" and stamp.is_file() and (sdir / "times.txt").is_file():
+        try:
+            if json.loads(stamp.read_text()) == manifest:
+                return sdir
+        except ValueError:
+            pass
+    sdir = write_view(seq, out, frames, transform)
+    stamp.write_text(json.dumps(manifest) + "\n")  # written last: a half-written view is never reused
+    return sdir
+
+
 def forward_backward_laps(n: int, laps: int) -> np.ndarray:
     """Frame indices of `laps` passes over a clip of n frames, alternately forward and backward, without repeating
     the turning frame: 0..n-1, n-2..0, 1..n-1, ..."""
