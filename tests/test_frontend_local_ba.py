@@ -137,3 +137,83 @@ def test_whitened_jacobians_match_central_differences():
         d[j] = h
         num = (res(T, pts_w + d, off) - res(T, pts_w - d, off)) / (2 * h)
         np.testing.assert_allclose(-J[:, POINT][:, j], num, rtol=1e-5, atol=1e-5)
+
+
+def test_compiled_passes_match_numpy_rows():
+    """whitened_stereo's compiled passes (whitening, residuals, BA and motion-only normal equations) give the sums of
+    the numpy rows (residual_jacobians, whitened_residuals, motion.whitening) they replace in the hot paths."""
+    from vslam.frontend.motion import measurement_covariance, whitening
+    from vslam.frontend.whitened_stereo import (
+        OFFSET, POINT, POSE, RESIDUAL, bundle_normal_equations, bundle_residuals, camera_points, pose_normal_equations,
+        residual_jacobians, stereo_whitening, upper_entries, whitened_residuals,
+    )
+
+    rng = np.random.default_rng(4)
+    poses, X, kf, pt, meas, stereo = window(rng, n_kf=3, n_pts=50, noise=0.5)
+    order = np.argsort(kf, kind="stable")
+    kf, pt, meas, stereo = kf[order], pt[order], meas[order], stereo[order]
+    O, P = len(kf), len(X)
+    sigma = rng.uniform(0.5, 2.0, O)
+    sigma_d = rng.uniform(0.2, 0.5, O)
+    z = np.ascontiguousarray(np.nan_to_num(meas).T)
+    Tcw = se3_inverse(poses)
+    blocks = [slice(int(np.searchsorted(kf, k)), int(np.searchsorted(kf, k, "right"))) for k in range(3)]
+    # Whitening, with and without the map points' covariances projected at their camera-frame positions.
+    W = upper_entries(whitening(measurement_covariance(sigma, sigma_d, stereo), stereo))
+    np.testing.assert_allclose(stereo_whitening(sigma, sigma_d, stereo, CAM), W, rtol=1e-12, atol=1e-15)
+    A = rng.normal(0, 0.05, (O, 3, 3))
+    cov_w = A @ np.swapaxes(A, 1, 2) + 1e-4 * np.eye(3)
+    sel = kf == 1
+    Xc1 = camera_points([slice(0, int(sel.sum()))], Tcw[1:2], X[pt[sel]].T.copy())
+    R = Tcw[1, :3, :3]
+    Jproj = CAM.stereo_jacobian(Xc1.T)
+    W1 = upper_entries(whitening(measurement_covariance(sigma[sel], sigma_d[sel], stereo[sel]), stereo[sel], Jproj,
+                                 R @ cov_w[sel] @ R.T))
+    W1c = stereo_whitening(sigma[sel], sigma_d[sel], stereo[sel], CAM, Xc1, R, cov_w[sel])
+    np.testing.assert_allclose(W1c, W1, rtol=1e-10, atol=1e-14)
+    # Bundle residuals and normal equations (one fixed keyframe, with the offset).
+    off = 0.3
+    Xc = camera_points(blocks, Tcw, X.T[:, pt])
+    rw = whitened_residuals(z, Xc, CAM, W, off)
+    Xk, rwk, chi2k = bundle_residuals(Tcw, kf, X, pt, z, W, CAM, off)
+    np.testing.assert_allclose(Xk, Xc, rtol=1e-14, atol=1e-12)
+    np.testing.assert_allclose(rwk, rw, rtol=1e-10, atol=1e-10)
+    np.testing.assert_allclose(chi2k, np.sum(rw**2, axis=0), rtol=1e-10, atol=1e-10)
+    J = residual_jacobians(Xc, Tcw[:, :3, :3], blocks, CAM, W, rw)
+    w = rng.uniform(0.0, 1.0, O)
+    free_slot = np.array([-1, 0, 1])
+    Hcc, bc, Wf, Hpp, bp = bundle_normal_equations(Xc, rw, W, Tcw[:, :3, :3], kf, free_slot, pt, w, P, True, CAM)
+    Jw = J * w
+    for f, k in enumerate((1, 2)):
+        b = blocks[k]
+        Hb = np.einsum("qin,qjn->ij", Jw[:, POSE, b], J[:, : OFFSET + 1, b])
+        np.testing.assert_allclose(Hcc[6 * f : 6 * f + 6, 6 * f : 6 * f + 6], Hb[:, :6], rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(bc[6 * f : 6 * f + 6], Hb[:, RESIDUAL], rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(Hcc[6 * f : 6 * f + 6, -1], Hb[:, OFFSET], rtol=1e-9, atol=1e-6)
+        for i in np.flatnonzero(kf == k)[:5]:
+            np.testing.assert_allclose(Wf[6 * f : 6 * f + 6, 3 * pt[i] : 3 * pt[i] + 3],
+                                       Jw[:, POSE, i].T @ J[:, POINT, i], rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(Hcc[-1, -1], np.sum(Jw[:, OFFSET] * J[:, OFFSET]), rtol=1e-9)
+    np.testing.assert_allclose(bc[-1], np.sum(Jw[:, OFFSET] * J[:, RESIDUAL]), rtol=1e-9, atol=1e-9)
+    for p in (0, 7, P - 1):
+        o = pt == p
+        np.testing.assert_allclose(Hpp[p], np.einsum("qin,qjn->ij", Jw[:, POINT][:, :, o], J[:, POINT][:, :, o]),
+                                   rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(bp[p], np.einsum("qin,qn->i", Jw[:, POINT][:, :, o], J[:, RESIDUAL][:, o]),
+                                   rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(Wf[-1, 3 * p : 3 * p + 3],
+                                   np.einsum("qin,qn->i", Jw[:, POINT][:, :, o], J[:, OFFSET][:, o]), rtol=1e-9,
+                                   atol=1e-9)
+    # Motion-only normal equations of keyframe 1 (Huber weights on top of the given ones).
+    pts1 = np.ascontiguousarray(X[pt[sel]].T)
+    z1 = z[:, sel].copy()
+    rw1 = whitened_residuals(z1, Xc1, CAM, W1)
+    J1 = residual_jacobians(Xc1, Tcw[1:2, :3, :3], [slice(0, int(sel.sum()))], CAM, W1, rw1, points=False)
+    huber = np.full(int(sel.sum()), 1.5)
+    e = np.sqrt(np.sum(rw1**2, axis=0))
+    w1 = np.where(e > huber, huber / e, 1.0) * w[sel]
+    Hg, chi2, zc = pose_normal_equations(Tcw[1], pts1, z1, W1c, CAM, huber, True, w[sel])
+    Hg_np = np.tensordot(J1[:, POSE] * w1, J1[:, : RESIDUAL + 1], axes=([0, 2], [0, 2]))
+    np.testing.assert_allclose(Hg, Hg_np, rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(chi2, e**2, rtol=1e-9)
+    np.testing.assert_allclose(zc, Xc1[2], rtol=1e-14)

@@ -128,3 +128,38 @@ def test_compact_keeps_selected_points_and_maps_ids():
     assert pts.n == 3 and list(new_id) == [0, -1, 1, -1, 2]
     np.testing.assert_array_equal(pts.pos[:3], pos[[0, 2, 4]])
     assert pts.alive[:3].all() and not pts.alive[3:5].any()
+
+
+def test_candidates_best_two_matches_numpy_reference():
+    """The compiled best-two pass over k-d tree candidates equals the numpy formulation (octave check, Hamming
+    distances, argmin first on ties, second smallest) it replaced."""
+    from vslam.frontend.features import hamming_pairs
+    from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, best_two
+    from vslam.frontend.tracking import _candidates_best_two
+
+    rng = np.random.default_rng(5)
+    n, q, k = 300, 200, 12
+    desc = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    desc[1::7] = desc[::7][: len(desc[1::7])]  # duplicated descriptors: ties in the Hamming distance
+    octave = rng.integers(0, 7, n)
+    dq = rng.integers(0, 256, (q, 32), dtype=np.uint8)
+    oq = rng.integers(0, 7, q)
+    cand = rng.integers(0, n, (q, k))
+    dist_px = np.sort(rng.uniform(0, 20, (q, k)), axis=1)
+    dist_px[rng.random((q, k)) < 0.2] = np.inf
+    cand[np.isinf(dist_px)] = n  # cKDTree's "missing" index
+    r = rng.uniform(5, 15, q)
+    ok = dist_px <= r[:, None]
+    c0 = np.where(ok, cand, 0)
+    ok &= np.abs(octave[c0] - oq[:, None]) <= 1
+    dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
+    qi, ki = np.nonzero(ok)
+    dist[qi, ki] = hamming_pairs(dq, qi, desc, c0[qi, ki])
+    j, best, second = best_two(dist)
+    bf, b, s = _candidates_best_two(cand, dist_px, r, oq, dq.view(np.uint64), octave, desc.view(np.uint64),
+                                    NO_MATCH_DISTANCE)
+    has = best < NO_MATCH_DISTANCE
+    np.testing.assert_array_equal(b, best)
+    np.testing.assert_array_equal(s, second)
+    np.testing.assert_array_equal(bf[has], c0[np.arange(q), j][has])
+    np.testing.assert_array_equal(bf[~has], -1)

@@ -14,15 +14,7 @@ import numpy as np
 
 from vslam.frontend.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
 from vslam.frontend.params import MotionParams
-from vslam.frontend.whitened_stereo import (
-    POSE,
-    RESIDUAL,
-    camera_points,
-    chi2_values,
-    residual_jacobians,
-    upper_entries,
-    whitened_residuals,
-)
+from vslam.frontend.whitened_stereo import pose_normal_equations, stereo_whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
 
@@ -112,43 +104,29 @@ def refine_pose(
     dims = np.where(stereo, 3, 2)
     chi2_thr = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     huber = np.where(stereo, params.huber_stereo, params.huber_mono)
-    S_meas = measurement_covariance(sigma_px, sigma_d, stereo)
     T = T_w_c.copy()
     # One contiguous row per component (see whitened_stereo); u_r = 0 where W gives it no weight (nan for mono).
     pts = np.ascontiguousarray(pos_w.T, dtype=np.float64)
     z_meas = np.ascontiguousarray(meas.T, dtype=np.float64)
     z_meas[2] = np.where(stereo, z_meas[2], 0.0)
-    run = [slice(0, m)]
+    sigma_px = np.ascontiguousarray(sigma_px, dtype=np.float64)
     chi2 = np.zeros(m)
     W = np.zeros((6, m))
-
-    def linearise(T: np.ndarray, new_weights: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Camera-frame points (3, m), whitened residuals (3, m) and [pose | residual | offset] rows (3, 8, m) at T."""
-        nonlocal W
-        T_c_w = se3_inverse(T)[None]
-        X = camera_points(run, T_c_w, pts)
-        if new_weights:
-            cov_c = None
-            if point_cov_w is not None:
-                R_cw = T_c_w[0, :3, :3]
-                cov_c = R_cw @ point_cov_w @ R_cw.T
-            Jproj = camera.stereo_jacobian(np.column_stack([X[0], X[1], np.maximum(X[2], 1e-6)]))
-            W = upper_entries(whitening(S_meas, stereo, Jproj, cov_c))
-        rw = whitened_residuals(z_meas, X, camera, W)
-        return X, rw, residual_jacobians(X, T_c_w[:, :3, :3], run, camera, W, rw, points=False)
-
+    # Each linearisation is one compiled pass over the points (whitened_stereo.pose_normal_equations); the
+    # whitening, which depends on the pose through the map points' projected covariances, is renewed once a round.
     for rnd in range(params.refine_rounds):
         robust = rnd < params.refine_rounds - 1
         for it in range(params.refine_iterations):
-            _, rw, J = linearise(T, it == 0)
-            e = np.sqrt(chi2_values(rw))
-            w = np.where(robust & (e > huber), huber / np.maximum(e, 1e-12), 1.0) * inl
+            T_c_w = se3_inverse(T)
+            if it == 0:
+                R_cw = T_c_w[:3, :3]
+                X = pts.T @ R_cw.T + T_c_w[:3, 3]
+                W = stereo_whitening(sigma_px, sigma_d, stereo, camera, X.T, R_cw, point_cov_w)
             if inl.sum() < 3:
                 break
-            # H and the gradient J^T W r in one (6, 3m) x (3m, 7) product.
-            Hg = np.tensordot(J[:, POSE] * w, J[:, : RESIDUAL + 1], axes=([0, 2], [0, 2]))
+            Hg, _, _ = pose_normal_equations(T_c_w, pts, z_meas, W, camera, huber, robust, inl)
             try:
-                delta = np.linalg.solve(Hg[:, :6] + 1e-9 * np.eye(6), Hg[:, RESIDUAL])
+                delta = np.linalg.solve(Hg[:, :6] + 1e-9 * np.eye(6), Hg[:, 6])
             except np.linalg.LinAlgError:
                 break
             T = T @ se3_exp(delta)
@@ -156,10 +134,9 @@ def refine_pose(
             # converged_step the pose is within ~converged_step^2 of the optimum.
             if np.linalg.norm(delta) < params.converged_step:
                 break
-        X, rw, J = linearise(T, False)
-        chi2 = chi2_values(rw)
-        inl = (chi2 <= chi2_thr) & (X[2] > 0)
-    Jf = J[:, POSE][:, :, inl]
-    H = np.tensordot(Jf, Jf, axes=([0, 2], [0, 2]))
+        _, chi2, z = pose_normal_equations(se3_inverse(T), pts, z_meas, W, camera, huber, False, np.zeros(m))
+        inl = (chi2 <= chi2_thr) & (z > 0)
+    Hg, _, _ = pose_normal_equations(se3_inverse(T), pts, z_meas, W, camera, huber, False, inl)
+    H = Hg[:, :6]
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")
     return PoseEstimate(T, H, inl, mean_chi2)

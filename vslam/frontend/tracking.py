@@ -5,12 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vslam.frontend.features import Features, hamming_pairs
+from vslam.frontend.features import Features
 from vslam.frontend.params import TrackingParams
-from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, best_two, unique_train
+from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, unique_train
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
@@ -61,6 +62,47 @@ def orientation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int, 
     return np.isin(b, top)
 
 
+@numba.njit(cache=True)
+def _popcount64(x: np.uint64) -> np.int64:
+    """Set bits of a 64-bit word (SWAR)."""
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@numba.njit(cache=True)
+def _candidates_best_two(
+    cand: np.ndarray, dist_px: np.ndarray, radius: np.ndarray, octave_q: np.ndarray, desc_q: np.ndarray,
+    octave: np.ndarray, desc: np.ndarray, no_match: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per query row of candidates (Q, k) nearest first with their pixel distances (Q, k): among those within the
+    query's radius (Q,) px and one octave of its own (Q,), the one with the smallest Hamming distance between the
+    descriptor words (Q, 4) / (N, 4) uint64 (the first on ties; -1 if none), that distance and the second smallest
+    (no_match when missing)."""
+    nq, k = cand.shape
+    best_f = np.full(nq, -1, np.int64)
+    best = np.full(nq, no_match, np.int64)
+    second = np.full(nq, no_match, np.int64)
+    for i in range(nq):
+        b, s2, bf = no_match, no_match, -1
+        for j in range(k):
+            if not dist_px[i, j] <= radius[i]:
+                continue
+            f = cand[i, j]
+            if abs(octave[f] - octave_q[i]) > 1:
+                continue
+            h = (_popcount64(desc_q[i, 0] ^ desc[f, 0]) + _popcount64(desc_q[i, 1] ^ desc[f, 1])
+                 + _popcount64(desc_q[i, 2] ^ desc[f, 2]) + _popcount64(desc_q[i, 3] ^ desc[f, 3]))
+            if h < b:
+                s2 = b
+                b, bf = h, f
+            elif h < s2:
+                s2 = h
+        best_f[i], best[i], second[i] = bf, b, s2
+    return best_f, best, second
+
+
 def match_by_projection(
     uv_pred: np.ndarray, octave_pred: np.ndarray, desc: np.ndarray, angle: np.ndarray, features: Features,
     radius: float, scales: np.ndarray, params: TrackingParams, tree: cKDTree | None = None, k: int = 12,
@@ -82,15 +124,14 @@ def match_by_projection(
         d_o, c_o = tree.query(uv_pred[sel], k=k, distance_upper_bound=float(radius * scales[o]), p=np.inf)
         dist_px[sel] = np.asarray(d_o).reshape(len(sel), k)
         cand[sel] = np.asarray(c_o).reshape(len(sel), k)
-    ok = dist_px <= r[:, None]
-    cand = np.where(ok, cand, 0)
-    ok &= np.abs(features.octave[cand] - octave_pred[:, None]) <= 1
-    dist = np.full(cand.shape, NO_MATCH_DISTANCE, np.int32)
-    qi, ki = np.nonzero(ok)
-    dist[qi, ki] = hamming_pairs(desc, qi, features.desc, cand[qi, ki])
-    j, best, second = best_two(dist)
-    rows = np.flatnonzero((best <= params.max_hamming) & (best < params.ratio * second))
-    feat = cand[rows, j[rows]]
+    # Octave check, Hamming distances and the best two per point in one compiled pass over the candidates.
+    best_f, best, second = _candidates_best_two(
+        cand, dist_px, r, np.ascontiguousarray(octave_pred, dtype=np.int64), np.ascontiguousarray(desc).view(np.uint64),
+        np.ascontiguousarray(features.octave, dtype=np.int64), np.ascontiguousarray(features.desc).view(np.uint64),
+        NO_MATCH_DISTANCE,
+    )
+    rows = np.flatnonzero((best_f >= 0) & (best <= params.max_hamming) & (best < params.ratio * second))
+    feat = best_f[rows]
     keep = unique_train(rows, feat, best[rows])
     rows, feat = rows[keep], feat[keep]
     keep = orientation_consistent(angle[rows], features.angle[feat], params.orientation_bins, params.orientation_keep)

@@ -1,12 +1,14 @@
 """Whitened stereo reprojection residuals (u_left, v, u_right) and their Jacobians, stored one contiguous row per
 component ((3, O), (3, 10, O)) so that the element-wise passes over thousands of observations run on long
-unit-stride rows. Shared by the motion-only refinement and the windowed bundle adjustment.
+unit-stride rows. Shared by the motion-only refinement and the windowed bundle adjustment, whose hot loops use the
+compiled single-pass versions at the end of this module (numba); the numpy rows are their tested reference.
 
 Poses T_w_c are perturbed on the right, T Exp(delta), tangent order [rotation, translation]; points in metres.
 """
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
@@ -98,3 +100,355 @@ def residual_jacobians(
 def chi2_values(rw: np.ndarray) -> np.ndarray:
     """Squared norms (O,) of whitened residuals (3, O)."""
     return rw[0] * rw[0] + rw[1] * rw[1] + rw[2] * rw[2]
+
+
+# ---------------------------------------------------------------- compiled single-pass kernels (numba)
+# The motion-only refinement linearises ~13 times per frame over ~1500 points; in numpy each linearisation is a
+# dozen passes over (3, m) rows and a (6, 3m) x (3m, 7) product. One compiled loop per point computes the same
+# residual, Jacobian and normal-equation terms in registers (same formulas as whitened_residuals and
+# residual_jacobians above; sums in another order, so results agree to rounding, ~1e-16 relative).
+
+
+@numba.njit(cache=True)
+def _stereo_whitening_kernel(
+    X: np.ndarray, R: np.ndarray, cov_w: np.ndarray, has_cov: bool, sigma_px: np.ndarray, sigma_d: np.ndarray,
+    stereo: np.ndarray, fx: float, fy: float, bf: float,
+) -> np.ndarray:
+    """Per observation, the upper entries (6, O) of W (see stereo_whitening)."""
+    n = X.shape[1]
+    W = np.empty((6, n))
+    for i in range(n):
+        s2 = sigma_px[i] * sigma_px[i]
+        st = stereo[i]
+        s00 = s2
+        s01 = 0.0
+        s02 = s2 if st else 0.0
+        s11 = s2
+        s12 = 0.0
+        s22 = s2 + sigma_d[i] * sigma_d[i] if st else 1.0
+        if has_cov:
+            # C = R cov_w R^T (camera frame), then S += Jp C Jp^T with Jp = d(u_l, v, u_r)/dX_c.
+            C = np.empty((3, 3))
+            for r in range(3):
+                for c in range(3):
+                    acc = 0.0
+                    for k in range(3):
+                        acc += R[r, k] * (cov_w[i, k, 0] * R[c, 0] + cov_w[i, k, 1] * R[c, 1]
+                                          + cov_w[i, k, 2] * R[c, 2])
+                    C[r, c] = acc
+            x, y = X[0, i], X[1, i]
+            z = max(X[2, i], 1e-6)
+            iz = 1.0 / z
+            j00 = fx * iz
+            j02 = -fx * x * iz * iz
+            j11 = fy * iz
+            j12 = -fy * y * iz * iz
+            j22 = -(fx * x - bf) * iz * iz
+            # rows of Jp: q0 = (j00, 0, j02), q1 = (0, j11, j12), q2 = (j00, 0, j22)
+            a0 = j00 * C[0, 0] + j02 * C[2, 0]
+            a1 = j00 * C[0, 1] + j02 * C[2, 1]
+            a2 = j00 * C[0, 2] + j02 * C[2, 2]
+            b0 = j11 * C[1, 0] + j12 * C[2, 0]
+            b1 = j11 * C[1, 1] + j12 * C[2, 1]
+            b2 = j11 * C[1, 2] + j12 * C[2, 2]
+            c0 = j00 * C[0, 0] + j22 * C[2, 0]
+            c1 = j00 * C[0, 1] + j22 * C[2, 1]
+            c2 = j00 * C[0, 2] + j22 * C[2, 2]
+            s00 += a0 * j00 + a2 * j02
+            s01 += a1 * j11 + a2 * j12
+            s11 += b1 * j11 + b2 * j12
+            if st:
+                s02 += a0 * j00 + a2 * j22
+                s12 += b0 * j00 + b2 * j22
+                s22 += c0 * j00 + c2 * j22
+        if not st:
+            s02 = 0.0
+            s12 = 0.0
+            s22 = 1.0
+        # Inverse by the adjugate (as inverse_sym_3x3), then the upper Cholesky factor (as cholesky_upper_3x3).
+        A = s11 * s22 - s12 * s12
+        B = s02 * s12 - s01 * s22
+        Cc = s01 * s12 - s02 * s11
+        D = s00 * s22 - s02 * s02
+        E = s01 * s02 - s00 * s12
+        F = s00 * s11 - s01 * s01
+        inv_det = 1.0 / (s00 * A + s01 * B + s02 * Cc)
+        i00, i10, i20 = A * inv_det, B * inv_det, Cc * inv_det
+        i11, i21, i22 = D * inv_det, E * inv_det, F * inv_det
+        if not st:
+            i20 = 0.0
+            i21 = 0.0
+            i22 = 1.0
+        l00 = np.sqrt(i00)
+        l10 = i10 / l00
+        l20 = i20 / l00
+        l11 = np.sqrt(i11 - l10 * l10)
+        l21 = (i21 - l20 * l10) / l11
+        l22 = np.sqrt(i22 - l20 * l20 - l21 * l21)
+        W[0, i] = l00
+        W[1, i] = l10
+        W[2, i] = l20
+        W[3, i] = l11
+        W[4, i] = l21
+        W[5, i] = l22 if st else 0.0
+    return W
+
+
+def stereo_whitening(
+    sigma_px: np.ndarray, sigma_d: np.ndarray | float, stereo: np.ndarray, camera: StereoCamera,
+    X: np.ndarray | None = None, R_c_w: np.ndarray | None = None, point_cov_w: np.ndarray | None = None,
+) -> np.ndarray:
+    """Upper entries (6, O) of the whitening W (W^T W = S^-1) of (u_l, v, u_r) residuals: S = the measurement
+    covariance of keypoint noise sigma_px (O,) and disparity noise sigma_d px (see motion.measurement_covariance)
+    plus, when point_cov_w is given, the world point covariances (O, 3, 3) m^2 rotated by R_c_w (3, 3) and
+    projected at the camera-frame points X (3, O) m; u_r gets no weight where `stereo` (O,) is False. The same as
+    upper_entries(motion.whitening(...)) in one compiled pass."""
+    n = len(stereo)
+    has_cov = point_cov_w is not None
+    cov = np.ascontiguousarray(point_cov_w, dtype=np.float64) if has_cov else np.zeros((1, 3, 3))
+    X = np.zeros((3, n)) if X is None else np.ascontiguousarray(X, dtype=np.float64)
+    R = np.eye(3) if R_c_w is None else np.ascontiguousarray(R_c_w, dtype=np.float64)
+    sd = np.ascontiguousarray(np.broadcast_to(np.asarray(sigma_d, dtype=np.float64), (n,)))
+    return _stereo_whitening_kernel(X, R, cov, has_cov, np.ascontiguousarray(sigma_px, dtype=np.float64), sd,
+                                    np.ascontiguousarray(stereo, dtype=np.bool_), camera.fx, camera.fy, camera.bf)
+
+
+@numba.njit(cache=True)
+def _pose_system_kernel(
+    R: np.ndarray, t: np.ndarray, pts: np.ndarray, meas: np.ndarray, W: np.ndarray, fx: float, fy: float,
+    cx: float, cy: float, bf: float, huber: np.ndarray, robust: bool, weight: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normal equations [H | g] (6, 7), chi2 (O,) and camera depths z (O,) (see pose_normal_equations)."""
+    n = pts.shape[1]
+    Hg = np.zeros((6, 7))
+    chi2 = np.empty(n)
+    zc = np.empty(n)
+    J = np.empty((3, 6))
+    for i in range(n):
+        p0, p1, p2 = pts[0, i], pts[1, i], pts[2, i]
+        x = R[0, 0] * p0 + R[0, 1] * p1 + R[0, 2] * p2 + t[0]
+        y = R[1, 0] * p0 + R[1, 1] * p1 + R[1, 2] * p2 + t[1]
+        z = R[2, 0] * p0 + R[2, 1] * p1 + R[2, 2] * p2 + t[2]
+        zc[i] = z
+        iz = 1.0 / max(z, 1e-6)
+        w00, w01, w02, w11, w12, w22 = W[0, i], W[1, i], W[2, i], W[3, i], W[4, i], W[5, i]
+        u = fx * x * iz + cx
+        r0 = meas[0, i] - u
+        r1 = meas[1, i] - (fy * y * iz + cy)
+        r2 = meas[2, i] - (u - bf * iz)
+        e0 = w00 * r0 + w01 * r1 + w02 * r2
+        e1 = w11 * r1 + w12 * r2
+        e2 = w22 * r2
+        c2v = e0 * e0 + e1 * e1 + e2 * e2
+        chi2[i] = c2v
+        wt = weight[i]
+        if wt == 0.0:
+            continue
+        if robust:
+            e = np.sqrt(c2v)
+            if e > huber[i]:
+                wt *= huber[i] / max(e, 1e-12)
+        a = fx * iz
+        b = fy * iz
+        c0 = -a * x * iz
+        c1 = -b * y * iz
+        c2 = c0 + bf * iz * iz
+        # translation columns -(W Jproj), rotation columns (row q) x X_c
+        J[0, 3] = -(w00 + w02) * a
+        J[0, 4] = -w01 * b
+        J[0, 5] = -(w00 * c0 + w01 * c1 + w02 * c2)
+        J[1, 3] = -w12 * a
+        J[1, 4] = -w11 * b
+        J[1, 5] = -(w11 * c1 + w12 * c2)
+        J[2, 3] = -w22 * a
+        J[2, 4] = 0.0
+        J[2, 5] = -w22 * c2
+        for q in range(3):
+            J[q, 0] = J[q, 5] * y - J[q, 4] * z
+            J[q, 1] = J[q, 3] * z - J[q, 5] * x
+            J[q, 2] = J[q, 4] * x - J[q, 3] * y
+        for q in range(3):
+            rq = e0 if q == 0 else (e1 if q == 1 else e2)
+            for a_ in range(6):
+                ja = wt * J[q, a_]
+                for b_ in range(a_, 6):
+                    Hg[a_, b_] += ja * J[q, b_]
+                Hg[a_, 6] += ja * rq
+    for a_ in range(6):
+        for b_ in range(a_):
+            Hg[a_, b_] = Hg[b_, a_]
+    return Hg, chi2, zc
+
+
+def pose_normal_equations(
+    T_c_w: np.ndarray, pts: np.ndarray, meas: np.ndarray, W: np.ndarray, camera: StereoCamera, huber: np.ndarray,
+    robust: bool, weight: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Motion-only Gauss-Newton terms at the inverse pose T_c_w (4, 4) of world points pts (3, O) m with stereo
+    measurements meas (3, O) px (u_r = 0 where W's upper entries (6, O) give it no weight): [H | g] (6, 7) =
+    sum_o w_o J_o^T [J_o | rw_o] over the whitened pose Jacobians ([rot, trans], right perturbation of T_w_c) with
+    w_o = weight_o (O,) times the Huber weight of threshold huber (O,) when `robust`; also chi2 (O,) and camera
+    depths z (O,) m of every observation."""
+    return _pose_system_kernel(np.ascontiguousarray(T_c_w[:3, :3]), np.ascontiguousarray(T_c_w[:3, 3]), pts, meas, W,
+                               camera.fx, camera.fy, camera.cx, camera.cy, camera.bf,
+                               np.ascontiguousarray(huber, dtype=np.float64), bool(robust),
+                               np.ascontiguousarray(weight, dtype=np.float64))
+
+
+@numba.njit(cache=True)
+def _bundle_residual_kernel(
+    R: np.ndarray, t: np.ndarray, kf: np.ndarray, points: np.ndarray, pt: np.ndarray, meas: np.ndarray,
+    W: np.ndarray, offset: float, fx: float, fy: float, cx: float, cy: float, bf: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points (3, O), whitened residuals (3, O) and chi2 (O,) (see bundle_residuals)."""
+    n = kf.shape[0]
+    X = np.empty((3, n))
+    rw = np.empty((3, n))
+    chi2 = np.empty(n)
+    for i in range(n):
+        k, p = kf[i], pt[i]
+        p0, p1, p2 = points[p, 0], points[p, 1], points[p, 2]
+        x = R[k, 0, 0] * p0 + R[k, 0, 1] * p1 + R[k, 0, 2] * p2 + t[k, 0]
+        y = R[k, 1, 0] * p0 + R[k, 1, 1] * p1 + R[k, 1, 2] * p2 + t[k, 1]
+        z = R[k, 2, 0] * p0 + R[k, 2, 1] * p1 + R[k, 2, 2] * p2 + t[k, 2]
+        X[0, i], X[1, i], X[2, i] = x, y, z
+        iz = 1.0 / max(z, 1e-6)
+        u = fx * x * iz + cx
+        r0 = meas[0, i] - u
+        r1 = meas[1, i] - (fy * y * iz + cy)
+        r2 = meas[2, i] - (u - bf * iz + offset)
+        e0 = W[0, i] * r0 + W[1, i] * r1 + W[2, i] * r2
+        e1 = W[3, i] * r1 + W[4, i] * r2
+        e2 = W[5, i] * r2
+        rw[0, i], rw[1, i], rw[2, i] = e0, e1, e2
+        chi2[i] = e0 * e0 + e1 * e1 + e2 * e2
+    return X, rw, chi2
+
+
+def bundle_residuals(
+    T_c_w: np.ndarray, kf: np.ndarray, points: np.ndarray, pt: np.ndarray, meas: np.ndarray, W: np.ndarray,
+    camera: StereoCamera, offset: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera-frame points X (3, O) m, whitened residuals (3, O) and chi2 (O,) of observations of points (P, 3)
+    (world, m) `pt` (O,) from keyframes `kf` (O,) with inverse poses T_c_w (K, 4, 4): as camera_points,
+    whitened_residuals and chi2_values in one compiled pass (meas (3, O) px, W's upper entries (6, O), disparity
+    offset px)."""
+    return _bundle_residual_kernel(np.ascontiguousarray(T_c_w[:, :3, :3]), np.ascontiguousarray(T_c_w[:, :3, 3]),
+                                   kf, np.ascontiguousarray(points, dtype=np.float64), pt, meas, W, float(offset),
+                                   camera.fx, camera.fy, camera.cx, camera.cy, camera.bf)
+
+
+@numba.njit(cache=True)
+def _bundle_system_kernel(
+    X: np.ndarray, rw: np.ndarray, W: np.ndarray, R: np.ndarray, kf: np.ndarray, free_slot: np.ndarray,
+    pt: np.ndarray, w: np.ndarray, n_points: int, n_cam: int, with_offset: bool, fx: float, fy: float, bf: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Hcc (C, C), bc (C,), Wf (C, 3P), Hpp (P, 3, 3), bp (P, 3) (see bundle_normal_equations)."""
+    n = kf.shape[0]
+    C = n_cam
+    Hcc = np.zeros((C, C))
+    bc = np.zeros(C)
+    Wf = np.zeros((C, 3 * n_points))
+    Hpp = np.zeros((n_points, 3, 3))
+    bp = np.zeros((n_points, 3))
+    Jc = np.empty((3, 6))
+    Jp = np.empty((3, 3))
+    Jo = np.empty(3)
+    r = np.empty(3)
+    for i in range(n):
+        wt = w[i]
+        if wt == 0.0:
+            continue
+        x, y, z = X[0, i], X[1, i], X[2, i]
+        iz = 1.0 / max(z, 1e-6)
+        w00, w01, w02, w11, w12, w22 = W[0, i], W[1, i], W[2, i], W[3, i], W[4, i], W[5, i]
+        a = fx * iz
+        b = fy * iz
+        c0 = -a * x * iz
+        c1 = -b * y * iz
+        c2 = c0 + bf * iz * iz
+        Jc[0, 3] = -(w00 + w02) * a
+        Jc[0, 4] = -w01 * b
+        Jc[0, 5] = -(w00 * c0 + w01 * c1 + w02 * c2)
+        Jc[1, 3] = -w12 * a
+        Jc[1, 4] = -w11 * b
+        Jc[1, 5] = -(w11 * c1 + w12 * c2)
+        Jc[2, 3] = -w22 * a
+        Jc[2, 4] = 0.0
+        Jc[2, 5] = -w22 * c2
+        k = kf[i]
+        for q in range(3):
+            Jc[q, 0] = Jc[q, 5] * y - Jc[q, 4] * z
+            Jc[q, 1] = Jc[q, 3] * z - Jc[q, 5] * x
+            Jc[q, 2] = Jc[q, 4] * x - Jc[q, 3] * y
+            # point rows: (W Jproj)[q] R_c_w = -(translation row q) R_c_w
+            for j in range(3):
+                Jp[q, j] = -(Jc[q, 3] * R[k, 0, j] + Jc[q, 4] * R[k, 1, j] + Jc[q, 5] * R[k, 2, j])
+            r[q] = rw[q, i]
+        Jo[0], Jo[1], Jo[2] = w02, w12, w22
+        p = pt[i]
+        for a_ in range(3):
+            sp = 0.0
+            so = 0.0
+            for q in range(3):
+                sp += Jp[q, a_] * r[q]
+                so += Jp[q, a_] * Jo[q]
+            bp[p, a_] += wt * sp
+            if with_offset:
+                Wf[C - 1, 3 * p + a_] += wt * so
+            for b_ in range(3):
+                s = 0.0
+                for q in range(3):
+                    s += Jp[q, a_] * Jp[q, b_]
+                Hpp[p, a_, b_] += wt * s
+        if with_offset:
+            Hcc[C - 1, C - 1] += wt * (Jo[0] * Jo[0] + Jo[1] * Jo[1] + Jo[2] * Jo[2])
+            bc[C - 1] += wt * (Jo[0] * r[0] + Jo[1] * r[1] + Jo[2] * r[2])
+        f = free_slot[k]
+        if f < 0:
+            continue
+        o6 = 6 * f
+        for a_ in range(6):
+            s_b = 0.0
+            s_o = 0.0
+            for q in range(3):
+                s_b += Jc[q, a_] * r[q]
+                s_o += Jc[q, a_] * Jo[q]
+            bc[o6 + a_] += wt * s_b
+            if with_offset:
+                Hcc[o6 + a_, C - 1] += wt * s_o
+            for b_ in range(a_, 6):
+                s = 0.0
+                for q in range(3):
+                    s += Jc[q, a_] * Jc[q, b_]
+                Hcc[o6 + a_, o6 + b_] += wt * s
+            for j in range(3):
+                s = 0.0
+                for q in range(3):
+                    s += Jc[q, a_] * Jp[q, j]
+                Wf[o6 + a_, 3 * p + j] += wt * s
+    for f in range(C // 6):
+        o6 = 6 * f
+        for a_ in range(6):
+            for b_ in range(a_):
+                Hcc[o6 + a_, o6 + b_] = Hcc[o6 + b_, o6 + a_]
+    if with_offset:
+        for a_ in range(C - 1):
+            Hcc[C - 1, a_] = Hcc[a_, C - 1]
+    return Hcc, bc, Wf, Hpp, bp
+
+
+def bundle_normal_equations(
+    X: np.ndarray, rw: np.ndarray, W: np.ndarray, R_c_w: np.ndarray, kf: np.ndarray, free_slot: np.ndarray,
+    pt: np.ndarray, w: np.ndarray, n_points: int, with_offset: bool, camera: StereoCamera,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted normal equations of the windowed BA from camera-frame points X (3, O) m, whitened residuals
+    rw (3, O), W's upper entries (6, O), rotations R_c_w (K, 3, 3), each observation's keyframe kf (O,) and point
+    pt (O,), the free slot of each keyframe free_slot (K,) (-1: fixed) and weights w (O,): camera unknowns
+    c = [6 per free keyframe ([rot, trans]) (+ the disparity offset)], Hcc (C, C), bc (C,), the coupling Wf (C, 3P)
+    with the points, and per point Hpp (P, 3, 3), bp (P, 3). The offset's coupling with the points is Wf's last row.
+    The sums of residual_jacobians' rows in one compiled pass."""
+    n_cam = 6 * int(np.sum(free_slot >= 0)) + int(with_offset)
+    return _bundle_system_kernel(X, rw, W, np.ascontiguousarray(R_c_w, dtype=np.float64), kf, free_slot, pt,
+                                 np.ascontiguousarray(w, dtype=np.float64), int(n_points), n_cam, bool(with_offset),
+                                 camera.fx, camera.fy, camera.bf)
