@@ -3,7 +3,7 @@
 from vslam.simulation.scene import CityBlockLayout, Plane, Scene, build_city_block, make_plane, wall
 from vslam.simulation.texture import Texture
 from vslam.simulation.trajectory import drive_loop, loop_path, relative_to_first
-from vslam.simulation.render import RenderedView, render_stereo, render_view, right_camera_pose, to_uint8
+from vslam.simulation.render import RenderedView, apply_optics, render_stereo, render_view, right_camera_pose, to_uint8
 
 __all__ = [
     "CityBlockLayout",
@@ -17,6 +17,7 @@ __all__ = [
     "loop_path",
     "relative_to_first",
     "RenderedView",
+    "apply_optics",
     "render_stereo",
     "render_view",
     "right_camera_pose",

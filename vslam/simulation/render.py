@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
@@ -163,6 +164,20 @@ def right_camera_pose(T_s_c: np.ndarray, baseline: float) -> np.ndarray:
     return T
 
 
+def apply_optics(image: np.ndarray, blur_sigma: float = 0.0, vignetting: float = 0.0) -> np.ndarray:
+    """Grey image (float32) through a lens: Gaussian blur of blur_sigma px (optical point spread) and a radial
+    brightness fall-off, 1 - vignetting * (r / r_corner)^2 with r the distance from the image centre (px)."""
+    img = np.asarray(image, dtype=np.float32)
+    if blur_sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), float(blur_sigma), borderType=cv2.BORDER_REFLECT)
+    if vignetting > 0:
+        h, w = img.shape
+        y, x = np.ogrid[:h, :w]
+        r2 = ((x - (w - 1) / 2) ** 2 + (y - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+        img = img * (1.0 - float(vignetting) * r2).astype(np.float32)
+    return img
+
+
 def to_uint8(image: np.ndarray, noise_sigma: float = 0.0, rng: np.random.Generator | None = None) -> np.ndarray:
     """uint8 image from float grey levels, with additive Gaussian noise of noise_sigma grey levels (seeded rng)."""
     img = image
@@ -173,10 +188,13 @@ def to_uint8(image: np.ndarray, noise_sigma: float = 0.0, rng: np.random.Generat
 
 
 def render_stereo(scene: Scene, camera: StereoCamera, T_s_c: np.ndarray, noise_sigma: float = 0.0,
-                  rng: np.random.Generator | None = None, supersample: int = 1
-                  ) -> tuple[np.ndarray, np.ndarray, RenderedView]:
-    """Left and right uint8 images of the rig whose left camera is at T_s_c, and the left view (with depth)."""
+                  rng: np.random.Generator | None = None, supersample: int = 1, blur_sigma: float = 0.0,
+                  vignetting: float = 0.0) -> tuple[np.ndarray, np.ndarray, RenderedView]:
+    """Left and right uint8 images of the rig whose left camera is at T_s_c (optional lens blur in px, vignetting
+    and sensor noise in grey levels, see apply_optics and to_uint8), and the noise-free left view (with depth)."""
     rng = rng if rng is not None else np.random.default_rng(0)
     left = render_view(scene, camera, T_s_c, supersample)
     right = render_view(scene, camera, right_camera_pose(T_s_c, camera.baseline), supersample)
-    return to_uint8(left.image, noise_sigma, rng), to_uint8(right.image, noise_sigma, rng), left
+    li = apply_optics(left.image, blur_sigma, vignetting)
+    ri = apply_optics(right.image, blur_sigma, vignetting)
+    return to_uint8(li, noise_sigma, rng), to_uint8(ri, noise_sigma, rng), left
