@@ -26,10 +26,10 @@ from pathlib import Path
 import numpy as np
 
 from vslam.frontend import odometry as odometry_module
-from vslam.frontend.features import Features, OrbExtractor
-from vslam.frontend.odometry import StereoOdometry
-from vslam.frontend.params import FeatureParams, FrontendParams, StereoParams
-from vslam.frontend.stereo_matching import match_stereo
+from vslam.tracking.features import Features, OrbExtractor
+from vslam.mapping.local_mapping import StereoOdometry
+from vslam.params import FeatureParams, FrontendParams, StereoParams
+from vslam.tracking.stereo_matching import match_stereo
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 from vslam.simulation import build_city_block, drive_loop, render_stereo
@@ -174,7 +174,7 @@ def keypoint_table(frames: list[Frame], cam: StereoCamera, ex: OrbExtractor, sp:
     """Print keypoint position errors (stereo and frame to frame) per octave against the renderer's truth."""
     from scipy.spatial import cKDTree
 
-    from vslam.frontend.features import hamming
+    from vslam.tracking.features import hamming
 
     print("\n2. keypoint position error (px): detected - true position of the same surface point")
     print(f"{'octave':>6s} {'stereo n':>8s} {'du mean':>8s} | {'k->k+1 n':>8s} {'du mean':>8s} {'dv mean':>8s} "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vslam.frontend.batched_3x3 import (
+from vslam.geometry.batched_3x3 import (
     cholesky_upper_3x3, condition_number_spd_3x3, eigenvalues_sym_3x3, inverse_3x3, inverse_sym_3x3,
 )
 

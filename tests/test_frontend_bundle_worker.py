@@ -8,8 +8,8 @@ import warnings
 import numpy as np
 from test_frontend_local_ba import CAM, window
 
-from vslam.frontend.bundle_worker import BundleWorker
-from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
+from vslam.mapping.bundle_worker import BundleWorker
+from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.se3 import se3_exp
 
 

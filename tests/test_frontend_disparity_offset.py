@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 
 from conftest import data_path
-from vslam.frontend.disparity_offset import (
+from vslam.mapping.disparity_offset import (
     DisparityOffset,
     DisparityOffsetParams,
     OffsetProblem,
     correct_depth,
     solve_offset_problem,
 )
-from vslam.frontend.params import StereoParams
-from vslam.frontend.stereo_matching import StereoDepth
+from vslam.params import StereoParams
+from vslam.tracking.stereo_matching import StereoDepth
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 
@@ -106,8 +106,8 @@ def _offset_odometry(camera: StereoCamera, params: DisparityOffsetParams):
     delta; after each keyframe the estimator observes it and, on an adoption, rebases the map)."""
     import dataclasses
 
-    from vslam.frontend.odometry import StereoOdometry
-    from vslam.frontend.params import FrontendParams
+    from vslam.mapping.local_mapping import StereoOdometry
+    from vslam.params import FrontendParams
 
     if "disparity_offset" in {f.name for f in dataclasses.fields(FrontendParams)}:
         return StereoOdometry(camera, FrontendParams(disparity_offset=params))  # type: ignore[call-arg]

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 
 from conftest import data_path
-from vslam.frontend.features import OrbExtractor, bucket_select, hamming, hamming_pairs
-from vslam.frontend.params import FeatureParams
+from vslam.tracking.features import OrbExtractor, bucket_select, hamming, hamming_pairs
+from vslam.params import FeatureParams
 
 
 def test_hamming_matches_bit_count_oracle():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vslam.frontend.local_ba import BundleProblem, solve_bundle
+from vslam.mapping.local_ba import BundleProblem, solve_bundle
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse, se3_log
 
@@ -105,8 +105,8 @@ def test_per_observation_disparity_sigma():
 
 def test_whitened_jacobians_match_central_differences():
     """Every row of residual_jacobians (pose, offset, point) is minus the derivative of the whitened residual."""
-    from vslam.frontend.motion import measurement_covariance, whitening
-    from vslam.frontend.whitened_stereo import (
+    from vslam.tracking.motion import measurement_covariance, whitening
+    from vslam.tracking.whitened_stereo import (
         OFFSET, POINT, POSE, camera_points, residual_jacobians, upper_entries, whitened_residuals,
     )
 
@@ -142,8 +142,8 @@ def test_whitened_jacobians_match_central_differences():
 def test_compiled_passes_match_numpy_rows():
     """whitened_stereo's compiled passes (whitening, residuals, BA and motion-only normal equations) give the sums of
     the numpy rows (residual_jacobians, whitened_residuals, motion.whitening) they replace in the hot paths."""
-    from vslam.frontend.motion import measurement_covariance, whitening
-    from vslam.frontend.whitened_stereo import (
+    from vslam.tracking.motion import measurement_covariance, whitening
+    from vslam.tracking.whitened_stereo import (
         OFFSET, POINT, POSE, RESIDUAL, bundle_normal_equations, bundle_residuals, camera_points, pose_normal_equations,
         residual_jacobians, stereo_whitening, upper_entries, whitened_residuals,
     )

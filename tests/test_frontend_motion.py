@@ -6,13 +6,13 @@ import cv2
 import numpy as np
 import pytest
 
-from vslam.frontend.motion import (
+from vslam.tracking.motion import (
     measurement_covariance,
     pnp_ransac,
     refine_pose,
     whitening,
 )
-from vslam.frontend.params import MotionParams
+from vslam.params import MotionParams
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse, se3_log
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from conftest import data_path
-from vslam.frontend.odometry import STAGES, StereoOdometry
-from vslam.frontend.params import FrontendParams
+from vslam.mapping.local_mapping import STAGES, StereoOdometry
+from vslam.params import FrontendParams
 
 
 def test_static_euroc_frames_and_lost_frame_reporting():

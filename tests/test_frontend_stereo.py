@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 
 from conftest import data_path
-from vslam.frontend.features import OrbExtractor
-from vslam.frontend.params import FeatureParams, StereoParams
-from vslam.frontend.stereo_matching import match_stereo, subpixel_right_column
+from vslam.tracking.features import OrbExtractor
+from vslam.params import FeatureParams, StereoParams
+from vslam.tracking.stereo_matching import match_stereo, subpixel_right_column
 from vslam.geometry.camera import StereoCamera
 
 CAM = StereoCamera(700.0, 700.0, 320.0, 240.0, 0.5, 640, 480)
@@ -94,7 +94,7 @@ def test_kitti_disparities_agree_with_sgbm():
 
 def test_packed_key_order_equals_lexsort():
     """The fast stable (group, distance) order equals np.lexsort for integer and float distances."""
-    from vslam.frontend.stereo_matching import _group_then_distance_order
+    from vslam.tracking.stereo_matching import _group_then_distance_order
 
     rng = np.random.default_rng(3)
     g = rng.integers(0, 300, 5000)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from vslam.frontend.features import Features
-from vslam.frontend.map import MapPoints, stereo_point_covariance
-from vslam.frontend.params import TrackingParams
-from vslam.frontend.tracking import match_brute_force, match_by_projection, orientation_consistent, project_points
+from vslam.tracking.features import Features
+from vslam.mapping.map import MapPoints, stereo_point_covariance
+from vslam.params import TrackingParams
+from vslam.tracking.association import match_brute_force, match_by_projection, orientation_consistent, project_points
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp
 
@@ -133,9 +133,9 @@ def test_compact_keeps_selected_points_and_maps_ids():
 def test_candidates_best_two_matches_numpy_reference():
     """The compiled best-two pass over k-d tree candidates equals the numpy formulation (octave check, Hamming
     distances, argmin first on ties, second smallest) it replaced."""
-    from vslam.frontend.features import hamming_pairs
-    from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, best_two
-    from vslam.frontend.tracking import _candidates_best_two
+    from vslam.tracking.features import hamming_pairs
+    from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, best_two
+    from vslam.tracking.association import _candidates_best_two
 
     rng = np.random.default_rng(5)
     n, q, k = 300, 200, 12

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import data_path
 from vslam.errors import VslamError
-from vslam.frontend.features import hamming
+from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.hamming import pairwise_hamming

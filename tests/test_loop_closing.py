@@ -169,9 +169,9 @@ def test_bad_loop_kernel_is_a_user_error(tmp_path):
 def _synthetic_log(n: int, drift_deg_per_kf: float):
     """A keyframe log driving a circle of n keyframes (radius 10 m, camera yaw about -y), odometry drifting in yaw;
     returns (log, ground-truth poses (n, 4, 4))."""
-    from vslam.frontend.features import Features
-    from vslam.frontend.map import Keyframe, KeyframeLog
-    from vslam.frontend.stereo_matching import StereoDepth
+    from vslam.tracking.features import Features
+    from vslam.mapping.map import Keyframe, KeyframeLog
+    from vslam.tracking.stereo_matching import StereoDepth
     from vslam.geometry.se3 import se3_exp
 
     step = se3_exp(np.array([0.0, 2 * np.pi / n, 0.0, 0.0, 0.0, 2 * np.pi * 10 / n]))
@@ -196,7 +196,7 @@ def test_loop_correction_on_a_synthetic_circle():
     from vslam.geometry.camera import StereoCamera
     from vslam.geometry.se3 import se3_exp
     from vslam.loop import LoopConfig, LoopConstraint
-    from vslam.loop_closing import LoopClosing
+    from vslam.loop.closing import LoopClosing
 
     n = 40
     log, gt = _synthetic_log(n, drift_deg_per_kf=0.2)
@@ -230,7 +230,7 @@ def test_a_false_loop_is_rejected_by_the_kernel():
     from vslam.geometry.camera import StereoCamera
     from vslam.geometry.se3 import se3_exp
     from vslam.loop import LoopConfig, LoopConstraint
-    from vslam.loop_closing import LoopClosing
+    from vslam.loop.closing import LoopClosing
 
     log, _ = _synthetic_log(40, drift_deg_per_kf=0.0)
     cam = StereoCamera(400.0, 400.0, 320.0, 100.0, 0.5, 640, 200)

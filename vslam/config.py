@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from vslam.errors import VslamError
-from vslam.frontend.params import FrontendParams
+from vslam.params import FrontendParams
 from vslam.loop.detector import LoopConfig
 from vslam.loop.events import LoopEventParams
 

@@ -14,10 +14,10 @@ import numpy as np
 
 from vslam.config import Config, dump_config
 from vslam.datasets.base import Sequence
-from vslam.frontend.map import KeyframeLog
-from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
-from vslam.keyframe_map import KeyframeMap
-from vslam.loop_closing import LoopClosing, odometry_graph
+from vslam.mapping.map import KeyframeLog
+from vslam.mapping.local_mapping import STAGES, FrameResult, StereoOdometry
+from vslam.mapping.keyframe_map import KeyframeMap
+from vslam.loop.closing import LoopClosing, odometry_graph
 from vslam.outputs import FrameLog, TrajectoryWriter, array_bytes, keyframe_stats, timing_summary
 from vslam.trajectory.core import Trajectory
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from vslam.backend import PoseGraph, optimize
 from vslam.backend.kernels import make_kernel
-from vslam.frontend.map import Keyframe, KeyframeLog
+from vslam.mapping.map import Keyframe, KeyframeLog
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 from vslam.loop.detector import LoopConfig, LoopConstraint, LoopDetector

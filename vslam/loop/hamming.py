@@ -1,11 +1,11 @@
 """Hamming distance matrices between packed binary descriptors (rows of 32 uint8 = 256 bits, as ORB); the
-element-wise distances are the front-end's (vslam.frontend.features.hamming, hamming_pairs)."""
+element-wise distances are the front-end's (vslam.tracking.features.hamming, hamming_pairs)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from vslam.frontend.features import hamming
+from vslam.tracking.features import hamming
 
 
 def pairwise_hamming(a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vslam.frontend.features import hamming_pairs
+from vslam.tracking.features import hamming_pairs
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 from vslam.loop.two_view_ba import (

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from vslam.errors import VslamError
-from vslam.frontend.features import hamming
+from vslam.tracking.features import hamming
 from vslam.loop.hamming import pairwise_hamming
 
 _FILE_KEYS = ("centroids", "children", "word_of_node", "idf", "meta")

@@ -6,8 +6,8 @@ map-point tracking by projection, PnP RANSAC, robust stereo refinement, keyframe
     odometry.log.odometry_edges()                       # keyframe edges (i, j, Z_ij, information [rot, trans])
 """
 
-from vslam.frontend.odometry import STAGES, FrameResult, StereoOdometry
-from vslam.frontend.params import (
+from vslam.mapping.local_mapping import STAGES, FrameResult, StereoOdometry
+from vslam.params import (
     FeatureParams,
     FrontendParams,
     MapParams,

@@ -1,7 +1,7 @@
 """Windowed bundle adjustments solved in a child Python process, so the local mapping shares no interpreter lock
 with tracking and runs at a lower OS priority (it fills the cores' idle time first).
 
-The child runs `vslam.frontend.bundle_worker.main` in a fresh interpreter: it reads pickled (problem, camera,
+The child runs `vslam.mapping.bundle_worker.main` in a fresh interpreter: it reads pickled (problem, camera,
 iterations, min_gain) requests from its stdin and writes pickled BundleResults to its stdout, one at a time. Being
 a plain child process (not multiprocessing), it never re-imports the caller's main script. If the child cannot be
 started or dies, the adjustments are solved in the calling thread instead (same code, same results).
@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from vslam.blas_threads import single_threaded_blas
-from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
+from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.camera import StereoCamera
 
 _HEADER = struct.Struct("<Q")  # byte length of the pickled message that follows
@@ -61,7 +61,7 @@ class BundleWorker:
         try:
             self._proc = subprocess.Popen(
                 # (-c rather than -m: the package imports this module, and runpy warns when it runs an imported one)
-                [sys.executable, "-c", "import sys; from vslam.frontend.bundle_worker import main; sys.exit(main())",
+                [sys.executable, "-c", "import sys; from vslam.mapping.bundle_worker import main; sys.exit(main())",
                  str(int(nice))],
                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
             )

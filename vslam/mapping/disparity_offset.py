@@ -24,11 +24,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.frontend.batched_3x3 import inverse_sym_3x3
-from vslam.frontend.local_ba import BundleProblem, solve_bundle
-from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
-from vslam.frontend.params import DisparityOffsetParams, StereoParams
-from vslam.frontend.stereo_matching import StereoDepth, depth_from_disparity
+from vslam.geometry.batched_3x3 import inverse_sym_3x3
+from vslam.mapping.local_ba import BundleProblem, solve_bundle
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.params import DisparityOffsetParams, StereoParams
+from vslam.tracking.stereo_matching import StereoDepth, depth_from_disparity
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
 
 
 @dataclass

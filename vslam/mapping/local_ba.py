@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from vslam.frontend.motion import CHI2_MONO, CHI2_STEREO
-from vslam.frontend.whitened_stereo import bundle_normal_equations, bundle_residuals, stereo_whitening
+from vslam.tracking.motion import CHI2_MONO, CHI2_STEREO
+from vslam.tracking.whitened_stereo import bundle_normal_equations, bundle_residuals, stereo_whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 

@@ -10,16 +10,16 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vslam.frontend.batched_3x3 import condition_number_spd_3x3
-from vslam.frontend.bundle_worker import BundleWorker
-from vslam.frontend.disparity_offset import DisparityOffset
-from vslam.frontend.features import Features, OrbExtractor
-from vslam.frontend.local_ba import BundleProblem, BundleResult, solve_bundle
-from vslam.frontend.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
-from vslam.frontend.motion import PoseEstimate, pnp_ransac, refine_pose
-from vslam.frontend.params import FrontendParams
-from vslam.frontend.stereo_matching import StereoDepth, match_stereo
-from vslam.frontend.tracking import match_brute_force, match_by_projection, project_points
+from vslam.geometry.batched_3x3 import condition_number_spd_3x3
+from vslam.mapping.bundle_worker import BundleWorker
+from vslam.mapping.disparity_offset import DisparityOffset
+from vslam.tracking.features import Features, OrbExtractor
+from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.tracking.motion import PoseEstimate, pnp_ransac, refine_pose
+from vslam.params import FrontendParams
+from vslam.tracking.stereo_matching import StereoDepth, match_stereo
+from vslam.tracking.association import match_brute_force, match_by_projection, project_points
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse, se3_log
 from vslam.geometry.so3 import project_to_so3

@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vslam.frontend.batched_3x3 import inverse_sym_3x3
-from vslam.frontend.features import Features
-from vslam.frontend.stereo_matching import StereoDepth
+from vslam.geometry.batched_3x3 import inverse_sym_3x3
+from vslam.tracking.features import Features
+from vslam.tracking.stereo_matching import StereoDepth
 from vslam.geometry.camera import StereoCamera
 
 

@@ -9,9 +9,9 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from vslam.frontend.features import Features
-from vslam.frontend.params import TrackingParams
-from vslam.frontend.stereo_matching import NO_MATCH_DISTANCE, unique_train
+from vslam.tracking.features import Features
+from vslam.params import TrackingParams
+from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, unique_train
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vslam.frontend.params import FeatureParams
+from vslam.params import FeatureParams
 
 
 @dataclass

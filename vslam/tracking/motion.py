@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vslam.frontend.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
-from vslam.frontend.params import MotionParams
-from vslam.frontend.whitened_stereo import pose_normal_equations, stereo_whitening
+from vslam.geometry.batched_3x3 import cholesky_upper_3x3, inverse_sym_3x3
+from vslam.params import MotionParams
+from vslam.tracking.whitened_stereo import pose_normal_equations, stereo_whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_exp, se3_inverse
 

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.frontend.features import Features, hamming_pairs
-from vslam.frontend.params import StereoParams
+from vslam.tracking.features import Features, hamming_pairs
+from vslam.params import StereoParams
 from vslam.geometry.camera import StereoCamera
 
 NO_MATCH_DISTANCE = 1 << 16
