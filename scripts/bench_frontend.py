@@ -69,7 +69,7 @@ def measure_vslam(sequence: str, n_frames: int, config: str | None) -> dict:
     (ms) and CPU (ms, this process and the BA child) statistics as a JSON-ready dict."""
     from vslam.config import load_config
     from vslam.datasets import open_sequence
-    from vslam.mapping.local_mapping import STAGES, StereoOdometry
+    from vslam.odometry import STAGES, StereoOdometry
 
     seq = open_sequence(sequence)
     n = min(n_frames, len(seq))

@@ -14,7 +14,7 @@ sys.path.insert(0, str(ROOT / "scripts"))
 
 
 def test_vslam_only_json_has_stage_keys():
-    from vslam.mapping.local_mapping import STAGES
+    from vslam.odometry import STAGES
 
     r = subprocess.run(
         [sys.executable, str(ROOT / "scripts" / "bench_frontend.py"), str(SAMPLE), "--vslam-only", "--json",

@@ -15,11 +15,10 @@ from vslam.mapping.disparity_offset import (
     DisparityOffset,
     DisparityOffsetParams,
     OffsetProblem,
-    correct_depth,
     solve_offset_problem,
 )
 from vslam.params import StereoParams
-from vslam.tracking.stereo_matching import StereoDepth
+from vslam.tracking.stereo_matching import StereoDepth, correct_depth
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 
@@ -101,36 +100,11 @@ def test_correct_depth_shifts_disparity_and_right_column():
 
 
 def _offset_odometry(camera: StereoCamera, params: DisparityOffsetParams):
-    """StereoOdometry with the disparity-offset hook: the built-in one once odometry.py has it (FrontendParams has
-    a `disparity_offset` field), else the proposed hook as a subclass (every frame's depths corrected by the current
-    delta; after each keyframe the estimator observes it and, on an adoption, rebases the map)."""
-    import dataclasses
-
-    from vslam.mapping.local_mapping import StereoOdometry
+    """StereoOdometry with the given disparity-offset parameters."""
+    from vslam.odometry import StereoOdometry
     from vslam.params import FrontendParams
 
-    if "disparity_offset" in {f.name for f in dataclasses.fields(FrontendParams)}:
-        return StereoOdometry(camera, FrontendParams(disparity_offset=params))  # type: ignore[call-arg]
-
-    class OffsetOdometry(StereoOdometry):
-        def __init__(self) -> None:
-            super().__init__(camera)
-            self.offset = DisparityOffset(camera, self.scales, params, self.params.stereo,
-                                          self.params.motion.pixel_sigma)
-
-        def _match_stereo(self, feats, fut_right, left, right):
-            return self.offset.correct(super()._match_stereo(feats, fut_right, left, right))
-
-        def process(self, index, left, right):
-            res = super().process(index, left, right)
-            if res.is_keyframe and self.offset.observe(self.log.keyframes[-1], res.status != "lost"):
-                if getattr(self, "_ba_pending", None) is not None:  # computed with the old depths: apply first
-                    self.pose = self._finish_bundle(self.pose)
-                self.offset.rebase(self.log, self.points)
-                self.pose = res.pose = self.log.keyframes[-1].pose.copy()
-            return res
-
-    return OffsetOdometry()
+    return StereoOdometry(camera, FrontendParams(disparity_offset=params))
 
 
 def _run_sample(shift_px: float, n_frames: int, params: DisparityOffsetParams) -> DisparityOffset:

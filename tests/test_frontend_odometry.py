@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from conftest import data_path
-from vslam.mapping.local_mapping import STAGES, StereoOdometry
+from vslam.odometry import STAGES, StereoOdometry
 from vslam.params import FrontendParams
 
 

@@ -27,6 +27,7 @@ import numpy as np
 
 from vslam.backend import PoseGraph, optimize
 from vslam.backend.kernels import make_kernel
+from vslam.mapping.local_mapping import FrameResult, LocalMapping
 from vslam.mapping.map import Keyframe, KeyframeLog
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
@@ -130,6 +131,14 @@ class LoopClosing:
         if not self.corrected:
             return T_w_f_odo.copy()  # no loop yet: exactly the odometry pose (no round-off either)
         return self.keyframe_pose(ref.id, ref.pose) @ rel
+
+    def process(self, res: FrameResult, mapping: LocalMapping) -> np.ndarray:
+        """One frame of the pipeline: its keyframe (if any) to the detector, keyframes sharing map points with it
+        being no candidates; returns the frame's pose T_w_c in the corrected world, with the corrections known now."""
+        if res.is_keyframe:
+            self.add_keyframe(res.keyframe, mapping.log, mapping.connected_keyframes(res.keyframe))
+        ref = res.keyframe if res.is_keyframe else mapping.reference_keyframe
+        return self.add_frame(ref, res.pose)
 
     def finish(self, log: KeyframeLog) -> int:
         """End of the sequence: flush the detector (short sequences), final optimisation when there are loops.

@@ -1,29 +1,17 @@
-"""Stereo visual-odometry front-end: ORB features with bucketing, row-band stereo matching with sub-pixel disparity,
-map-point tracking by projection, PnP RANSAC, robust stereo refinement, keyframes and a windowed bundle adjustment.
+"""Local mapping: the map and what each tracked frame does to it. Keyframes, map points and the keyframe log
+(`map`), covisibility and the local map (`covisibility`), the keyframe policy, insertion, culling and compaction
+(`keyframes`), the windowed bundle adjustment (`local_ba`; its jobs `bundle_jobs`, solved in a child process by
+`bundle_worker`), the disparity offset as one self-calibration step of local mapping (`disparity_offset`), the
+`LocalMapping` stage (`local_mapping`), and the map a run exports (`keyframe_map`).
 
-    odometry = StereoOdometry(sequence.camera, FrontendParams())
-    result = odometry.process(index, left, right)      # FrameResult: pose T_w_c, status, Hessian, timings
-    odometry.log.odometry_edges()                       # keyframe edges (i, j, Z_ij, information [rot, trans])
+May import: tracking/ (its types: Features, StereoDepth, TrackedFrame), geometry/, vslam.params. Never loop/,
+backend/, the pipeline.
+Crosses into it: a `TrackedFrame` from tracking; out of it comes a `FrameResult` (with the new keyframe, if any).
+
+    res = mapping.process(tracked)        # FrameResult: final pose T_w_c, status, keyframe, timings
 """
 
-from vslam.mapping.local_mapping import STAGES, FrameResult, StereoOdometry
-from vslam.params import (
-    FeatureParams,
-    FrontendParams,
-    MapParams,
-    MotionParams,
-    StereoParams,
-    TrackingParams,
-)
+from vslam.mapping.local_mapping import FrameResult, LocalMapping
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
 
-__all__ = [
-    "STAGES",
-    "FrameResult",
-    "StereoOdometry",
-    "FrontendParams",
-    "FeatureParams",
-    "StereoParams",
-    "TrackingParams",
-    "MotionParams",
-    "MapParams",
-]
+__all__ = ["FrameResult", "LocalMapping", "Keyframe", "KeyframeLog", "MapPoints"]

@@ -28,7 +28,7 @@ from vslam.geometry.batched_3x3 import inverse_sym_3x3
 from vslam.mapping.local_ba import BundleProblem, solve_bundle
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.params import DisparityOffsetParams, StereoParams
-from vslam.tracking.stereo_matching import StereoDepth, depth_from_disparity
+from vslam.tracking.stereo_matching import StereoDepth, correct_depth
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
@@ -63,17 +63,6 @@ class _KeyframeCopy:
     disparity: np.ndarray
     sigma: np.ndarray
     point_ids: np.ndarray
-
-
-def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams) -> StereoDepth:
-    """Stereo depths with `delta` px added to every disparity: u_right' = u_right - delta, z = fx b / d', its sigma,
-    validity (d' >= params.min_disparity_px) and far flag (beyond params.far_baselines) recomputed."""
-    if delta == 0.0 or len(depth.disparity) == 0:
-        return depth
-    d = depth.disparity + delta
-    valid = depth.valid & (d >= params.min_disparity_px)
-    return depth_from_disparity(np.where(valid, depth.u_right - delta, np.nan), np.where(valid, d, np.nan), camera,
-                                params)
 
 
 @dataclass

@@ -8,6 +8,7 @@ them is (re)collected, the last collection (most refined positions) wins.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -36,6 +37,14 @@ class KeyframeMap:
         self.min_observations = int(min_observations)
         self._grey: dict[int, np.ndarray] = {}
         self._chunks: dict[int, MapChunk] = {}
+        self.keyframe_ms: list[float] = []  # per keyframe: the time add() took
+
+    def add(self, kf: Keyframe, left: np.ndarray, log: KeyframeLog, points: MapPoints) -> None:
+        """A new keyframe (with its left image): its grey values, then every keyframe's points collected again."""
+        t0 = time.perf_counter()
+        self.add_keyframe(kf, left)
+        self.collect(log, points)
+        self.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
 
     def add_keyframe(self, kf: Keyframe, left: np.ndarray) -> None:
         """Remember the grey value (uint8) of each feature of a new keyframe from its left image."""

@@ -87,6 +87,11 @@ def bucket_select(
     return np.sort(idx)
 
 
+def pyramid_scales(params: FeatureParams) -> np.ndarray:
+    """Scale of each ORB pyramid level (n_levels,) relative to level 0."""
+    return params.scale_factor ** np.arange(params.n_levels)
+
+
 class OrbExtractor:
     """ORB (OpenCV) on an image pyramid with FAST-score ranking and grid bucketing."""
 
@@ -102,7 +107,7 @@ class OrbExtractor:
             scoreType=cv2.ORB_FAST_SCORE,
             patchSize=p.patch_size,
         )
-        self.scales = p.scale_factor ** np.arange(p.n_levels)
+        self.scales = pyramid_scales(p)
 
     def extract(self, image: np.ndarray) -> Features:
         """Bucketed ORB features of a uint8 grey image (positions in level-0 pixels)."""

@@ -191,3 +191,14 @@ def depth_from_disparity(
     sigma[valid] = depth[valid] ** 2 / camera.bf * params.disparity_sigma_px
     far = valid & (depth > params.far_baselines * camera.baseline)
     return StereoDepth(u_right, disparity, depth, sigma, valid, far)
+
+
+def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams) -> StereoDepth:
+    """Stereo depths with `delta` px added to every disparity: u_right' = u_right - delta, z = fx b / d', its sigma,
+    validity (d' >= params.min_disparity_px) and far flag (beyond params.far_baselines) recomputed."""
+    if delta == 0.0 or len(depth.disparity) == 0:
+        return depth
+    d = depth.disparity + delta
+    valid = depth.valid & (d >= params.min_disparity_px)
+    return depth_from_disparity(np.where(valid, depth.u_right - delta, np.nan), np.where(valid, d, np.nan), camera,
+                                params)

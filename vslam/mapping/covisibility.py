@@ -1,0 +1,69 @@
+"""Covisibility: which keyframes share map points with the last tracked frame, its reference keyframe, and the
+local map (the map-point ids the next frame searches)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.geometry.se3 import se3_inverse, se3_log
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
+from vslam.params import MapParams
+
+
+class Covisibility:
+    """The last tracked frame's covisible keyframes (those that observed most of its inliers) and among them the
+    reference keyframe (the most); with map.reuse_map off, the newest keyframes stand in for both."""
+
+    def __init__(self, log: KeyframeLog, points: MapPoints, params: MapParams):
+        self.log, self.points, self.params = log, points, params
+        self.covisible = np.zeros(0, np.int64)
+        self.reference_id = 0
+
+    @property
+    def reference_keyframe(self) -> Keyframe:
+        """The keyframe the last frame shares most map points with (the newest one without map reuse)."""
+        if not self.params.reuse_map:
+            return self.log.keyframes[-1]
+        return self.log.keyframes[min(self.reference_id, len(self.log.keyframes) - 1)]
+
+    def local_map_ids(self) -> np.ndarray:
+        """Map-point ids to search in a new frame: those observed by the last frame's covisible keyframes, the
+        reference's neighbours and the newest keyframes (map.reuse_map), else those seen by the last N keyframes."""
+        mp = self.params
+        newest = self.log.keyframes[-1].id
+        if not mp.reuse_map:
+            return self.points.local_ids(newest, mp.local_keyframes)
+        n_kf = len(self.log.keyframes)
+        r = self.reference_id
+        kfs = np.concatenate([self.covisible, np.arange(max(0, r - 2), min(n_kf, r + 3)),
+                              np.arange(max(0, newest - 2), newest + 1)])
+        return self.points.observed_by(kfs, n_kf)
+
+    def update(self, inlier_ids: np.ndarray) -> None:
+        """Covisible keyframes (the local map's) and the reference keyframe from a tracked frame's inlier points."""
+        if len(inlier_ids) == 0 or not self.params.reuse_map:
+            return
+        counts = self.points.observer_counts(inlier_ids, len(self.log.keyframes))
+        order = np.argsort(-counts, kind="stable")[: self.params.local_keyframes]
+        self.covisible = order[counts[order] > 0]
+        if len(self.covisible):
+            best = counts[self.covisible[0]]
+            self.reference_id = int(np.flatnonzero(counts == best)[-1])  # the newest among equals
+
+    def connected_keyframes(self, kf: Keyframe) -> np.ndarray:
+        """Ids of the keyframes that observed map points keyframe `kf` tracked (its covisible keyframes)."""
+        ids = kf.point_ids[kf.point_ids >= 0]
+        obs = np.unique(self.points.kf_obs[ids])
+        return obs[(obs >= 0) & (obs != kf.id)]
+
+    def covered_by_old_keyframe(self, pose: np.ndarray) -> bool:
+        """Map reuse: a keyframe of an earlier pass (not among the newest local_keyframes), covisible with this
+        frame, lies within map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""
+        mp = self.params
+        old = self.covisible[self.covisible < len(self.log.keyframes) - mp.local_keyframes]
+        for k in old:
+            rel = se3_inverse(self.log.keyframes[int(k)].pose) @ pose
+            if (np.linalg.norm(rel[:3, 3]) < mp.redundant_translation
+                    and np.degrees(np.linalg.norm(se3_log(rel)[:3])) < mp.redundant_rotation_deg):
+                return True
+        return False

@@ -1,0 +1,108 @@
+"""Keyframe policy and insertion: when a tracked frame becomes a keyframe, what it adds to the map (new stereo
+points, fused observations), the culling of points and the compaction that keeps long runs bounded."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse, se3_log
+from vslam.mapping.covisibility import Covisibility
+from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
+from vslam.params import FrontendParams
+from vslam.tracking.features import Features
+from vslam.tracking.stereo_matching import StereoDepth
+
+
+def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibility, params: FrontendParams,
+                  frames_since_kf: int, pose: np.ndarray, n_tracked: int, n_close_tracked: int,
+                  n_close_untracked: int, status: str) -> bool:
+    """ORB-SLAM-like keyframe rule: tracked points below a share of the reference keyframe's well-observed
+    points, too few tracked close points while many close ones are untracked, many frames or large motion
+    since the reference, or a lost frame (to re-seed the map)."""
+    mp = params.map
+    if mp.reuse_map and status != "lost" and covisibility.covered_by_old_keyframe(pose):
+        return False  # the map already has this view: track it, do not add to it
+    ref = log.keyframes[-1]
+    ref_ids = ref.point_ids[ref.point_ids >= 0]
+    ref_count = int(np.sum(points.alive[ref_ids] & (points.n_obs[ref_ids] >= 2)))
+    if ref_count == 0:
+        ref_count = len(ref_ids)
+    rel = se3_inverse(ref.pose) @ pose
+    xi = se3_log(rel)
+    return (
+        status == "lost"
+        or frames_since_kf >= mp.keyframe_max_frames
+        or n_tracked < mp.keyframe_tracked_ratio * ref_count
+        or n_tracked < mp.keyframe_min_tracked
+        or (n_close_tracked < mp.keyframe_close_tracked and n_close_untracked > mp.keyframe_close_untracked)
+        or np.linalg.norm(rel[:3, 3]) > mp.keyframe_translation
+        or np.degrees(np.linalg.norm(xi[:3])) > mp.keyframe_rotation_deg
+    )
+
+
+def insert_keyframe(
+    log: KeyframeLog, points: MapPoints, camera: StereoCamera, params: FrontendParams, scales: np.ndarray,
+    index: int, pose: np.ndarray, feats: Features, depth: StereoDepth, ids: np.ndarray, fi: np.ndarray,
+    hessian: np.ndarray | None,
+) -> Keyframe:
+    """Insert a keyframe of frame `index` at T_w_c `pose`: update the tracked points `ids` (seen as features `fi`),
+    fuse their new stereo positions, add new points, link it to the previous keyframe, cull; returns it."""
+    mp, pts = params.map, points
+    kf_id = len(log.keyframes)
+    point_ids = np.full(len(feats), -1, np.int64)
+    point_ids[fi] = ids
+    R, t = pose[:3, :3], pose[:3, 3]
+    sig_px = params.motion.pixel_sigma * scales[feats.octave]
+    # Tracked points: new observation, descriptor/angle/scale of the newest view.
+    if len(ids):
+        pts.observe(ids, kf_id)
+        pts.desc[ids] = feats.desc[fi]
+        pts.angle[ids] = feats.angle[fi]
+        pts.octave[ids] = feats.octave[fi]
+        X_c = (pts.pos[ids] - t) @ R
+        pts.ref_distance[ids] = np.linalg.norm(X_c, axis=1)
+        if mp.fuse_observations:
+            s = depth.valid[fi]
+            if s.any():
+                f = fi[s]
+                Xc, Cc = stereo_point_covariance(camera, feats.uv[f], depth.disparity[f], sig_px[f],
+                                                 np.full(len(f), params.stereo.disparity_sigma_px))
+                pts.fuse(ids[s], Xc @ R.T + t, R @ Cc @ R.T)
+    # New points from stereo features not yet in the map, closest first.
+    new = np.flatnonzero(depth.valid & (point_ids < 0))
+    new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
+    if len(new):
+        Xc, Cc = stereo_point_covariance(camera, feats.uv[new], depth.disparity[new], sig_px[new],
+                                         np.full(len(new), params.stereo.disparity_sigma_px))
+        new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],
+                          np.linalg.norm(Xc, axis=1), depth.far[new], kf_id)
+        point_ids[new] = new_ids
+    kf = Keyframe(kf_id, index, pose.copy(), feats, depth, point_ids)
+    if log.keyframes:
+        prev = log.keyframes[-1]
+        # A lost frame has no refinement Hessian: a weak information says so to the back-end.
+        info = hessian if hessian is not None else np.eye(6) * 1e-6
+        log.edges.append((prev.id, kf_id, info))
+    log.keyframes.append(kf)
+    # Only the newest keyframes' features are read again (keyframe rule, bundle adjustment window).
+    keep = max(2, mp.ba_keyframes)
+    if len(log.keyframes) > keep:
+        log.keyframes[-keep - 1].release_observations()
+    pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
+    return kf
+
+
+def compact_map(log: KeyframeLog, points: MapPoints, params: FrontendParams, newest_kf: int) -> np.ndarray:
+    """Drop culled points and points no keyframe of the local map sees any more (nothing reads them again: loop
+    closure keeps its own keyframe features), so memory and per-frame scans stay bounded on long runs; returns
+    the new id of each old point id (-1: dropped)."""
+    pts, window = points, params.map.local_keyframes
+    keep = pts.alive[: pts.n].copy()
+    if not params.map.reuse_map:
+        keep &= pts.last_kf[: pts.n] > newest_kf - window
+    new_id = pts.compact(keep)
+    for kf in log.keyframes[-max(2, params.map.ba_keyframes):]:
+        has = kf.point_ids >= 0
+        kf.point_ids[has] = new_id[kf.point_ids[has]]
+    return new_id

@@ -1,0 +1,68 @@
+"""Stereo visual odometry: tracking and local mapping without loop closing, one call per stereo pair (for tests,
+benchmarks and scripts; the pipeline calls the two stages itself).
+
+    vo = StereoOdometry(sequence.camera, FrontendParams())
+    result = vo.process(index, left, right)      # FrameResult: pose T_w_c, status, Hessian, timings
+    vo.log.odometry_edges()                      # keyframe edges (i, j, Z_ij, information [rot, trans])
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.geometry.camera import StereoCamera
+from vslam.mapping.local_mapping import FrameResult, LocalMapping
+from vslam.params import FrontendParams
+from vslam.tracking.tracker import STAGES, Tracker
+
+__all__ = ["STAGES", "FrameResult", "StereoOdometry"]
+
+
+class StereoOdometry:
+    """A Tracker and its LocalMapping; `process` tracks one stereo pair and lets local mapping follow."""
+
+    def __init__(self, camera: StereoCamera, params: FrontendParams | None = None):
+        self.params = params or FrontendParams()
+        self.tracker = Tracker(camera, self.params)
+        self.mapping = LocalMapping(camera, self.params)
+
+    def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) and update the map."""
+        res = self.mapping.process(self.tracker.track(index, left, right, self.mapping.local_map()))
+        self.tracker.follow(res.motion)
+        return res
+
+    @property
+    def pose(self) -> np.ndarray:
+        """The last frame's T_w_c (after local mapping)."""
+        return self.tracker.pose
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """The motion model's last step T_{k-1}^-1 T_k."""
+        return self.tracker.velocity
+
+    @property
+    def n_lost(self) -> int:
+        """Frames reported lost so far."""
+        return self.tracker.n_lost
+
+    @property
+    def log(self):
+        """The KeyframeLog (keyframes and odometry edges)."""
+        return self.mapping.log
+
+    @property
+    def points(self):
+        """The MapPoints."""
+        return self.mapping.points
+
+    @property
+    def offset(self):
+        """The disparity offset's self-calibration (DisparityOffset)."""
+        return self.mapping.offset
+
+    def close(self) -> None:
+        """Apply a pending bundle adjustment and stop the worker threads and process."""
+        self.tracker.close()
+        self.mapping.close()

@@ -1,0 +1,249 @@
+"""Tracking of one stereo frame against the local map: ORB features, stereo depths, association by projection,
+PnP RANSAC, robust stereo refinement, and the constant-velocity motion model that predicts the next frame."""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from vslam.geometry.camera import StereoCamera
+from vslam.geometry.se3 import se3_inverse
+from vslam.geometry.so3 import project_to_so3
+from vslam.params import FrontendParams
+from vslam.tracking.association import match_brute_force, match_by_projection, project_points
+from vslam.tracking.features import Features, OrbExtractor
+from vslam.tracking.motion import PoseEstimate, pnp_ransac, refine_pose
+from vslam.tracking.stereo_matching import StereoDepth, correct_depth, match_stereo
+
+# Per-frame stages: tracking times the first five, local mapping "map" and "ba" (the windowed bundle adjustment).
+STAGES = ("orb", "stereo", "track", "ransac", "refine", "map", "ba")
+
+
+class StageTimer:
+    """Accumulates elapsed milliseconds per stage name."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {s: 0.0 for s in STAGES}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        """Charge the time since the previous lap to `stage`."""
+        now = time.perf_counter()
+        self.ms[stage] += (now - self._t) * 1e3
+        self._t = now
+
+
+@dataclass
+class LocalMap:
+    """What tracking reads of the map, handed over by local mapping each frame: the map-point arrays (MapPoints:
+    pos, desc, angle, octave, ref_distance, covariance(ids); tracking counts n_visible), the ids to search, and the
+    disparity offset (px) the stereo depths are corrected by. `empty`: no keyframe yet, the frame starts the map."""
+
+    points: Any
+    ids: np.ndarray
+    disparity_offset: float = 0.0
+    empty: bool = False
+
+
+@dataclass
+class TrackedFrame:
+    """One tracked frame: pose T_w_c, status ('init', 'ok' or 'lost'), features and stereo depths, the inlier
+    map-point ids and their feature indices, the refinement Hessian (6x6, [rot, trans]) and the stage timer."""
+
+    index: int
+    pose: np.ndarray
+    status: str
+    features: Features
+    depth: StereoDepth
+    inlier_ids: np.ndarray
+    inlier_feat: np.ndarray
+    hessian: np.ndarray | None = None
+    n_matches: int = 0
+    n_inliers: int = 0
+    search: str = ""
+    timer: StageTimer = field(default_factory=StageTimer)
+
+
+def rigid(T: np.ndarray) -> np.ndarray:
+    """T (4, 4) with its rotation projected back onto SO(3): poses re-expressed through a keyframe whose rotation
+    carries rounding would otherwise pass the error on, doubling it at every bundle adjustment."""
+    out = T.copy()
+    out[:3, :3] = project_to_so3(T[:3, :3])
+    return out
+
+
+@dataclass
+class KeyframeCorrection:
+    """A keyframe moved by local mapping from T_w_kf `old` to `new`: poses tracked relative to it follow it."""
+
+    old: np.ndarray
+    new: np.ndarray
+
+    def move(self, T_w_c: np.ndarray) -> np.ndarray:
+        """T_w_c re-expressed through the moved keyframe (relative to it, so corrections do not compound)."""
+        return rigid(self.new @ (se3_inverse(self.old) @ T_w_c))
+
+
+@dataclass
+class MotionUpdate:
+    """What local mapping did to the frame tracking estimated, for the motion model: the frame's final pose T_w_c,
+    the pose the velocity steps to (before a disparity-offset rebase), the bundle adjustment's correction of the
+    previous frame's pose (None: unchanged) and the velocity's translation scale after a rebase (None: 1)."""
+
+    pose: np.ndarray
+    step_pose: np.ndarray
+    previous: KeyframeCorrection | None = None
+    velocity_scale: float | None = None
+
+
+class Tracker:
+    """Tracks each stereo pair against the local map; the constant-velocity model predicts the next pose."""
+
+    def __init__(self, camera: StereoCamera, params: FrontendParams | None = None):
+        self.camera = camera
+        self.params = params or FrontendParams()
+        self.extractor = OrbExtractor(self.params.features)
+        self.scales = self.extractor.scales
+        self.pose = np.eye(4)  # last T_w_c
+        self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
+        self.n_lost = 0
+        self._pool = ThreadPoolExecutor(max_workers=1)
+
+    def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap) -> TrackedFrame:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) against `local_map`."""
+        timer = StageTimer()
+        # The right image is extracted in a worker thread (OpenCV releases the GIL, so both cores work), which then
+        # matches the stereo pair while this thread tracks the map in the left image: tracking and PnP RANSAC need
+        # only left features, the refinement waits for the depths. "orb" times the left extraction, "stereo" the
+        # wait for the worker (right extraction and stereo matching beyond what overlapped).
+        fut_r = self._pool.submit(self.extractor.extract, right)
+        feats = self.extractor.extract(left)
+        timer.lap("orb")
+        fut_depth = self._pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
+        none = np.zeros(0, np.int64)
+        if local_map.empty:
+            depth = fut_depth.result()
+            timer.lap("stereo")
+            return TrackedFrame(index, self.pose.copy(), "init", feats, depth, none, none, timer=timer)
+
+        T_pred = self.pose @ self.velocity
+        # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
+        cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
+        ids, feat_idx, search = self._associate(T_pred, feats, local_map, timer)
+        n_matches = len(ids)
+        est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
+        if est is not None and self.params.tracking.second_pass_radius > 0:
+            est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer)
+        if est is None or est.inliers.sum() < self.params.motion.min_inliers:
+            self.n_lost += 1
+            return TrackedFrame(index, T_pred, "lost", feats, depth, none, none, None, n_matches,
+                                0 if est is None else int(est.inliers.sum()), search, timer)
+        return TrackedFrame(index, est.pose, "ok", feats, depth, ids[est.inliers], feat_idx[est.inliers],
+                            est.hessian, n_matches, int(est.inliers.sum()), search, timer)
+
+    def follow(self, update: MotionUpdate | None) -> None:
+        """Advance the motion model to the frame's pose after local mapping (None: the map's first frame)."""
+        if update is None:
+            return
+        last = self.pose if update.previous is None else update.previous.move(self.pose)
+        self.velocity = se3_inverse(last) @ update.step_pose
+        if update.velocity_scale is not None:
+            self.velocity[:3, 3] *= update.velocity_scale
+        self.pose = update.pose
+
+    # ---------------------------------------------------------------- association
+    def _associate(self, T_pred: np.ndarray, feats: Features, local_map: LocalMap, timer: StageTimer
+                   ) -> tuple[np.ndarray, np.ndarray, str]:
+        """Map-point ids and feature indices matched in the new image, and which search found them."""
+        tp, fp = self.params.tracking, self.params.features
+        pts, local = local_map.points, local_map.ids
+        proj = project_points(pts.pos[local], T_pred, self.camera, pts.ref_distance[local], pts.octave[local],
+                              fp.scale_factor, fp.n_levels)
+        vis = local[proj.in_view]
+        pts.n_visible[vis] += 1
+        uv, octv = proj.uv[proj.in_view], proj.octave[proj.in_view]
+        tree = cKDTree(feats.uv) if len(feats) else None
+        rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.search_radius,
+                                       self.scales, tp, tree)
+        search = "narrow"
+        if len(rows) < tp.min_matches_narrow:
+            rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.wide_radius,
+                                           self.scales, tp, tree, k=32)
+            search = "wide"
+            if len(rows) < tp.min_matches_wide:
+                rows, fi = match_brute_force(pts.desc[local], feats, tp)
+                timer.lap("track")
+                return local[rows], fi, "brute"
+        timer.lap("track")
+        return vis[rows], fi, search
+
+    # ---------------------------------------------------------------- motion
+    def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray) -> tuple[np.ndarray, ...]:
+        """Stereo measurements (M, 3), stereo flags (M,) and pixel sigmas (M,) of features `fi`."""
+        meas = np.column_stack([feats.uv[fi], depth.u_right[fi]])
+        # Far points constrain the rotation only: their disparity (u_right) is not used.
+        stereo = depth.valid[fi] & ~depth.far[fi]
+        sigma = self.params.motion.pixel_sigma * self.scales[feats.octave[fi]]
+        return meas, stereo, sigma
+
+    def _match_stereo(self, feats: Features, fut_right: Future, left: np.ndarray, right: np.ndarray,
+                      disparity_offset: float) -> StereoDepth:
+        """Stereo depths of the left features once the right image's features are ready (worker thread)."""
+        depth = match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
+        return correct_depth(depth, disparity_offset, self.camera, self.params.stereo)
+
+    def _estimate_motion(
+        self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, pts: Any, fut_depth: Future,
+        timer: StageTimer,
+    ) -> tuple[PoseEstimate | None, StereoDepth]:
+        """PnP RANSAC on the matches, then (with the stereo depths, awaited here) the robust stereo refinement;
+        the estimate is None when RANSAC fails."""
+        mp = self.params.motion
+        pos = pts.pos[ids]
+        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp)
+        timer.lap("ransac")
+        depth = fut_depth.result()
+        timer.lap("stereo")
+        if T0 is None or inl.sum() < mp.min_inliers:
+            timer.lap("refine")
+            return None, depth
+        meas, stereo, sigma = self._measurements(feats, depth, fi)
+        est = refine_pose(T0, pos, meas, stereo, sigma, self.params.stereo.disparity_sigma_px, self.camera, mp,
+                          pts.covariance(ids), inl)
+        timer.lap("refine")
+        return est, depth
+
+    def _second_pass(
+        self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
+        local_map: LocalMap, timer: StageTimer,
+    ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
+        """ORB-SLAM's "track local map": with the refined pose, search the local map again in a narrow window
+        (more, and more exact, associations), then refine once more from that pose."""
+        tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
+        pts, local = local_map.points, local_map.ids
+        proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
+                              fp.scale_factor, fp.n_levels)
+        vis = local[proj.in_view]
+        rows, f2 = match_by_projection(proj.uv[proj.in_view], proj.octave[proj.in_view], pts.desc[vis],
+                                       pts.angle[vis], feats, tp.second_pass_radius, self.scales, tp)
+        timer.lap("track")
+        if len(rows) < mp.min_inliers:
+            return est, ids, fi
+        ids2, fi2 = vis[rows], f2
+        meas, stereo, sigma = self._measurements(feats, depth, fi2)
+        est2 = refine_pose(est.pose, pts.pos[ids2], meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
+                           self.camera, mp, pts.covariance(ids2))
+        timer.lap("refine")
+        if est2.inliers.sum() < est.inliers.sum():
+            return est, ids, fi
+        return est2, ids2, fi2
+
+    def close(self) -> None:
+        """Stop the stereo worker thread."""
+        self._pool.shutdown(wait=True)
