@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from vslam.cli.common import add_command, require
+
 EPILOG = """\
 outputs in OUT/:
   calib.yaml          intrinsics K/D of both cameras, R and T (x_right = R x_left + T, metres), rectification
@@ -24,8 +26,8 @@ examples:
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `vslam calibrate` and its options."""
-    p = subparsers.add_parser(
-        "calibrate",
+    p = add_command(
+        subparsers, "calibrate",
         help="calibrate a stereo rig from board image pairs",
         description="Calibrate a stereo camera from pairs of images of a chessboard (or ChArUco board): "
         "per-camera intrinsics, then stereo extrinsics with the intrinsics fixed, then rectification. "
@@ -61,12 +63,9 @@ def main(args: argparse.Namespace) -> int:
     """Run the calibration and print a short summary; VslamError for user errors."""
     from vslam.calibration.boards import Board, parse_board_size
     from vslam.calibration.rig import calibrate_rig
-    from vslam.errors import VslamError
 
-    if args.drop_worst < 0:
-        raise VslamError(f"--drop-worst {args.drop_worst}: must be 0 or more")
-    if args.marker is not None and not args.charuco:
-        raise VslamError("--marker is only for ChArUco boards; add --charuco")
+    require(args.drop_worst >= 0, f"--drop-worst {args.drop_worst}: must be 0 or more")
+    require(args.marker is None or args.charuco, "--marker is only for ChArUco boards; add --charuco")
     cols, rows = parse_board_size(args.board)
     board = Board(cols, rows, args.square, charuco=args.charuco, marker_m=args.marker, dictionary=args.dictionary,
                   legacy_charuco=args.legacy_charuco)

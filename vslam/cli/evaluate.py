@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from vslam.cli.common import add_command, require
+
 FORMATS = ("kitti", "tum", "euroc")
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `vslam eval` and its options."""
-    p = subparsers.add_parser(
-        "eval",
+    p = add_command(
+        subparsers, "eval",
         help="evaluate an estimated trajectory against ground truth (APE, RPE, KITTI metric)",
         description="Evaluate an estimated trajectory against ground truth: APE after alignment, RPE, and the KITTI "
         "odometry metric, with the numbers evo and the KITTI devkit compute. Writes metrics.json, report.md (with PNG "
@@ -59,15 +61,14 @@ def main(args: argparse.Namespace) -> int:
     """Read both files, evaluate, write the results and print a short summary."""
     from pathlib import Path
 
-    from vslam.errors import VslamError
     from vslam.evaluation import evaluate, write_results
     from vslam.evaluation.report import format_summary
     from vslam.trajectory import detect_format, read_trajectory
 
     gt_fmt = args.gt_format or detect_format(args.gt)
     est_fmt = args.est_format or detect_format(args.est)
-    if args.gt_times and gt_fmt != "kitti" or args.est_times and est_fmt != "kitti":
-        raise VslamError("--gt-times/--est-times apply to KITTI-format files only; TUM and EuRoC carry timestamps")
+    require(not (args.gt_times and gt_fmt != "kitti" or args.est_times and est_fmt != "kitti"),
+            "--gt-times/--est-times apply to KITTI-format files only; TUM and EuRoC carry timestamps")
     gt = read_trajectory(args.gt, gt_fmt, timestamps=args.gt_times)
     est = read_trajectory(args.est, est_fmt, timestamps=args.est_times)
     untimed = (gt_fmt == "kitti" and not args.gt_times) or (est_fmt == "kitti" and not args.est_times)

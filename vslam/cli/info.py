@@ -4,21 +4,20 @@ from __future__ import annotations
 
 import argparse
 
-FORMAT_CHOICES = ("kitti_odometry", "kitti_raw", "euroc", "folder")
+from vslam.cli.common import add_command, add_sequence_options
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `vslam info`."""
-    p = subparsers.add_parser(
-        "info",
+    p = add_command(
+        subparsers, "info",
         help="describe a stereo sequence as JSON",
         description="Print one JSON object about the stereo sequence at PATH: format, frames, width, height, "
         "fx, fy, cx, cy (rectified left camera, pixels), baseline_m, has_ground_truth, duration_s "
         "(last minus first timestamp).",
     )
     p.add_argument("path", metavar="PATH", help="sequence folder (KITTI odometry/raw drive, EuRoC, or left/+right/+calib.yaml)")
-    p.add_argument("--format", choices=FORMAT_CHOICES, default=None, help="force the format instead of detecting it")
-    p.add_argument("--gt", metavar="FILE", default=None, help="ground-truth pose file (KITTI, TUM or EuRoC csv)")
+    add_sequence_options(p)
     return p
 
 

@@ -6,11 +6,13 @@ import argparse
 import json
 import sys
 
+from vslam.cli.common import add_command, require
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Register `vslam optimize`."""
-    p = subparsers.add_parser(
-        "optimize",
+    p = add_command(
+        subparsers, "optimize",
         help="optimise a g2o pose graph (own sparse Gauss-Newton, robust kernels, GNC; or GTSAM)",
         description="Optimise a pose graph in g2o format (VERTEX_SE3:QUAT/EDGE_SE3:QUAT, VERTEX_SE2/EDGE_SE2, FIX; "
         "TORO VERTEX2/EDGE2) and write the result as g2o. The first node is fixed unless the file has FIX lines. "
@@ -49,14 +51,13 @@ def main(args: argparse.Namespace) -> int:
     from vslam.backend.kernels import make_kernel
     from vslam.errors import VslamError
 
-    if args.max_iterations < 1:
-        raise VslamError("--max-iterations must be at least 1")
+    require(args.max_iterations >= 1, "--max-iterations must be at least 1")
     try:
         kernel = make_kernel(args.kernel, args.kernel_width)
     except ValueError as exc:
         raise VslamError(str(exc)) from exc
-    if kernel is not None and args.kernel_width is not None and args.kernel_width <= 0:
-        raise VslamError("--kernel-width must be positive (it is in whitened-error units)")
+    require(kernel is None or args.kernel_width is None or args.kernel_width > 0,
+            "--kernel-width must be positive (it is in whitened-error units)")
     graph = read_g2o(args.input)
     if not graph.fixed_ids and graph.num_nodes:
         graph.fix(graph.node_ids[0])

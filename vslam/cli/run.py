@@ -5,14 +5,13 @@ from __future__ import annotations
 import argparse
 
 from vslam.blas_threads import single_threaded_blas
-
-FORMAT_CHOICES = ("kitti_odometry", "kitti_raw", "euroc", "folder")
+from vslam.cli.common import add_command, add_sequence_options, require
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register `vslam run`."""
-    p = subparsers.add_parser(
-        "run",
+    p = add_command(
+        subparsers, "run",
         help="run stereo SLAM (front-end, loop closure, pose graph) on a sequence",
         description="Run the stereo front-end (ORB features, stereo matching, map-point tracking, PnP RANSAC, "
         "robust stereo refinement, keyframes, windowed bundle adjustment) over SEQUENCE, with loop closure on the "
@@ -31,8 +30,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("-o", "--output", metavar="OUT", required=True, help="output folder (created if missing)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="YAML file overriding the defaults (same layout as the config.yaml a run writes)")
-    p.add_argument("--format", choices=FORMAT_CHOICES, default=None, help="force the format instead of detecting it")
-    p.add_argument("--gt", metavar="FILE", default=None, help="ground-truth pose file (KITTI, TUM or EuRoC csv)")
+    add_sequence_options(p)
     p.add_argument("--max-frames", metavar="N", type=int, default=None, help="process only the first N frames")
     p.add_argument("--no-loop", action="store_true", help="disable loop closure (recorded in config.yaml)")
     p.add_argument("--seed", type=int, default=None, help="random seed for RANSAC (default from the config: 0)")
@@ -47,13 +45,11 @@ def main(args: argparse.Namespace) -> int:
     single_threaded_blas()
     from vslam.config import load_config
     from vslam.datasets import open_sequence
-    from vslam.errors import VslamError
     from vslam.pipeline import run_pipeline
 
     overrides: dict = {"run": {}, "frontend": {}}
     if args.max_frames is not None:
-        if args.max_frames < 1:
-            raise VslamError(f"--max-frames {args.max_frames}: give a positive number of frames")
+        require(args.max_frames >= 1, f"--max-frames {args.max_frames}: give a positive number of frames")
         overrides["run"]["max_frames"] = args.max_frames
     if args.no_loop:
         overrides["run"]["loop_closure"] = False
@@ -75,7 +71,7 @@ def main(args: argparse.Namespace) -> int:
     if s.lost_frames:
         print(f"lost frames (constant-velocity pose used): {s.lost_frames}")
     if s.metrics is not None:
-        from vslam.pipeline import ape_rmse
+        from vslam.outputs import ape_rmse
 
         print(f"APE translation RMSE: {ape_rmse(s.metrics):.4f} m (SE(3) aligned), "
               f"{ape_rmse(s.metrics_sim3):.4f} m (Sim(3) aligned)")
