@@ -6,7 +6,7 @@ from __future__ import annotations
 import warnings
 
 import numpy as np
-from test_frontend_local_ba import CAM, window
+from test_mapping_local_ba import CAM, window
 
 from vslam.mapping.bundle_worker import BundleWorker
 from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
