@@ -62,6 +62,11 @@ class StereoOdometry:
         """The disparity offset's self-calibration (DisparityOffset)."""
         return self.mapping.offset
 
+    @property
+    def bundle_worker(self):
+        """The child process solving the windowed BA (BundleWorker; None: solved in this process)."""
+        return self.mapping.bundle_worker
+
     def close(self) -> None:
         """Apply a pending bundle adjustment and stop the worker threads and process."""
         self.tracker.close()
