@@ -25,6 +25,9 @@ class StereoOdometry:
         self.params = params or FrontendParams()
         self.tracker = Tracker(camera, self.params)
         self.mapping = LocalMapping(camera, self.params)
+        # Local mapping's parts that scripts read (each one object for the whole run).
+        self.log, self.points, self.offset = self.mapping.log, self.mapping.points, self.mapping.offset
+        self.bundle_worker = self.mapping.bundle_worker  # the BA's child process (None: solved in this process)
 
     def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
         """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) and update the map."""
@@ -46,26 +49,6 @@ class StereoOdometry:
     def n_lost(self) -> int:
         """Frames reported lost so far."""
         return self.tracker.n_lost
-
-    @property
-    def log(self):
-        """The KeyframeLog (keyframes and odometry edges)."""
-        return self.mapping.log
-
-    @property
-    def points(self):
-        """The MapPoints."""
-        return self.mapping.points
-
-    @property
-    def offset(self):
-        """The disparity offset's self-calibration (DisparityOffset)."""
-        return self.mapping.offset
-
-    @property
-    def bundle_worker(self):
-        """The child process solving the windowed BA (BundleWorker; None: solved in this process)."""
-        return self.mapping.bundle_worker
 
     def close(self) -> None:
         """Apply a pending bundle adjustment and stop the worker threads and process."""
