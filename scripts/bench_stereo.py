@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.frontend import odometry as odometry_module
+from vslam.tracking import tracker as odometry_module  # where tracking calls pnp_ransac and refine_pose
 from vslam.tracking.features import Features, OrbExtractor
-from vslam.mapping.local_mapping import StereoOdometry
+from vslam.odometry import StereoOdometry
 from vslam.params import FeatureParams, FrontendParams, StereoParams
 from vslam.tracking.stereo_matching import match_stereo
 from vslam.geometry.camera import StereoCamera

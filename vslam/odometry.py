@@ -25,7 +25,8 @@ class StereoOdometry:
         self.params = params or FrontendParams()
         self.tracker = Tracker(camera, self.params)
         self.mapping = LocalMapping(camera, self.params)
-        # Local mapping's parts that scripts read (each one object for the whole run).
+        # The parts that scripts read (each one object for the whole run).
+        self.extractor = self.tracker.extractor
         self.log, self.points, self.offset = self.mapping.log, self.mapping.points, self.mapping.offset
         self.bundle_worker = self.mapping.bundle_worker  # the BA's child process (None: solved in this process)
 
