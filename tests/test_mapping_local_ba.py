@@ -140,12 +140,14 @@ def test_whitened_jacobians_match_central_differences():
 
 
 def test_compiled_passes_match_numpy_rows():
-    """whitened_stereo's compiled passes (whitening, residuals, BA and motion-only normal equations) give the sums of
-    the numpy rows (residual_jacobians, whitened_residuals, motion.whitening) they replace in the hot paths."""
+    """The compiled passes (whitened_stereo: whitening, motion-only normal equations; bundle_kernels: BA residuals
+    and normal equations) give the sums of the numpy rows (residual_jacobians, whitened_residuals, motion.whitening)
+    they replace in the hot paths."""
     from vslam.tracking.motion import measurement_covariance, whitening
+    from vslam.mapping.bundle_kernels import bundle_normal_equations, bundle_residuals
     from vslam.tracking.whitened_stereo import (
-        OFFSET, POINT, POSE, RESIDUAL, bundle_normal_equations, bundle_residuals, camera_points, pose_normal_equations,
-        residual_jacobians, stereo_whitening, upper_entries, whitened_residuals,
+        OFFSET, POINT, POSE, RESIDUAL, camera_points, pose_normal_equations, residual_jacobians, stereo_whitening,
+        upper_entries, whitened_residuals,
     )
 
     rng = np.random.default_rng(4)

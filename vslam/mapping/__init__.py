@@ -1,7 +1,7 @@
 """Local mapping: the map and what each tracked frame does to it. Keyframes, map points and the keyframe log
 (`map`), covisibility and the local map (`covisibility`), the keyframe policy, insertion, culling and compaction
-(`keyframes`), the windowed bundle adjustment (`local_ba`; its jobs `bundle_jobs`, solved in a child process by
-`bundle_worker`), the disparity offset as one self-calibration step of local mapping (`disparity_offset`), the
+(`keyframes`), the windowed bundle adjustment (`local_ba`, its compiled kernels `bundle_kernels`; its jobs
+`bundle_jobs`, solved in a child process by `bundle_worker`), the disparity offset as one self-calibration step of local mapping (`disparity_offset`), the
 `LocalMapping` stage (`local_mapping`), and the map a run exports (`keyframe_map`).
 
 May import: tracking/ (its types: Features, StereoDepth, TrackedFrame), geometry/, vslam.params. Never loop/,

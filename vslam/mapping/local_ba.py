@@ -15,7 +15,8 @@ import numba
 import numpy as np
 
 from vslam.tracking.motion import CHI2_MONO, CHI2_STEREO
-from vslam.tracking.whitened_stereo import bundle_normal_equations, bundle_residuals, stereo_whitening
+from vslam.mapping.bundle_kernels import bundle_normal_equations, bundle_residuals
+from vslam.tracking.whitened_stereo import stereo_whitening
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
 
@@ -117,7 +118,7 @@ def solve_bundle(
     K, P, O = len(prob.poses), len(prob.points), len(prob.kf)
     poses, points = prob.poses.copy(), prob.points.copy()
     # Observations sorted by keyframe, those of free keyframes first (memory order of the compiled passes of
-    # whitened_stereo.bundle_residuals / bundle_normal_equations); per-observation quantities are stored one
+    # bundle_kernels.bundle_residuals / bundle_normal_equations); per-observation quantities are stored one
     # contiguous row per component (3, O), (6, O).
     key = prob.fixed[prob.kf] * K + prob.kf
     order = np.argsort(key, kind="stable")
