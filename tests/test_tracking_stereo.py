@@ -8,7 +8,7 @@ import numpy as np
 from conftest import data_path
 from vslam.tracking.features import OrbExtractor
 from vslam.params import FeatureParams, StereoParams
-from vslam.tracking.stereo_matching import match_stereo, subpixel_right_column
+from vslam.tracking.stereo_matching import _zero_mean_sad, match_stereo, subpixel_right_column
 from vslam.geometry.camera import StereoCamera
 
 CAM = StereoCamera(700.0, 700.0, 320.0, 240.0, 0.5, 640, 480)
@@ -40,6 +40,37 @@ def test_subpixel_disparity_of_a_known_shift():
         err = (ul0 - ur)[ok] - d
         assert abs(np.median(err)) < 0.05
         assert np.sqrt(np.mean(err**2)) < 0.15
+
+
+def _zero_mean_sad_numpy(left_img, right_img, v, ul, ur, w, L):
+    """The numpy formulation the numba kernel replaced (float32, patch means from cumulated column sums)."""
+    dy = np.arange(-w, w + 1)
+    rows = (v[:, None] + dy)[:, :, None]
+    left = left_img[rows, (ul[:, None] + dy)[:, None, :]].astype(np.float32)
+    strip = right_img[rows, (ur[:, None] + np.arange(-w - L, w + L + 1))[:, None, :]].astype(np.float32)
+    left -= left.mean(axis=(1, 2), keepdims=True)
+    n, size, n_off = len(v), 2 * w + 1, 2 * L + 1
+    cols = np.zeros((n, strip.shape[2] + 1), np.float32)
+    np.cumsum(strip.sum(axis=1), axis=1, out=cols[:, 1:])
+    means = (cols[:, size:] - cols[:, :-size]) / (size * size)
+    sad = np.empty((n, n_off), np.float32)
+    for o in range(n_off):
+        sad[:, o] = np.abs(strip[:, :, o : o + size] - left - means[:, o, None, None]).reshape(n, -1).sum(axis=1)
+    return sad
+
+
+def test_zero_mean_sad_kernel_equals_numpy_to_the_bit():
+    rng = np.random.default_rng(1)
+    left = _texture(2)
+    right = np.clip(_shifted(left, 9.3).astype(np.int16) + rng.integers(-6, 7, left.shape), 0, 255).astype(np.uint8)
+    for w, L in ((5, 4), (3, 2), (1, 1)):
+        n = 400
+        v = rng.integers(w, 480 - w, n)
+        ul = rng.integers(w + L + 40, 640 - w - L, n)
+        ur = ul - rng.integers(0, 40, n)
+        got = _zero_mean_sad(left, right, v, ul, ur, w, L)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, _zero_mean_sad_numpy(left, right, v, ul, ur, w, L))
 
 
 def test_match_stereo_on_synthetic_plane():

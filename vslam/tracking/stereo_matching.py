@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from vslam.tracking.features import Features, hamming_pairs
@@ -90,6 +91,94 @@ def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray)
     return keep
 
 
+@numba.njit(numba.float32(numba.float32[::1], numba.int64), cache=True)
+def _pairwise_sum_f32(buf: np.ndarray, n: int) -> np.float32:
+    """Sum of buf[:n] (n <= 128, float32, grey levels) in numpy's pairwise order: eight strided accumulators
+    combined pairwise, then the remaining terms in order; so the result equals ndarray.sum bit for bit."""
+    if n < 8:
+        res = np.float32(0.0)
+        for i in range(n):
+            res += buf[i]
+        return res
+    r0, r1, r2, r3 = buf[0], buf[1], buf[2], buf[3]
+    r4, r5, r6, r7 = buf[4], buf[5], buf[6], buf[7]
+    i = 8
+    end = n - n % 8
+    while i < end:
+        r0 += buf[i]
+        r1 += buf[i + 1]
+        r2 += buf[i + 2]
+        r3 += buf[i + 3]
+        r4 += buf[i + 4]
+        r5 += buf[i + 5]
+        r6 += buf[i + 6]
+        r7 += buf[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += buf[i]
+        i += 1
+    return res
+
+
+@numba.njit(
+    numba.float32[:, ::1](
+        numba.uint8[:, :], numba.uint8[:, :], numba.int64[::1], numba.int64[::1], numba.int64[::1],
+        numba.int64, numba.int64,
+    ),
+    cache=True,
+)
+def _zero_mean_sad(
+    left_img: np.ndarray, right_img: np.ndarray, v: np.ndarray, ul: np.ndarray, ur: np.ndarray, w: int, L: int
+) -> np.ndarray:
+    """Zero-mean SAD (N, 2L+1) float32, grey levels, of the (2w+1)^2 left patch at integer pixel (ul, v) against
+    the right patches centred at ur - L .. ur + L (all inside both images)."""
+    # float32 throughout, every operation in the order of the numpy formulation it replaced (patch means from
+    # cumulated column sums, pairwise sums of 121 terms), so the SADs are the same to the bit.
+    n = v.shape[0]
+    size = 2 * w + 1
+    npix = size * size
+    area = np.float32(npix)
+    n_off = 2 * L + 1
+    sw = size + 2 * L
+    sad = np.empty((n, n_off), np.float32)
+    patch = np.empty((size, size), np.float32)
+    strip = np.empty((size, sw), np.float32)
+    buf = np.empty(npix, np.float32)
+    cols = np.empty(sw + 1, np.float32)
+    for i in range(n):
+        r0 = v[i] - w
+        s = np.float32(0.0)
+        for a in range(size):
+            for b in range(size):
+                x = np.float32(left_img[r0 + a, ul[i] - w + b])
+                patch[a, b] = x
+                s += x
+        m = s / area
+        for a in range(size):
+            for b in range(size):
+                patch[a, b] -= m
+        c0 = ur[i] - L - w
+        for a in range(size):
+            for c in range(sw):
+                strip[a, c] = np.float32(right_img[r0 + a, c0 + c])
+        cols[0] = np.float32(0.0)
+        for c in range(sw):
+            cs = strip[0, c]
+            for a in range(1, size):
+                cs += strip[a, c]
+            cols[c + 1] = cols[c] + cs
+        for o in range(n_off):
+            mr = (cols[o + size] - cols[o]) / area
+            k = 0
+            for a in range(size):
+                for b in range(size):
+                    buf[k] = abs((strip[a, o + b] - patch[a, b]) - mr)
+                    k += 1
+            sad[i, o] = _pairwise_sum_f32(buf, npix)
+    return sad
+
+
 def subpixel_right_column(
     left_img: np.ndarray, right_img: np.ndarray, u_left: np.ndarray, v: np.ndarray, u_right: np.ndarray,
     half_window: int, search: int,
@@ -109,25 +198,8 @@ def subpixel_right_column(
     idx = np.flatnonzero(inside)
     if len(idx) == 0:
         return refined, ul0.astype(np.float64), ok
-    dy = np.arange(-w, w + 1)
-    rows = (v0[idx, None] + dy)[:, :, None]
-    left = left_img[rows, (ul0[idx, None] + dy)[:, None, :]].astype(np.float32)
-    strip = right_img[rows, (ur0[idx, None] + np.arange(-w - L, w + L + 1))[:, None, :]].astype(np.float32)
-    left -= left.mean(axis=(1, 2), keepdims=True)
     n_off = 2 * L + 1
-    n = len(idx)
-    sad = np.empty((n, n_off), np.float32)
-    size = 2 * w + 1
-    # Mean of every candidate patch from cumulated column sums of the strip; then one reused buffer per offset.
-    cols = np.zeros((n, strip.shape[2] + 1), np.float32)
-    np.cumsum(strip.sum(axis=1), axis=1, out=cols[:, 1:])
-    means = (cols[:, size:] - cols[:, :-size]) / (size * size)
-    tmp = np.empty((n, size, size), np.float32)
-    for o in range(n_off):  # loop over offsets (9), not over features
-        np.subtract(strip[:, :, o : o + size], left, out=tmp)
-        tmp -= means[:, o, None, None]
-        np.abs(tmp, out=tmp)
-        sad[:, o] = tmp.reshape(n, -1).sum(axis=1)
+    sad = _zero_mean_sad(left_img, right_img, v0[idx], ul0[idx], ur0[idx], w, L)
     j = np.argmin(sad, axis=1)
     interior = (j > 0) & (j < n_off - 1)
     jc = np.clip(j, 1, n_off - 2)
