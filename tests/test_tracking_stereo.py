@@ -8,7 +8,10 @@ import numpy as np
 from conftest import data_path
 from vslam.tracking.features import OrbExtractor
 from vslam.params import FeatureParams, StereoParams
-from vslam.tracking.stereo_matching import _zero_mean_sad, match_stereo, subpixel_right_column
+from vslam.tracking.features import hamming_pairs
+from vslam.tracking.stereo_matching import (
+    _zero_mean_sad, band_best_two, band_pairs, best_two_sparse, match_stereo, subpixel_right_column,
+)
 from vslam.geometry.camera import StereoCamera
 
 CAM = StereoCamera(700.0, 700.0, 320.0, 240.0, 0.5, 640, 480)
@@ -71,6 +74,27 @@ def test_zero_mean_sad_kernel_equals_numpy_to_the_bit():
         got = _zero_mean_sad(left, right, v, ul, ur, w, L)
         assert got.dtype == np.float32
         np.testing.assert_array_equal(got, _zero_mean_sad_numpy(left, right, v, ul, ur, w, L))
+
+
+def test_band_best_two_equals_the_numpy_passes():
+    left = _texture(7)
+    right = _shifted(left, 15.4)
+    ex = OrbExtractor(FeatureParams(n_features=1500))
+    fl, fr = ex.extract(left), ex.extract(right)
+    # Duplicated right features give equal distances: ties must go to the first in row order, as the sort did.
+    fr = type(fr)(*(np.concatenate([a, a]) for a in (fr.uv, fr.octave, fr.angle, fr.response, fr.desc)))
+    p = StereoParams()
+    for tol, max_d, gap in ((p.row_tolerance, 60.0, p.max_octave_gap), (4.0, 25.0, 0), (1.0, 200.0, 2)):
+        half = tol * ex.scales[fl.octave]
+        qi, ti = band_pairs(fl.uv[:, 1], half, fr.uv[:, 1])
+        d = fl.uv[qi, 0] - fr.uv[ti, 0]
+        ok = (d >= 0.0) & (d <= max_d) & (np.abs(fr.octave[ti] - fl.octave[qi]) <= gap)
+        qi, ti = qi[ok], ti[ok]
+        want = best_two_sparse(qi, ti, hamming_pairs(fl.desc, qi, fr.desc, ti), len(fl))
+        got = band_best_two(fl, fr, half, max_d, gap)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(g, w)
+        assert (got[0] >= 0).sum() > 100
 
 
 def test_match_stereo_on_synthetic_plane():

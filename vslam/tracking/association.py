@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from vslam.tracking.features import Features
 from vslam.params import TrackingParams
-from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, unique_train
+from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, _popcount64, unique_train
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
@@ -60,15 +60,6 @@ def orientation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int, 
     # As in ORB-SLAM: a secondary bin must hold at least a tenth of the main bin to count.
     top = top[counts[top] >= 0.1 * counts[top[0]]]
     return np.isin(b, top)
-
-
-@numba.njit(cache=True)
-def _popcount64(x: np.uint64) -> np.int64:
-    """Set bits of a 64-bit word (SWAR)."""
-    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
-    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
-    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
-    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
 
 
 @numba.njit(cache=True)

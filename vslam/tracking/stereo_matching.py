@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from vslam.tracking.features import Features, hamming_pairs
+from vslam.tracking.features import Features
 from vslam.params import StereoParams
 from vslam.geometry.camera import StereoCamera
 
@@ -79,6 +79,73 @@ def best_two(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     masked = dist.copy()
     masked[rows, j] = NO_MATCH_DISTANCE
     return j, best, masked.min(axis=1, initial=NO_MATCH_DISTANCE)
+
+
+@numba.njit(numba.int64(numba.uint64), cache=True)
+def _popcount64(x: np.uint64) -> np.int64:
+    """Set bits of a 64-bit word (SWAR)."""
+    x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
+    x = (x & np.uint64(0x3333333333333333)) + ((x >> np.uint64(2)) & np.uint64(0x3333333333333333))
+    x = (x + (x >> np.uint64(4))) & np.uint64(0x0F0F0F0F0F0F0F0F)
+    return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
+
+
+@numba.njit(
+    numba.types.UniTuple(numba.int64[::1], 3)(
+        numba.int64[::1], numba.int64[::1], numba.int64[::1], numba.float64[::1], numba.int64[::1],
+        numba.uint64[:, ::1], numba.float64[::1], numba.int64[::1], numba.uint64[:, ::1], numba.float64,
+        numba.int64, numba.int64,
+    ),
+    cache=True,
+)
+def _band_best_two(
+    order: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_q: np.ndarray, oct_q: np.ndarray, desc_q: np.ndarray,
+    u_t: np.ndarray, oct_t: np.ndarray, desc_t: np.ndarray, max_d: float, max_gap: int, no_match: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per query feature: among the train features order[lo:hi] (its row band, rows ascending) with disparity
+    u_q - u_t in [0, max_d] px and octaves within max_gap, the one with the smallest Hamming distance of the
+    descriptor words (., 4) uint64 (the first on ties; -1 if none), that distance and the second smallest
+    (no_match when missing): band_pairs, the filters, hamming_pairs and best_two_sparse in one pass."""
+    n = lo.shape[0]
+    best_t = np.full(n, -1, np.int64)
+    best = np.full(n, no_match, np.int64)
+    second = np.full(n, no_match, np.int64)
+    for i in range(n):
+        b, s2, bt = no_match, no_match, -1
+        for j in range(lo[i], hi[i]):
+            t = order[j]
+            d = u_q[i] - u_t[t]
+            if not (d >= 0.0 and d <= max_d) or abs(oct_t[t] - oct_q[i]) > max_gap:
+                continue
+            h = (_popcount64(desc_q[i, 0] ^ desc_t[t, 0]) + _popcount64(desc_q[i, 1] ^ desc_t[t, 1])
+                 + _popcount64(desc_q[i, 2] ^ desc_t[t, 2]) + _popcount64(desc_q[i, 3] ^ desc_t[t, 3]))
+            if h < b:
+                s2 = b
+                b, bt = h, t
+            elif h < s2:
+                s2 = h
+        best_t[i], best[i], second[i] = bt, b, s2
+    return best_t, best, second
+
+
+def band_best_two(
+    left: Features, right: Features, half_band: np.ndarray, max_d: float, max_octave_gap: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per left feature (N,): the right feature within +-half_band rows (N,) px, disparity 0..max_d px and
+    max_octave_gap octaves with the smallest Hamming distance (-1 if none), that distance and the second smallest
+    (NO_MATCH_DISTANCE when missing); equal to band_pairs + hamming_pairs + best_two_sparse."""
+    v_t = right.uv[:, 1]
+    order = np.argsort(v_t, kind="stable")
+    v_sorted = v_t[order]
+    v_q = left.uv[:, 1]
+    lo = np.searchsorted(v_sorted, v_q - half_band, side="left").astype(np.int64)
+    hi = np.searchsorted(v_sorted, v_q + half_band, side="right").astype(np.int64)
+    return _band_best_two(
+        order.astype(np.int64), lo, hi, np.ascontiguousarray(left.uv[:, 0]), left.octave.astype(np.int64),
+        np.ascontiguousarray(left.desc).view(np.uint64), np.ascontiguousarray(right.uv[:, 0]),
+        right.octave.astype(np.int64), np.ascontiguousarray(right.desc).view(np.uint64), float(max_d),
+        int(max_octave_gap), NO_MATCH_DISTANCE,
+    )
 
 
 def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray) -> np.ndarray:
@@ -228,11 +295,9 @@ def match_stereo(
     if n == 0 or len(right) == 0:
         return depth_from_disparity(u_right, disparity, camera, params)
     max_d = params.max_disparity_px or camera.bf / params.min_depth
-    qi, ti = band_pairs(left.uv[:, 1], params.row_tolerance * scales[left.octave], right.uv[:, 1])
-    d = left.uv[qi, 0] - right.uv[ti, 0]
-    ok = (d >= 0.0) & (d <= max_d) & (np.abs(right.octave[ti] - left.octave[qi]) <= params.max_octave_gap)
-    qi, ti = qi[ok], ti[ok]
-    best_t, best, second = best_two_sparse(qi, ti, hamming_pairs(left.desc, qi, right.desc, ti), n)
+    best_t, best, second = band_best_two(
+        left, right, params.row_tolerance * scales[left.octave], max_d, params.max_octave_gap
+    )
     q = np.flatnonzero((best_t >= 0) & (best <= params.max_hamming) & (best < params.ratio * second))
     t = best_t[q]
     keep = unique_train(q, t, best[q])
