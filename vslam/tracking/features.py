@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from vslam.params import FeatureParams
@@ -64,27 +65,51 @@ def bucket_select(
     n_rows = max(1, int(np.ceil(height / cell)))
     cx = np.clip((uv[:, 0] // cell).astype(np.int64), 0, n_cols - 1)
     cy = np.clip((uv[:, 1] // cell).astype(np.int64), 0, n_rows - 1)
-    cell_id = cy * n_cols + cx
-    # Sort by cell, then by decreasing response; rank = position inside the cell.
-    # (two stable argsorts: the same order as np.lexsort((-response, cell_id)), several times faster)
+    # Strongest first, ties by index (a stable sort); the rank inside a cell is then the running count per cell.
     order = np.argsort(-response, kind="stable")
-    order = order[np.argsort(cell_id[order], kind="stable")]
-    sorted_cells = cell_id[order]
-    first = np.searchsorted(sorted_cells, sorted_cells, side="left")
-    rank = np.empty(len(uv), np.int64)
-    rank[order] = np.arange(len(uv)) - first
-    n_occupied = len(np.unique(cell_id))
-    budget = max(1, n // n_occupied)
-    chosen = rank < budget
-    n_chosen = int(chosen.sum())
-    if n_chosen < n:
-        rest = np.flatnonzero(~chosen & (response >= strong))
-        extra = rest[np.argsort(-response[rest], kind="stable")[: n - n_chosen]]
-        chosen[extra] = True
-    idx = np.flatnonzero(chosen)
+    idx = _bucket_select_kernel(order, cy * n_cols + cx, n_cols * n_rows, np.ascontiguousarray(response, np.float64),
+                                int(n), float(strong))
     if len(idx) > n:
-        idx = idx[np.argsort(-response[idx], kind="stable")[:n]]
-    return np.sort(idx)
+        idx = np.sort(idx[np.argsort(-response[idx], kind="stable")[:n]])
+    return idx
+
+
+@numba.njit(
+    numba.int64[::1](numba.int64[::1], numba.int64[::1], numba.int64, numba.float64[::1], numba.int64, numba.float64),
+    cache=True,
+)
+def _bucket_select_kernel(
+    order: np.ndarray, cell_id: np.ndarray, n_cells: int, response: np.ndarray, n: int, strong: float
+) -> np.ndarray:
+    """Sorted indices chosen by bucket_select from the strongest-first order (N,), cell ids (N,) and responses
+    (N,): up to n // (occupied cells) per cell, then the strongest others with response >= strong up to n."""
+    m = order.shape[0]
+    count = np.zeros(n_cells, np.int64)
+    for i in range(m):
+        count[cell_id[i]] += 1
+    n_occupied = 0
+    for c in range(n_cells):
+        if count[c] > 0:
+            n_occupied += 1
+    budget = max(1, n // n_occupied)
+    count[:] = 0
+    chosen = np.zeros(m, np.bool_)
+    n_chosen = 0
+    for i in range(m):
+        k = order[i]
+        c = cell_id[k]
+        if count[c] < budget:
+            count[c] += 1
+            chosen[k] = True
+            n_chosen += 1
+    i = 0
+    while n_chosen < n and i < m:
+        k = order[i]
+        if not chosen[k] and response[k] >= strong:
+            chosen[k] = True
+            n_chosen += 1
+        i += 1
+    return np.flatnonzero(chosen)
 
 
 def pyramid_scales(params: FeatureParams) -> np.ndarray:
