@@ -163,3 +163,28 @@ def test_candidates_best_two_matches_numpy_reference():
     np.testing.assert_array_equal(s, second)
     np.testing.assert_array_equal(bf[has], c0[np.arange(q), j][has])
     np.testing.assert_array_equal(bf[~has], -1)
+
+
+def test_grid_nearest_equals_the_kd_tree_where_unambiguous():
+    from scipy.spatial import cKDTree
+
+    from vslam.tracking.association import _grid_nearest
+
+    rng = np.random.default_rng(4)
+    # Integer pixels (level-0 keypoints) and fractional ones: equal Chebyshev distances are common.
+    feat = np.vstack([rng.integers(0, 400, (600, 2)).astype(float), rng.uniform(0, 400, (600, 2))])
+    q = np.vstack([rng.integers(-20, 420, (300, 2)).astype(float), rng.uniform(-20, 420, (300, 2))])
+    tree = cKDTree(feat)
+    for bound, k in ((6.0, 4), (12.0, 12), (30.0, 32)):
+        b = np.full(len(q), bound)
+        for cell in (8.0, 32.0):
+            dist, cand, amb = _grid_nearest(q, b, feat, k, cell)
+            d_t, c_t = tree.query(q, k=k, distance_upper_bound=bound, p=np.inf)
+            for i in range(len(q)):
+                if amb[i]:
+                    assert np.isfinite(d_t[i, -1]) and d_t[i, -1] == dist[i, -1]
+                    continue
+                # the same (index, distance) set; order by distance (ties by index here, the tree's own there)
+                assert set(zip(cand[i].tolist(), dist[i].tolist())) == set(zip(c_t[i].tolist(), d_t[i].tolist()))
+                assert np.all(np.diff(dist[i][np.isfinite(dist[i])]) >= 0)
+            assert (~amb).sum() > 0.5 * len(q)

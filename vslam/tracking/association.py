@@ -16,6 +16,9 @@ from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
 
+_GRID_CELL_PX = 8.0  # cell of the projection search grid (8-32 px measured: 8 fastest, by 15 %)
+
+
 @dataclass
 class Projection:
     """Map points seen from a pose: which of the given ids are in view (mask), their pixels (M, 2), camera-frame
@@ -94,6 +97,87 @@ def _candidates_best_two(
     return best_f, best, second
 
 
+@numba.njit(
+    numba.types.Tuple((numba.float64[:, ::1], numba.int64[:, ::1], numba.bool_[::1]))(
+        numba.float64[:, :], numba.float64[::1], numba.float64[:, :], numba.int64, numba.float64,
+    ),
+    cache=True,
+)
+def _grid_nearest(
+    uv_q: np.ndarray, bound: np.ndarray, feat_uv: np.ndarray, k: int, cell: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per query pixel (Q, 2): the k features (N, 2) px nearest in Chebyshev distance below its bound (Q,) px,
+    nearest first (ties by index), as cKDTree.query(p=inf, distance_upper_bound) returns them (distances (Q, k),
+    inf and index N when missing), from a grid of `cell` px; and a mask of the queries whose k-th and (k+1)-th
+    nearest are equally far (cKDTree keeps one of them by its own order: ask it for those)."""
+    nq = uv_q.shape[0]
+    n = feat_uv.shape[0]
+    dist = np.full((nq, k), np.inf)
+    cand = np.full((nq, k), n, np.int64)
+    ambiguous = np.zeros(nq, np.bool_)
+    if n == 0:
+        return dist, cand, ambiguous
+    x0, y0 = feat_uv[0, 0], feat_uv[0, 1]
+    x1, y1 = x0, y0
+    for f in range(n):
+        x0 = min(x0, feat_uv[f, 0])
+        x1 = max(x1, feat_uv[f, 0])
+        y0 = min(y0, feat_uv[f, 1])
+        y1 = max(y1, feat_uv[f, 1])
+    nx = int((x1 - x0) / cell) + 1
+    ny = int((y1 - y0) / cell) + 1
+    cid = np.empty(n, np.int64)
+    start = np.zeros(nx * ny + 1, np.int64)
+    for f in range(n):
+        cid[f] = min(int((feat_uv[f, 1] - y0) / cell), ny - 1) * nx + min(int((feat_uv[f, 0] - x0) / cell), nx - 1)
+        start[cid[f] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    # Features in row-major cell order (ascending index inside a cell), so a row of cells is one contiguous range.
+    fill = start[:-1].copy()
+    fu, fv, fidx = np.empty(n), np.empty(n), np.empty(n, np.int64)
+    for f in range(n):
+        j = fill[cid[f]]
+        fu[j], fv[j], fidx[j] = feat_uv[f, 0], feat_uv[f, 1], f
+        fill[cid[f]] += 1
+    kk = k + 1  # one more than asked, to see a tie at the k-th place
+    bd = np.empty(kk)
+    bc = np.empty(kk, np.int64)
+    for i in range(nq):
+        u, v, b = uv_q[i, 0], uv_q[i, 1], bound[i]
+        if not (u == u and v == v):
+            continue
+        lo_x = max(int(np.floor((u - b - x0) / cell)), 0)
+        hi_x = min(int(np.floor((u + b - x0) / cell)), nx - 1)
+        lo_y = max(int(np.floor((v - b - y0) / cell)), 0)
+        hi_y = min(int(np.floor((v + b - y0) / cell)), ny - 1)
+        if lo_x > hi_x:
+            continue
+        m = 0
+        for cy in range(lo_y, hi_y + 1):
+            for j in range(start[cy * nx + lo_x], start[cy * nx + hi_x + 1]):
+                d = max(abs(fu[j] - u), abs(fv[j] - v))
+                if not d < b:
+                    continue
+                f = fidx[j]
+                if m == kk and (d > bd[kk - 1] or (d == bd[kk - 1] and f > bc[kk - 1])):
+                    continue
+                p = m if m < kk else kk - 1
+                while p > 0 and (bd[p - 1] > d or (bd[p - 1] == d and bc[p - 1] > f)):
+                    bd[p] = bd[p - 1]
+                    bc[p] = bc[p - 1]
+                    p -= 1
+                bd[p] = d
+                bc[p] = f
+                if m < kk:
+                    m += 1
+        for p in range(min(m, k)):
+            dist[i, p] = bd[p]
+            cand[i, p] = bc[p]
+        ambiguous[i] = m == kk and bd[k] == bd[k - 1]
+    return dist, cand, ambiguous
+
+
 def match_by_projection(
     uv_pred: np.ndarray, octave_pred: np.ndarray, desc: np.ndarray, angle: np.ndarray, features: Features,
     radius: float, scales: np.ndarray, params: TrackingParams, tree: cKDTree | None = None, k: int = 12,
@@ -103,18 +187,22 @@ def match_by_projection(
     consistency (+-1), one point per feature, and orientation consistency."""
     if len(uv_pred) == 0 or len(features) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    tree = tree or cKDTree(features.uv)
     r = radius * scales[octave_pred]
     k = min(k, len(features))
-    dist_px = np.empty((len(uv_pred), k))
-    cand = np.empty((len(uv_pred), k), np.int64)
-    # One query per predicted octave with that octave's radius as the bound: most points are at low octaves, and
-    # a bound of the largest radius (x1.2^7) makes the tree search several times slower for the same result.
-    for o in np.unique(octave_pred):
-        sel = np.flatnonzero(octave_pred == o)
-        d_o, c_o = tree.query(uv_pred[sel], k=k, distance_upper_bound=float(radius * scales[o]), p=np.inf)
-        dist_px[sel] = np.asarray(d_o).reshape(len(sel), k)
-        cand[sel] = np.asarray(c_o).reshape(len(sel), k)
+    # The k nearest features below each point's radius, from a grid (about a third of the k-d tree's time); where
+    # the k-th place is a tie, the k-d tree decides which one is kept, so the candidates are the tree's exactly.
+    dist_px, cand, ambiguous = _grid_nearest(
+        np.ascontiguousarray(uv_pred, np.float64), np.ascontiguousarray(r, np.float64),
+        np.ascontiguousarray(features.uv, np.float64), k, _GRID_CELL_PX,
+    )
+    if ambiguous.any():
+        tree = tree or cKDTree(features.uv)
+        amb = np.flatnonzero(ambiguous)
+        for o in np.unique(octave_pred[amb]):
+            sel = amb[octave_pred[amb] == o]
+            d_o, c_o = tree.query(uv_pred[sel], k=k, distance_upper_bound=float(radius * scales[o]), p=np.inf)
+            dist_px[sel] = np.asarray(d_o).reshape(len(sel), k)
+            cand[sel] = np.asarray(c_o).reshape(len(sel), k)
     # Octave check, Hamming distances and the best two per point in one compiled pass over the candidates.
     best_f, best, second = _candidates_best_two(
         cand, dist_px, r, np.ascontiguousarray(octave_pred, dtype=np.int64), np.ascontiguousarray(desc).view(np.uint64),
