@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from operator import attrgetter
 
 import cv2
 import numba
@@ -117,6 +118,9 @@ def pyramid_scales(params: FeatureParams) -> np.ndarray:
     return params.scale_factor ** np.arange(params.n_levels)
 
 
+_RESPONSE, _OCTAVE, _ANGLE = attrgetter("response"), attrgetter("octave"), attrgetter("angle")
+
+
 class OrbExtractor:
     """ORB (OpenCV) on an image pyramid with FAST-score ranking and grid bucketing."""
 
@@ -144,15 +148,15 @@ class OrbExtractor:
         h, w = image.shape[:2]
         p = self.params
         # Positions come out in one C++ call; the other attributes need one pass over the cv2.KeyPoint objects
-        # per attribute (generator into np.fromiter: no intermediate tuples).
+        # per attribute (map(attrgetter) into np.fromiter: no intermediate tuples, a quarter faster than a generator).
         uv = cv2.KeyPoint_convert(kps).astype(np.float64)
-        response = np.fromiter((k.response for k in kps), np.float64, len(kps))
+        response = np.fromiter(map(_RESPONSE, kps), np.float64, len(kps))
         idx = bucket_select(uv, response, w, h, p.cell_size, p.n_features, p.fast_threshold)
-        kept, desc = self._orb.compute(image, [kps[i] for i in idx])
+        kept, desc = self._orb.compute(image, [kps[i] for i in idx.tolist()])
         if not kept or desc is None:
             return Features.empty()
         n = len(kept)
-        octave = np.fromiter((k.octave for k in kept), np.int32, n)
+        octave = np.fromiter(map(_OCTAVE, kept), np.int32, n)
         # OpenCV scales a level-L position by s^L only; the level image is a linear resize (pixel centres at
         # integers: x_0 = (x_L + 0.5) s^L - 0.5), so the level-0 position is x_L s^L + (s^L - 1) / 2. Without this,
         # coarse-octave keypoints sit up to 1.3 px (level 7) off towards the origin, in u and v.
@@ -160,7 +164,7 @@ class OrbExtractor:
         return Features(
             uv=uv,
             octave=octave,
-            angle=np.fromiter((k.angle for k in kept), np.float64, n),
-            response=np.fromiter((k.response for k in kept), np.float64, n),
+            angle=np.fromiter(map(_ANGLE, kept), np.float64, n),
+            response=np.fromiter(map(_RESPONSE, kept), np.float64, n),
             desc=np.ascontiguousarray(desc),
         )
