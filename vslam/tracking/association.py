@@ -191,6 +191,8 @@ def match_by_projection(
     k = min(k, len(features))
     # The k nearest features below each point's radius, from a grid (about a third of the k-d tree's time); where
     # the k-th place is a tie, the k-d tree decides which one is kept, so the candidates are the tree's exactly.
+    # Their order differs from the tree's only among equal pixel distances, which decides the match only between
+    # equal Hamming distances: then best == second and the ratio test (ratio < 1) rejects the point either way.
     dist_px, cand, ambiguous = _grid_nearest(
         np.ascontiguousarray(uv_pred, np.float64), np.ascontiguousarray(r, np.float64),
         np.ascontiguousarray(features.uv, np.float64), k, _GRID_CELL_PX,
