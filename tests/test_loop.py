@@ -11,8 +11,10 @@ from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.hamming import pairwise_hamming
-from vslam.loop.two_view_ba import residuals_and_jacobians, two_view_bundle_adjustment
-from vslam.loop.verification import KeyframeFeatures, match_descriptors, pnp_ransac_iterations, verify_relative_pose
+from vslam.loop.verification import (
+    KeyframeFeatures, match_descriptors, pnp_ransac_iterations, two_view_problem, verify_relative_pose,
+)
+from vslam.mapping.local_ba import observation_chi2, pose_information, solve_bundle
 
 CAM = StereoCamera(fx=718.856, fy=718.856, cx=607.1928, cy=185.2157, baseline=0.53716, width=1241, height=376)
 
@@ -134,45 +136,58 @@ def test_pnp_ransac_iterations_find_an_acceptable_pose_with_999_confidence():
     assert pnp_ransac_iterations(1000, 40, 300) == 300  # the cap
 
 
-def test_two_view_jacobians_match_numeric():
-    rng = np.random.default_rng(3)
-    T = se3_exp(np.r_[rng.normal(scale=0.1, size=3), rng.normal(scale=1.0, size=3)])
-    Y = np.c_[rng.uniform(-5, 5, (20, 2)), rng.uniform(8, 30, 20)]
-    m_i, m_j = rng.uniform(0, 500, (20, 3)), rng.uniform(0, 500, (20, 3))
-    has_i, has_j = rng.random(20) < 0.7, rng.random(20) < 0.7
-    args = (m_i, has_i, m_j, has_j, CAM.K, CAM.baseline)
-    r_i, r_j, Ji_Y, Jj_d, Jj_Y, _ = residuals_and_jacobians(T, Y, *args)
-    h = 1e-6
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = h
-        rp = residuals_and_jacobians(T @ se3_exp(d), Y, *args)[1]
-        rm = residuals_and_jacobians(T @ se3_exp(-d), Y, *args)[1]
-        np.testing.assert_allclose(Jj_d[:, :, k], (rp - rm) / (2 * h), rtol=1e-5, atol=1e-4)
-    for k in range(3):
-        d = np.zeros(3)
-        d[k] = h
-        pp, pm = residuals_and_jacobians(T, Y + d, *args), residuals_and_jacobians(T, Y - d, *args)
-        np.testing.assert_allclose(Ji_Y[:, :, k], (pp[0] - pm[0]) / (2 * h), rtol=1e-5, atol=1e-4)
-        np.testing.assert_allclose(Jj_Y[:, :, k], (pp[1] - pm[1]) / (2 * h), rtol=1e-5, atol=1e-4)
-    assert np.all(r_i[~has_i, 2] == 0) and np.all(r_j[~has_j, 2] == 0)  # no depth: no u_right residual
+def _two_view_scene(rng, n: int, depth_fraction: float = 0.6):
+    """Exact stereo measurements of n points (candidate frame) from the candidate (identity) and a query at T_true,
+    each keyframe with depth for about depth_fraction of them (every point with depth in at least one)."""
+    T_true = se3_exp(np.r_[0.05, -0.1, 0.02, 0.8, -0.2, 3.0])
+    Y_true = np.c_[rng.uniform(-10, 10, (n, 2)), rng.uniform(5, 60, n)]
+    m_i = CAM.project_stereo(Y_true)
+    m_j = CAM.project_stereo((Y_true - T_true[:3, 3]) @ T_true[:3, :3])
+    has_i, has_j = rng.random(n) < depth_fraction, rng.random(n) < depth_fraction
+    has_i |= ~has_j
+    m_i[~has_i, 2] = m_j[~has_j, 2] = np.nan
+    return T_true, Y_true, m_i, has_i, m_j, has_j
 
 
 def test_two_view_bundle_adjustment_recovers_exact_pose():
     rng = np.random.default_rng(5)
-    T_true = se3_exp(np.r_[0.05, -0.1, 0.02, 0.8, -0.2, 3.0])
-    Y_true = np.c_[rng.uniform(-10, 10, (150, 2)), rng.uniform(5, 60, 150)]
-    m_i = CAM.project_stereo(Y_true)
-    m_j = CAM.project_stereo((Y_true - T_true[:3, 3]) @ T_true[:3, :3])
-    has_i, has_j = rng.random(150) < 0.6, rng.random(150) < 0.6
-    has_i |= ~has_j
+    T_true, Y_true, m_i, has_i, m_j, has_j = _two_view_scene(rng, 150)
     start = T_true @ se3_exp(np.r_[0.01, 0.01, -0.01, 0.2, 0.1, -0.3])
     Y0 = Y_true * rng.uniform(0.9, 1.1, (150, 1))
-    T, Y, info = two_view_bundle_adjustment(start, Y0, m_i, has_i, m_j, has_j, CAM.K, CAM.baseline, iterations=20)
-    dt, dr = pose_error(T, T_true)
+    prob = two_view_problem(start, Y0, m_i, has_i, m_j, has_j, pixel_sigma=1.0)
+    res = solve_bundle(prob, CAM, iterations=20, min_gain=1e-12)
+    np.testing.assert_array_equal(res.poses[0], np.eye(4))  # the candidate is the fixed gauge
+    dt, dr = pose_error(res.poses[1], T_true)
     assert dt < 1e-6 and dr < 1e-5  # degrees; arccos-based angle resolves ~1e-6 deg near zero
-    np.testing.assert_allclose(Y, Y_true, atol=1e-5)
-    assert np.linalg.eigvalsh(info).min() > 0
+    np.testing.assert_allclose(res.points, Y_true, atol=1e-5)
+    assert res.inliers.all()
+
+
+def test_two_view_information_is_the_marginal_hessian_over_pixel_sigma_squared():
+    """pose_information of the two-view problem at an exact solution equals the numeric Hessian of ½ Σ chi2 over
+    (query pose, points) with the points eliminated, and scales as 1 / pixel_sigma^2."""
+    rng = np.random.default_rng(8)
+    n = 12
+    T_true, Y_true, m_i, has_i, m_j, has_j = _two_view_scene(rng, n)
+    prob = two_view_problem(T_true, Y_true, m_i, has_i, m_j, has_j, pixel_sigma=1.0)
+    res = solve_bundle(prob, CAM, iterations=1)
+    info = pose_information(prob, res, CAM)
+
+    def cost(x: np.ndarray) -> float:
+        poses = np.stack([np.eye(4), T_true @ se3_exp(x[:6])])
+        return 0.5 * float(np.sum(observation_chi2(prob, CAM, poses, Y_true + x[6:].reshape(n, 3))[0]))
+
+    dim, h = 6 + 3 * n, 1e-4
+    H = np.zeros((dim, dim))
+    for a in range(dim):
+        for b in range(a, dim):
+            ea, eb = np.eye(dim)[a] * h, np.eye(dim)[b] * h
+            H[a, b] = H[b, a] = (cost(ea + eb) - cost(ea - eb) - cost(eb - ea) + cost(-ea - eb)) / (4 * h * h)
+    marginal = H[:6, :6] - H[:6, 6:] @ np.linalg.solve(H[6:, 6:], H[6:, :6])
+    np.testing.assert_allclose(info, marginal, rtol=2e-3, atol=1e-3 * np.abs(marginal).max())
+    prob2 = two_view_problem(T_true, Y_true, m_i, has_i, m_j, has_j, pixel_sigma=2.0)
+    np.testing.assert_allclose(pose_information(prob2, solve_bundle(prob2, CAM, iterations=1), CAM), info / 4,
+                               rtol=1e-6)  # the points' 1e-9 ridge does not scale
 
 
 # ---------------------------------------------------------------- detector on synthetic keyframes

@@ -1,9 +1,10 @@
 """Loop closing: bag-of-binary-words place recognition over keyframes (`vocabulary`, `database`, `detector`), their
-geometric verification (PnP RANSAC + two-view stereo BA: `verification`, `two_view_ba`), and the loop-closing stage
-(`closing`: the keyframe pose graph, optimised by backend/ when loops arrive, and the per-frame corrections).
+geometric verification (`verification`: PnP RANSAC, then local mapping's bundle adjustment on the two keyframes),
+and the loop-closing stage (`closing`: the keyframe pose graph, optimised by backend/ when loops arrive, and the
+per-frame corrections).
 
-May import: mapping/ (Keyframe, KeyframeLog, the FrameResult of a frame), tracking/ (descriptor distances),
-backend/, geometry/. Never the pipeline.
+May import: mapping/ (Keyframe, KeyframeLog, the FrameResult of a frame; local_ba's solve_bundle), tracking/
+(descriptor distances), backend/, geometry/. Never the pipeline.
 Crosses into it: a `FrameResult` of local mapping (with its keyframe, if any); out of it, the frame's pose in the
 loop-corrected world.
 

@@ -3,6 +3,10 @@
 Frames: keyframe i is the older candidate, j the query. T_ij (4x4) maps query-camera coordinates to
 candidate-camera coordinates, T_ij ≈ X_i^-1 X_j. Tangent order [rotation, translation], right perturbation
 T_ij · Exp(δ), the same as the pose-graph edges of vslam.backend, so the information matrix fits them unchanged.
+
+The refinement is local mapping's bundle adjustment (mapping.local_ba.solve_bundle) on two keyframes: the
+candidate fixed at the identity (its camera frame is the world), the query free at T_ij, and every match a point
+seen as a stereo measurement (u_left, v, u_right) in both, without u_right where a keyframe has no depth for it.
 """
 
 from __future__ import annotations
@@ -15,11 +19,7 @@ import numpy as np
 from vslam.tracking.features import hamming_pairs
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
-from vslam.loop.two_view_ba import (
-    residuals_and_jacobians,
-    stereo_measurements,
-    two_view_bundle_adjustment,
-)
+from vslam.mapping.local_ba import BundleProblem, observation_chi2, pose_information, solve_bundle
 
 
 @dataclass(frozen=True)
@@ -127,12 +127,49 @@ def translation_std(information: np.ndarray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(0.5 * (cov + cov.T)).max(), 0.0)))
 
 
-def _consistent(r_i: np.ndarray, r_j: np.ndarray, has_i, has_j, z_j: np.ndarray, px: float) -> np.ndarray:
-    """Mask of matches whose stereo residuals in both keyframes lie within the chi-square-scaled threshold
-    (px for a 2-D residual, px·sqrt(7.81/5.99) when the disparity is measured too, i.e. the same 95 % level)."""
-    lim_i = px * np.where(has_i, np.sqrt(7.81 / 5.99), 1.0)
-    lim_j = px * np.where(has_j, np.sqrt(7.81 / 5.99), 1.0)
-    return (np.linalg.norm(r_i, axis=1) < lim_i) & (np.linalg.norm(r_j, axis=1) < lim_j) & (z_j > 0)
+def stereo_measurements(uv: np.ndarray, points_c: np.ndarray, camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+    """(measurements (N, 3) = (u, v, u_right) px, has_depth (N,)) from pixels (N, 2) and camera points (N, 3) m;
+    u_right = u - fx·b/z where the point is finite and in front, else nan."""
+    z = points_c[:, 2].astype(np.float64)
+    has = np.isfinite(points_c).all(axis=1) & (z > 0)
+    u = uv[:, 0].astype(np.float64)
+    u_right = np.where(has, u - camera.bf / np.where(has, z, 1.0), np.nan)
+    return np.c_[u, uv[:, 1].astype(np.float64), u_right], has
+
+
+def two_view_problem(
+    T_ij: np.ndarray, Y: np.ndarray, m_i: np.ndarray, has_i: np.ndarray, m_j: np.ndarray, has_j: np.ndarray,
+    pixel_sigma: float,
+) -> BundleProblem:
+    """The bundle problem of N matches: keyframe 0 the candidate (fixed, identity), 1 the query (T_ij), points Y
+    (N, 3) m in the candidate frame, stereo measurements m_i, m_j (N, 3) px with depth flags has_i, has_j (N,).
+    Keypoint noise pixel_sigma px on u and v, disparity noise sqrt(2)·pixel_sigma (two such u measurements)."""
+    n = len(Y)
+    idx = np.arange(n)
+    return BundleProblem(
+        np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)], np.r_[idx, idx], np.r_[m_i, m_j], np.r_[has_i, has_j],
+        np.full(2 * n, float(pixel_sigma)), np.sqrt(2.0) * pixel_sigma, np.stack([np.eye(4), T_ij]),
+        np.asarray(Y, dtype=np.float64), np.array([True, False]),
+    )
+
+
+def _consistent(prob: BundleProblem, camera: StereoCamera, px: float, pixel_sigma: float) -> np.ndarray:
+    """Mask (N,) of the matches of a two-view problem whose observations in both keyframes lie within the
+    chi-square 95 % threshold scaled so that a 2-D residual may reach px (a stereo one px·sqrt(7.81/5.99)),
+    with the point in front of the query camera."""
+    chi2, z = observation_chi2(prob, camera, prob.poses, prob.points)
+    scaled = chi2 * (5.99 * pixel_sigma**2 / px**2)
+    ok = scaled < np.where(prob.stereo, 7.81, 5.99)
+    n = len(prob.points)
+    return ok[:n] & ok[n:] & (z[n:] > 0)
+
+
+def _rms_px(prob: BundleProblem, camera: StereoCamera) -> float:
+    """RMS stereo reprojection error (px) of a two-view problem's observations (u_right only where measured)."""
+    Y, T = prob.points, prob.poses[1]
+    pred = np.r_[camera.project_stereo(Y), camera.project_stereo((Y - T[:3, 3]) @ T[:3, :3])]
+    r = np.where(np.c_[np.ones((len(pred), 2), bool), prob.stereo], pred - prob.meas, 0.0)
+    return float(np.sqrt(np.mean(np.square(r))))
 
 
 def verify_relative_pose(
@@ -153,13 +190,14 @@ def verify_relative_pose(
     """Relative pose T_ij (query j -> candidate i camera) if the candidate is geometrically consistent, else None.
 
     PnP RANSAC from the candidate's 3-D points to the query pixels gives the initial pose and rejects outliers;
-    a two-view stereo bundle adjustment over every match with depth in either keyframe then refines it.
+    the bundle adjustment of the two keyframes (solve_bundle) over every match with depth in either keyframe
+    then refines it, and its marginal information of T_ij (calibrated by pixel_sigma) weighs the loop edge.
     Rejected: too few inliers, a translation above max_translation (m), or a pose the matches leave poorly
     determined (largest translation standard deviation from the information above max_translation_std, m),
     as when every inlier lies on one distant facade and a sideways shift looks like a small rotation.
     `groups` = (query groups, candidate groups) restricts matching to features of the same vocabulary node.
     """
-    K, b = camera.K, camera.baseline
+    K = camera.K
     gq, gc = (None, None) if groups is None else groups
     qi, ci = match_descriptors(query.descriptors, cand.descriptors, ratio, max_hamming, gq, gc)
     with_3d = cand.has_depth[ci]
@@ -175,8 +213,8 @@ def verify_relative_pose(
         return None
     T = se3_inverse(make_pose(cv2.Rodrigues(rvec)[0], tvec.reshape(3)))  # PnP gives T_ji (candidate -> query)
 
-    m_i, has_i = stereo_measurements(cand.keypoints_uv[ci], cand.points_c[ci], K, b)
-    m_j, has_j = stereo_measurements(query.keypoints_uv[qi], query.points_c[qi], K, b)
+    m_i, has_i = stereo_measurements(cand.keypoints_uv[ci], cand.points_c[ci], camera)
+    m_j, has_j = stereo_measurements(query.keypoints_uv[qi], query.points_c[qi], camera)
     use = has_i | has_j  # a match needs depth in at least one keyframe to fix its point
     P_j = query.points_c[qi].astype(np.float64)
     Y = np.where(has_i[:, None], cand.points_c[ci].astype(np.float64), 0.0)
@@ -185,13 +223,13 @@ def verify_relative_pose(
     sel[np.flatnonzero(with_3d)[inl.reshape(-1)]] = True
     # Refine on the current inliers, re-select the consistent matches at the refined pose, and refine again.
     for _ in range(4):
-        T, Y[sel], info = two_view_bundle_adjustment(
-            T, Y[sel], m_i[sel], has_i[sel], m_j[sel], has_j[sel], K, b, huber_px=reprojection_px
-        )
+        prob = two_view_problem(T, Y[sel], m_i[sel], has_i[sel], m_j[sel], has_j[sel], pixel_sigma)
+        res = solve_bundle(prob, camera, iterations=10, min_gain=1e-6)
+        T, Y[sel] = res.poses[1], res.points
         fresh = ~sel & ~has_i  # points without candidate depth start from the query's stereo point
         Y[fresh] = P_j[fresh] @ T[:3, :3].T + T[:3, 3]
-        r_i, r_j, *_, z_j = residuals_and_jacobians(T, Y, m_i, has_i, m_j, has_j, K, b)
-        new_sel = use & _consistent(r_i, r_j, has_i, has_j, z_j, reprojection_px)
+        new_sel = use & _consistent(two_view_problem(T, Y, m_i, has_i, m_j, has_j, pixel_sigma), camera,
+                                    reprojection_px, pixel_sigma)
         if new_sel.sum() < min_inliers:
             return None
         if np.array_equal(new_sel, sel):
@@ -199,8 +237,8 @@ def verify_relative_pose(
         sel = new_sel
     if sel.sum() < min_inliers or np.linalg.norm(T[:3, 3]) > max_translation:
         return None
-    info = info / pixel_sigma**2
+    info = pose_information(prob, res, camera)  # whitened by pixel_sigma: marginal Hessian / pixel_sigma^2
     if translation_std(info) > max_translation_std:
         return None
-    rms = float(np.sqrt(np.mean(np.square(np.concatenate([r_i[sel], r_j[sel]])))))
+    rms = _rms_px(two_view_problem(T, Y[sel], m_i[sel], has_i[sel], m_j[sel], has_j[sel], pixel_sigma), camera)
     return RelativePose(T, info, len(inl), int(sel.sum()), rms)

@@ -108,6 +108,47 @@ def _reduced_camera_system(
     return Hpp_inv, Y, Hcc - Y @ Wf.T
 
 
+def _whitened_observations(
+    prob: BundleProblem, camera: StereoCamera, order: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Measurements (3, O) px (u_r = 0 where not stereo) and W's upper entries (6, O) of the observations of
+    `prob` taken in the order `order` (O,)."""
+    stereo = prob.stereo[order]
+    meas = np.ascontiguousarray(prob.meas[order].T, dtype=np.float64)
+    meas[2] = np.where(stereo, meas[2], 0.0)  # no u_r where W does not weigh it (nan for mono)
+    sigma_d = np.broadcast_to(prob.sigma_d, (len(prob.kf),))[order]
+    return meas, stereo_whitening(prob.sigma[order], sigma_d, stereo, camera)
+
+
+def observation_chi2(
+    prob: BundleProblem, camera: StereoCamera, poses: np.ndarray, points: np.ndarray, offset: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Whitened chi2 (O,) and camera-frame depth z (O,) m of each observation of `prob` at poses T_w_c (K, 4, 4)
+    and world points (P, 3) m, with a disparity offset (px) the measurements lack."""
+    order = np.arange(len(prob.kf))
+    meas, W = _whitened_observations(prob, camera, order)
+    X, _, chi2 = bundle_residuals(se3_inverse(poses), prob.kf, points, prob.pt, meas, W, camera, offset)
+    return chi2, X[2]
+
+
+def pose_information(prob: BundleProblem, res: BundleResult, camera: StereoCamera) -> np.ndarray:
+    """Information (6F, 6F) of the F free keyframes' poses (in keyframe order, each [rotation, translation], right
+    perturbation of T_w_c) marginalised over the points: the undamped Schur complement of the Huber-weighted
+    inlier normal equations at the solution, in units of the problem's sigmas (so calibrated when they are)."""
+    order = np.arange(len(prob.kf))
+    meas, W = _whitened_observations(prob, camera, order)
+    T_c_w = se3_inverse(res.poses)
+    X, rw, chi2 = bundle_residuals(T_c_w, prob.kf, res.points, prob.pt, meas, W, camera, res.offset)
+    delta = np.sqrt(np.where(prob.stereo, CHI2_STEREO, CHI2_MONO))
+    free_slot = np.full(len(prob.poses), -1)
+    free_slot[~prob.fixed] = np.arange(int(np.sum(~prob.fixed)))
+    w = _robust_weights(chi2, delta) * res.inliers
+    Hcc, _, Wf, Hpp, _ = bundle_normal_equations(X, rw, W, T_c_w[:, :3, :3], prob.kf, free_slot, prob.pt, w,
+                                                 len(prob.points), False, camera)
+    S = _reduced_camera_system(Hcc, Wf, Hpp, 0.0, 1e-9)[2]
+    return 0.5 * (S + S.T)
+
+
 def solve_bundle(
     prob: BundleProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2, lam: float = 1e-3,
     min_gain: float = 1e-3,
@@ -123,8 +164,7 @@ def solve_bundle(
     key = prob.fixed[prob.kf] * K + prob.kf
     order = np.argsort(key, kind="stable")
     kf, pt, stereo = prob.kf[order], prob.pt[order], prob.stereo[order]
-    meas = np.ascontiguousarray(prob.meas[order].T)
-    meas[2] = np.where(stereo, meas[2], 0.0)  # no u_r where W does not weigh it (nan for mono)
+    meas, W = _whitened_observations(prob, camera, order)
     inl = np.ones(O, bool)
     free = np.flatnonzero(~prob.fixed)
     F = len(free)
@@ -132,8 +172,6 @@ def solve_bundle(
     # Free-keyframe slot of each keyframe (-1: fixed, no pose unknowns).
     free_slot = np.full(K, -1)
     free_slot[free] = np.arange(F)
-    sigma_d = np.broadcast_to(prob.sigma_d, (O,))[order]
-    W = stereo_whitening(prob.sigma[order], sigma_d, stereo, camera)
     delta2 = np.where(stereo, CHI2_STEREO, CHI2_MONO)
     delta = np.sqrt(delta2)
     with_offset = prob.offset is not None
