@@ -281,7 +281,8 @@ def test_information_matches_monte_carlo_spread():
     errs, infos = [], []
     for trial in range(16):
         r = np.random.default_rng(100 + trial)
-        # 1 px noise on u, v and u_right in both keyframes: the noise model the information assumes.
+        # 1 px noise on u, v and u_right in both keyframes; the information assumes 1 px on u, v and sqrt(2) px on
+        # the disparity (the same marginals, without the correlation of u and the disparity).
         cand = KeyframeFeatures(0, *_observe(r, points_w, desc, np.eye(4), 1.0, 1.0, 0, 0.3))
         query = KeyframeFeatures(1, *_observe(r, points_w, desc, Xq, 1.0, 1.0, 0, 0.3))
         rel = verify_relative_pose(query, cand, CAM, reprojection_px=5.0, pixel_sigma=1.0)

@@ -34,7 +34,7 @@ class LoopConfig:
     min_inliers: int = 40  # PnP inliers, and matches consistent after refinement, needed to accept a loop
     ransac_reprojection_px: float = 2.0
     ransac_iterations: int = 300
-    pixel_sigma: float = 1.0  # assumed noise of u, v and u_right in px: information = marginal Hessian / sigma^2
+    pixel_sigma: float = 1.0  # u, v noise px (disparity: sqrt(2) x); information = marginal Hessian / sigma^2
     max_translation: float = 10.0  # metres; a verified loop farther than this is implausible and rejected
     max_translation_std: float = 0.05  # metres; reject loops whose information leaves translation this uncertain
     # (0.15 let through a sample loop with std 0.058 m and a 0.21 m error; the six good ones have 0.005-0.027 m)
