@@ -12,6 +12,7 @@ import numba
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
+from vslam.tracking.whitened_stereo import whitened_pose_jacobian
 
 
 @numba.njit(cache=True)
@@ -81,25 +82,9 @@ def _bundle_system_kernel(
         x, y, z = X[0, i], X[1, i], X[2, i]
         iz = 1.0 / max(z, 1e-6)
         w00, w01, w02, w11, w12, w22 = W[0, i], W[1, i], W[2, i], W[3, i], W[4, i], W[5, i]
-        a = fx * iz
-        b = fy * iz
-        c0 = -a * x * iz
-        c1 = -b * y * iz
-        c2 = c0 + bf * iz * iz
-        Jc[0, 3] = -(w00 + w02) * a
-        Jc[0, 4] = -w01 * b
-        Jc[0, 5] = -(w00 * c0 + w01 * c1 + w02 * c2)
-        Jc[1, 3] = -w12 * a
-        Jc[1, 4] = -w11 * b
-        Jc[1, 5] = -(w11 * c1 + w12 * c2)
-        Jc[2, 3] = -w22 * a
-        Jc[2, 4] = 0.0
-        Jc[2, 5] = -w22 * c2
+        whitened_pose_jacobian(Jc, fx, fy, bf, x, y, z, iz, w00, w01, w02, w11, w12, w22)
         k = kf[i]
         for q in range(3):
-            Jc[q, 0] = Jc[q, 5] * y - Jc[q, 4] * z
-            Jc[q, 1] = Jc[q, 3] * z - Jc[q, 5] * x
-            Jc[q, 2] = Jc[q, 4] * x - Jc[q, 3] * y
             # point rows: (W Jproj)[q] R_c_w = -(translation row q) R_c_w
             for j in range(3):
                 Jp[q, j] = -(Jc[q, 3] * R[k, 0, j] + Jc[q, 4] * R[k, 1, j] + Jc[q, 5] * R[k, 2, j])

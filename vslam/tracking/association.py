@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 
 from vslam.tracking.features import Features
 from vslam.params import TrackingParams
-from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, _popcount64, unique_train
+from vslam.tracking.stereo_matching import NO_MATCH_DISTANCE, hamming_words, unique_train
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
@@ -86,8 +86,7 @@ def _candidates_best_two(
             f = cand[i, j]
             if abs(octave[f] - octave_q[i]) > 1:
                 continue
-            h = (_popcount64(desc_q[i, 0] ^ desc[f, 0]) + _popcount64(desc_q[i, 1] ^ desc[f, 1])
-                 + _popcount64(desc_q[i, 2] ^ desc[f, 2]) + _popcount64(desc_q[i, 3] ^ desc[f, 3]))
+            h = hamming_words(desc_q[i], desc[f])
             if h < b:
                 s2 = b
                 b, bf = h, f

@@ -90,6 +90,13 @@ def _popcount64(x: np.uint64) -> np.int64:
     return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
 
 
+@numba.njit(cache=True)
+def hamming_words(a: np.ndarray, b: np.ndarray) -> np.int64:
+    """Hamming distance (bits) of two 256-bit descriptors given as 4 uint64 words each."""
+    return (_popcount64(a[0] ^ b[0]) + _popcount64(a[1] ^ b[1])
+            + _popcount64(a[2] ^ b[2]) + _popcount64(a[3] ^ b[3]))
+
+
 @numba.njit(
     numba.types.UniTuple(numba.int64[::1], 3)(
         numba.int64[::1], numba.int64[::1], numba.int64[::1], numba.float64[::1], numba.int64[::1],
@@ -117,8 +124,7 @@ def _band_best_two(
             d = u_q[i] - u_t[t]
             if not (d >= 0.0 and d <= max_d) or abs(oct_t[t] - oct_q[i]) > max_gap:
                 continue
-            h = (_popcount64(desc_q[i, 0] ^ desc_t[t, 0]) + _popcount64(desc_q[i, 1] ^ desc_t[t, 1])
-                 + _popcount64(desc_q[i, 2] ^ desc_t[t, 2]) + _popcount64(desc_q[i, 3] ^ desc_t[t, 3]))
+            h = hamming_words(desc_q[i], desc_t[t])
             if h < b:
                 s2 = b
                 b, bt = h, t

@@ -214,6 +214,32 @@ def stereo_whitening(
                                     np.ascontiguousarray(stereo, dtype=np.bool_), camera.fx, camera.fy, camera.bf)
 
 
+
+@numba.njit(cache=True)
+def whitened_pose_jacobian(J: np.ndarray, fx: float, fy: float, bf: float, x: float, y: float, z: float, iz: float,
+                           w00: float, w01: float, w02: float, w11: float, w12: float, w22: float) -> None:
+    """Fill J[:, :6] (3, >= 6) with the whitened stereo residual's Jacobian [rotation | translation] for the
+    camera-frame point (x, y, z) m (iz = 1 / z) and W's upper entries: translation columns -(W Jproj), rotation
+    columns (row q) x X_c."""
+    a = fx * iz
+    b = fy * iz
+    c0 = -a * x * iz
+    c1 = -b * y * iz
+    c2 = c0 + bf * iz * iz
+    J[0, 3] = -(w00 + w02) * a
+    J[0, 4] = -w01 * b
+    J[0, 5] = -(w00 * c0 + w01 * c1 + w02 * c2)
+    J[1, 3] = -w12 * a
+    J[1, 4] = -w11 * b
+    J[1, 5] = -(w11 * c1 + w12 * c2)
+    J[2, 3] = -w22 * a
+    J[2, 4] = 0.0
+    J[2, 5] = -w22 * c2
+    for q in range(3):
+        J[q, 0] = J[q, 5] * y - J[q, 4] * z
+        J[q, 1] = J[q, 3] * z - J[q, 5] * x
+        J[q, 2] = J[q, 4] * x - J[q, 3] * y
+
 @numba.njit(cache=True)
 def _pose_system_kernel(
     R: np.ndarray, t: np.ndarray, pts: np.ndarray, meas: np.ndarray, W: np.ndarray, fx: float, fy: float,
@@ -249,25 +275,7 @@ def _pose_system_kernel(
             e = np.sqrt(c2v)
             if e > huber[i]:
                 wt *= huber[i] / max(e, 1e-12)
-        a = fx * iz
-        b = fy * iz
-        c0 = -a * x * iz
-        c1 = -b * y * iz
-        c2 = c0 + bf * iz * iz
-        # translation columns -(W Jproj), rotation columns (row q) x X_c
-        J[0, 3] = -(w00 + w02) * a
-        J[0, 4] = -w01 * b
-        J[0, 5] = -(w00 * c0 + w01 * c1 + w02 * c2)
-        J[1, 3] = -w12 * a
-        J[1, 4] = -w11 * b
-        J[1, 5] = -(w11 * c1 + w12 * c2)
-        J[2, 3] = -w22 * a
-        J[2, 4] = 0.0
-        J[2, 5] = -w22 * c2
-        for q in range(3):
-            J[q, 0] = J[q, 5] * y - J[q, 4] * z
-            J[q, 1] = J[q, 3] * z - J[q, 5] * x
-            J[q, 2] = J[q, 4] * x - J[q, 3] * y
+        whitened_pose_jacobian(J, fx, fy, bf, x, y, z, iz, w00, w01, w02, w11, w12, w22)
         for q in range(3):
             rq = e0 if q == 0 else (e1 if q == 1 else e2)
             for a_ in range(6):
