@@ -40,12 +40,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clip_views as cv  # noqa: E402
+import peers  # noqa: E402
 
 ROOT = cv.ROOT
 EUROC = cv.DATA / "euroc" / "V1_01_easy_micro"
 EUROC_GT = EUROC / "cam0_groundtruth.tum"
 PEER_DATA = cv.DATA / "peers"
-PEER_RUN = cv.SHARED / "peers" / "run.sh"
 PEERS = ("libviso2", "orbslam3")
 PEER_TITLES = {"libviso2": "LIBVISO2", "orbslam3": "ORB-SLAM3"}
 SYNTH_SEEDS = (1, 2, 3)
@@ -264,7 +264,8 @@ def metrics_from_run(out: Path) -> dict:
 
 
 class PeerRunner:
-    """Runs ../shared/peers/run.sh; a peer that fails its first call is disabled for the rest of the suite."""
+    """Runs a peer through scripts/peers.py (../shared/peers/run.sh); a peer that fails its first call is disabled
+    for the rest of the suite."""
 
     def __init__(self) -> None:
         self.disabled: dict[str, str] = {}
@@ -278,29 +279,20 @@ class PeerRunner:
                 return None, None, self.disabled[peer]
             first = peer not in self.tried
             self.tried.add(peer)
-        if not PEER_RUN.is_file():
-            reason = f"{PEER_RUN} not found"
-            self.disabled[peer] = reason
-            return None, None, reason
+            reason = peers.peer_unavailable(peer)
+            if reason:
+                self.disabled[peer] = reason
+                return None, None, reason
         prefix.parent.mkdir(parents=True, exist_ok=True)
-        poses = Path(f"{prefix}.kitti.txt")
-        poses.unlink(missing_ok=True)
-        proc = subprocess.run(["bash", str(PEER_RUN), peer, str(seq_dir), str(prefix)], capture_output=True,
-                              text=True, cwd=ROOT)
-        Path(f"{prefix}.run.log").write_text(proc.stdout + proc.stderr)
-        ms, reason = None, None
         try:
-            ms = float(json.loads(proc.stdout.strip().splitlines()[-1])["median_ms"])
-        except (ValueError, KeyError, IndexError, TypeError):
-            pass
-        if proc.returncode != 0 or not poses.is_file():
-            tail = (proc.stderr.strip().splitlines() or proc.stdout.strip().splitlines() or ["no output"])[-1]
-            reason = f"run.sh {peer} exited {proc.returncode}: {tail}"
+            res = peers.run_peer(peer, seq_dir, prefix)
+        except peers.PeerError as exc:
+            reason = str(exc).splitlines()[-1]
             if first:
                 with self.lock:
                     self.disabled[peer] = reason
             return None, None, reason
-        return poses, ms, None
+        return Path(res["poses"]), float(res["median_ms"]), None
 
 
 def run_row(row: Row, work: Path, config: Path | None, peers: PeerRunner | None) -> dict:

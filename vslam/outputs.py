@@ -54,7 +54,6 @@ class TrajectoryWriter:
             os.replace(tmp, path)
 
 
-
 def array_bytes(*objects: object) -> int:
     """Bytes held by the numpy arrays reachable from the objects through attributes and list/dict/tuple items (each
     array once): what a structure's buffers cost."""

@@ -94,9 +94,9 @@ def insert_keyframe(
 
 
 def compact_map(log: KeyframeLog, points: MapPoints, params: FrontendParams, newest_kf: int) -> np.ndarray:
-    """Drop culled points and points no keyframe of the local map sees any more (nothing reads them again: loop
-    closure keeps its own keyframe features), so memory and per-frame scans stay bounded on long runs; returns
-    the new id of each old point id (-1: dropped)."""
+    """Drop culled points (and, without map.reuse_map, points no keyframe of the local map sees any more), so
+    memory and per-frame scans stay bounded by the area mapped; returns the new id of each old point id (-1:
+    dropped)."""
     pts, window = points, params.map.local_keyframes
     keep = pts.alive[: pts.n].copy()
     if not params.map.reuse_map:
