@@ -10,7 +10,7 @@ from vslam.errors import VslamError
 from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
-from vslam.loop.hamming import pairwise_hamming
+from vslam.loop.hamming import NO_MATCH, cluster_bit_counts, descend, group_best_two, nearest, pairwise_hamming
 from vslam.loop.verification import (
     KeyframeFeatures, match_descriptors, pnp_ransac_iterations, two_view_problem, verify_relative_pose,
 )
@@ -35,6 +35,46 @@ def test_hamming_matches_bit_count():
     ref = np.unpackbits(a[:, None, :] ^ b[None, :, :], axis=2).sum(axis=2)
     np.testing.assert_array_equal(pairwise_hamming(a, b, chunk=7), ref)
     np.testing.assert_array_equal(hamming(a[:40], b), ref[np.arange(40), np.arange(40)])
+
+
+def test_compiled_hamming_passes_equal_the_bit_count_definitions():
+    """nearest, group_best_two and cluster_bit_counts against brute force on unpacked bits (ties included: the
+    descriptors are drawn from a few patterns so equal distances occur)."""
+    rng = np.random.default_rng(3)
+    base = rng.integers(0, 256, (6, 32), dtype=np.uint8)
+    a = base[rng.integers(0, 6, 300)] ^ (rng.random((300, 32)) < 0.02).astype(np.uint8)
+    c = base[rng.integers(0, 6, 9)]
+    D = np.unpackbits(a[:, None, :] ^ c[None, :, :], axis=2).sum(axis=2)
+    label, dist = nearest(a, c)
+    np.testing.assert_array_equal(label, np.argmin(D, axis=1))
+    np.testing.assert_array_equal(dist, D.min(axis=1))
+    gq, gt = rng.integers(0, 4, 300), rng.integers(0, 5, 9)  # group 4 has no query, some queries may lack train
+    best, d1, d2 = group_best_two(a, gq, c, gt)
+    for i in range(len(a)):
+        cand = np.flatnonzero(gt == gq[i])
+        if len(cand) == 0:
+            assert best[i] == -1 and d1[i] == NO_MATCH
+            continue
+        ds = D[i, cand]
+        assert best[i] == cand[np.argmin(ds)] and d1[i] == ds.min()
+        assert d2[i] == (np.sort(ds)[1] if len(cand) > 1 else NO_MATCH)
+    lab = rng.integers(0, 4, 300)
+    bits = np.unpackbits(a, axis=1)
+    np.testing.assert_array_equal(cluster_bit_counts(a, lab, 4), np.stack([bits[lab == k].sum(0) for k in range(4)]))
+
+
+def test_tree_descent_picks_the_nearest_child_at_every_level():
+    rng = np.random.default_rng(4)
+    voc = BinaryVocabulary.train(_descriptor_sets(rng), branching=4, depth=3, seed=0)
+    q = _descriptor_sets(rng, n_sets=1)[0]
+    leaf, at1 = descend(q, voc.centroids, voc.children, voc.depth, 1)
+    for i in range(len(q)):
+        node, path = 0, []
+        while voc.children[node, 0] >= 0:
+            ch = voc.children[node][voc.children[node] >= 0]
+            node = int(ch[np.argmin(hamming(q[i][None], voc.centroids[ch]))])
+            path.append(node)
+        assert leaf[i] == node and at1[i] == path[0]
 
 
 def _descriptor_sets(rng, n_sets=6, n=400):

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vslam.tracking.features import hamming_pairs
+from vslam.loop.hamming import NO_MATCH, group_best_two
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 from vslam.mapping.local_ba import BundleProblem, observation_chi2, pose_information, solve_bundle
@@ -82,22 +82,10 @@ def match_descriptors(
         ).reshape(-1, 4)
         q, t, d1, d2 = pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64), pairs[:, 2], pairs[:, 3]
     else:
-        # All (query, train) pairs sharing a group, built with one sort and repeats (no loop over groups).
-        order_t = np.argsort(groups_train, kind="stable")
-        g_sorted = groups_train[order_t]
-        lo = np.searchsorted(g_sorted, groups_query, "left")
-        cnt = np.searchsorted(g_sorted, groups_query, "right") - lo
-        qi = np.repeat(np.arange(len(desc_query)), cnt)
-        ti = order_t[np.repeat(lo, cnt) + np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)]
-        d = hamming_pairs(desc_query, qi, desc_train, ti)
-        # By query, then distance (stable): np.lexsort((d, qi)) on one integer key, several times faster.
-        o = np.argsort(qi * (8 * desc_query.shape[1] + 1) + d, kind="stable")
-        d = d.astype(np.float64)
-        qs, ts, ds = qi[o], ti[o], d[o]
-        best = np.flatnonzero(np.r_[True, qs[1:] != qs[:-1]][: len(qs)])
-        has_second = (best + 1 < len(qs)) & (qs[np.minimum(best + 1, len(qs) - 1)] == qs[best])
-        q, t, d1 = qs[best], ts[best], ds[best]
-        d2 = np.where(has_second, ds[np.minimum(best + 1, len(qs) - 1)], np.inf)
+        t, d1, d2 = group_best_two(desc_query, groups_query, desc_train, groups_train)
+        q = np.flatnonzero(t >= 0)
+        t, d1, d2 = t[q], d1[q].astype(np.float64), d2[q].astype(np.float64)
+        d2[d2 >= NO_MATCH] = np.inf
     good = (d1 <= max_distance) & (d1 < ratio * d2)
     return _one_to_one(q[good], t[good], d1[good])
 

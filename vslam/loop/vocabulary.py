@@ -13,11 +13,10 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import scipy.sparse as sp
 
 from vslam.errors import VslamError
 from vslam.tracking.features import hamming
-from vslam.loop.hamming import pairwise_hamming
+from vslam.loop.hamming import cluster_bit_counts, descend, nearest
 
 _FILE_KEYS = ("centroids", "children", "word_of_node", "idf", "meta")
 
@@ -39,28 +38,21 @@ def _kmeanspp_seeds(desc: np.ndarray, k: int, rng: np.random.Generator) -> np.nd
 
 
 def k_majority(
-    desc: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 10, bits: np.ndarray | None = None
+    desc: np.ndarray, k: int, rng: np.random.Generator, iterations: int = 10
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Cluster binary descriptors (n, B) uint8 into at most k clusters: (centroids (c, B) uint8, labels (n,)).
-
-    `bits` may pass np.unpackbits(desc, axis=1) when the caller already has it (the tree unpacks once).
-    """
+    """Cluster binary descriptors (n, B) uint8 into at most k clusters: (centroids (c, B) uint8, labels (n,))."""
     centroids = desc[_kmeanspp_seeds(desc, k, rng)].copy()
-    bits = np.unpackbits(desc, axis=1) if bits is None else bits
-    cols = np.arange(len(desc))
     labels = np.full(len(desc), -1)
     for _ in range(iterations):
-        new = np.argmin(pairwise_hamming(desc, centroids), axis=1)
+        new = nearest(desc, centroids)[0]
         if np.array_equal(new, labels):
             break
         labels = new
-        # Per-cluster bit counts as a sparse one-hot product: O(n * bits), no dense (k, n) matrix.
-        onehot = sp.csr_matrix((np.ones(len(desc), np.int32), (labels, cols)), shape=(len(centroids), len(desc)))
-        ones = np.asarray(onehot @ bits)
+        ones = cluster_bit_counts(desc, labels, len(centroids))
         counts = np.bincount(labels, minlength=len(centroids))
         keep = counts > 0
         centroids = np.packbits((2 * ones[keep] > counts[keep, None]).astype(np.uint8), axis=1)
-    labels = np.argmin(pairwise_hamming(desc, centroids), axis=1)
+    labels = nearest(desc, centroids)[0]
     used = np.unique(labels)
     remap = np.full(len(centroids), -1)
     remap[used] = np.arange(len(used))
@@ -105,7 +97,6 @@ class BinaryVocabulary:
         if len(allx) > max_descriptors:  # cluster a seeded subsample; idf below still uses every image
             allx = allx[np.sort(rng.choice(len(allx), max_descriptors, replace=False))]
 
-        allbits = np.unpackbits(allx, axis=1)
         centroids = [np.zeros(allx.shape[1], np.uint8)]
         children: list[list[int]] = [[]]
         stack = [(0, np.arange(len(allx)), 0)]
@@ -117,7 +108,7 @@ class BinaryVocabulary:
                 cents = np.unique(allx[members], axis=0)
                 groups = [np.array([], int)] * len(cents)  # single-descriptor children are leaves
             else:
-                cents, labels = k_majority(allx[members], branching, rng, iterations, allbits[members])
+                cents, labels = k_majority(allx[members], branching, rng, iterations)
                 groups = [members[labels == c] for c in range(len(cents))]
             for cent, grp in zip(cents, groups):
                 child = len(centroids)
@@ -150,21 +141,7 @@ class BinaryVocabulary:
         Level 0 is the root; a descriptor whose branch ends above node_level keeps its leaf as its node. The node
         ids group features for vocabulary-guided matching (DBoW2's direct index).
         """
-        desc = np.ascontiguousarray(descriptors, dtype=np.uint8)
-        node = np.zeros(len(desc), np.int64)
-        at_level = node.copy()
-        for level in range(1, self.depth + 1):
-            ch = self.children[node]
-            active = ch[:, 0] >= 0
-            if active.any():
-                cha = ch[active]
-                dist = hamming(desc[active][:, None, :], self.centroids[np.maximum(cha, 0)])
-                dist[cha < 0] = np.iinfo(np.int32).max
-                node[active] = cha[np.arange(len(cha)), np.argmin(dist, axis=1)]
-            if level == node_level:
-                at_level = node.copy()
-        if node_level >= self.depth:
-            at_level = node
+        node, at_level = descend(descriptors, self.centroids, self.children, self.depth, node_level)
         return self.word_of_node[node], at_level
 
     def words(self, descriptors: np.ndarray) -> np.ndarray:
