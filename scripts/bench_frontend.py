@@ -62,6 +62,8 @@ DEFAULT_SEQ = clip_views.RAW_0001
 DEFAULT_FRAMES = 108
 GOAL_MS = 40.0
 VSLAM = "vslam"
+VSLAM_RUN = "vslam-run"  # `vslam run` end to end on the same view: PNG decoding, loop closing, exports
+END_TO_END_GOAL = 1.15  # issue: `vslam run` within 1.15x of the front-end figure
 
 
 def measure_vslam(sequence: str, n_frames: int, config: str | None) -> dict:
@@ -135,6 +137,29 @@ def run_vslam_process(seq_dir: Path, n: int, config: str | None) -> dict:
     return json.loads(lines[-1])
 
 
+def run_vslam_end_to_end(view: Path, n: int, config: str | None, out: Path) -> dict:
+    """`vslam run VIEW -o OUT` with defaults (loop closing, exports, images decoded as they come) in its own process:
+    median ms/frame from its frames.csv (each frame from its start to its poses written, waits for decoding
+    included), and the process's whole wall time per frame (start-up, finish and exports included)."""
+    from vslam.outputs import read_frame_log
+
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = [sys.executable, "-m", "vslam", "run", str(view), "-o", str(out), "--no-progress"]
+    if config:
+        cmd += ["--config", config]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    wall = time.perf_counter() - t0
+    if r.returncode != 0:
+        tail = "\n".join(r.stderr.strip().splitlines()[-5:])
+        return {"error": f"vslam run exited {r.returncode}: {tail}"}
+    frames = read_frame_log(out / "frames.csv")
+    k = len(frames["frame_ms"])
+    return {"system": VSLAM_RUN, "frames": k, "median_ms": float(np.median(frames["frame_ms"])),
+            "mean_ms": float(np.mean(frames["frame_ms"])), "wall_ms_per_frame": wall * 1e3 / max(k, 1)}
+
+
 def git_head() -> str:
     """Short HEAD commit of the project, marked when vslam/ differs from it (the code measured)."""
     try:
@@ -173,6 +198,8 @@ def run_rounds(view: Path, n: int, rounds: int, systems: list[str], config: str 
             load = os.getloadavg()[0]
             if name == VSLAM:
                 d = run_vslam_process(view, n, config)
+            elif name == VSLAM_RUN:
+                d = run_vslam_end_to_end(view, n, config, work / f"vslam_run_round{r + 1}")
             else:
                 try:
                     d = peers.run_peer(name, view, work / f"{name}_round{r + 1}", env=_ENV_AT_START)
@@ -192,6 +219,7 @@ def run_rounds(view: Path, n: int, rounds: int, systems: list[str], config: str 
                 ape = d.get("ape")
                 extra = f", APE {ape['ape_rmse_m']:.3f} m" if ape else ""
                 extra += f", CPU {d['cpu_median_ms']:.1f} ms" if name == VSLAM else ""
+                extra += f", whole run {d['wall_ms_per_frame']:.1f} ms/frame" if name == VSLAM_RUN else ""
                 print(f"  round {r + 1}: {label:<9} {d['median_ms']:7.1f} ms/frame median (load {load:.2f}{extra})",
                       flush=True)
         out.append(res)
@@ -206,7 +234,9 @@ def summarise(results: list[dict], systems: list[str], peer_names: list[str]) ->
               for p in peer_names}
     apes = {p: [r[p]["ape"]["ape_rmse_m"] for r in results if r[p].get("ape")] for p in peer_names}
     mid = middle_index(ms[VSLAM])
-    return {"ms": ms, "ratios": ratios, "apes": apes, "median_round": mid}
+    e2e = [(r[VSLAM_RUN]["median_ms"] / r[VSLAM]["median_ms"], r[VSLAM_RUN]["wall_ms_per_frame"] / r[VSLAM]["median_ms"])
+           for r in results if "median_ms" in r.get(VSLAM_RUN, {})]
+    return {"ms": ms, "ratios": ratios, "apes": apes, "median_round": mid, "end_to_end": e2e}
 
 
 def print_report(results: list[dict], systems: list[str], peer_names: list[str], s: dict) -> None:
@@ -235,6 +265,11 @@ def print_report(results: list[dict], systems: list[str], peer_names: list[str],
         if s["ratios"][p]:
             print(f"vslam / {peers.LABELS[p]}: {spread(s['ratios'][p])}   (median (min-max) of the "
                   f"{len(s['ratios'][p])} per-round ratios)")
+    if s["end_to_end"]:
+        per_frame, whole = zip(*s["end_to_end"])
+        print(f"vslam run / vslam front-end: {spread(list(per_frame))} per frame (frames.csv median), "
+              f"{spread(list(whole))} whole run (wall incl. start-up and exports / frames); goal "
+              f"<= {END_TO_END_GOAL}")
     for p in peer_names:
         if s["apes"][p]:
             a = s["apes"][p]
@@ -264,6 +299,12 @@ def markdown_block(results: list[dict], systems: list[str], peer_names: list[str
         few = f"; {len(m)} of {len(results)} rounds ran" if len(m) < len(results) else ""
         lines.append(f"| {peers.LABELS[p]} | {peers.TIMED[p]}{few} | {ms_spread(m)} | {spread(s['ratios'][p])} | "
                      f"{ape} |")
+    run_ms = [x for x in s["ms"].get(VSLAM_RUN, []) if x is not None]
+    if run_ms:
+        per_frame, whole = zip(*s["end_to_end"])
+        lines.append(f"| vslam run | `vslam run` end to end: PNG decoding, loop closing, outputs (frames.csv median); "
+                     f"whole run / front-end {spread(list(whole))} | {ms_spread(run_ms)} | vslam run / front-end: "
+                     f"{spread(list(per_frame))} | – |")
     lines.append(
         f"| **vslam** | whole front-end frame, BA in its child process; median round's stages (median ms): {stages}; "
         f"CPU {ms_spread(cpu)} ms/frame incl. BA child | **{ms_spread(s['ms'][VSLAM])}** | – | – |"
@@ -279,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds (default 3)")
     ap.add_argument("--no-peers", action="store_true", help="measure vslam only (still in rounds, own processes)")
     ap.add_argument("--config", default=None, help="YAML config overriding vslam's defaults")
+    ap.add_argument("--no-end-to-end", action="store_true",
+                    help="skip the `vslam run` end-to-end measurement in each round")
     ap.add_argument("--gt", default=None, help="ground-truth pose file of the clip (for the peers' APE) when "
                     "not found with it (default: drive 0001's for the default clip)")
     ap.add_argument("--work", default=None, help="folder for the view and the peers' outputs (kept); default a "
@@ -316,7 +359,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"{peers.LABELS[p]} skipped: {why}")
                 else:
                     peer_names.append(p)
-        systems = peer_names + [VSLAM]
+        systems = peer_names + [VSLAM] + ([] if args.no_end_to_end else [VSLAM_RUN])
         meta = {"frames": n, "clip": Path(args.sequence).name, "head": git_head(),
                 "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC")}
         print(f"{n} frames of {args.sequence} as a KITTI-odometry view ({view}); {args.rounds} rounds of "
@@ -326,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         results = run_rounds(view, n, args.rounds, systems, args.config, work)
         # A peer that failed in every round is dropped from the summary (its reason was printed).
         peer_names = [p for p in peer_names if any("median_ms" in r[p] for r in results)]
-        systems = peer_names + [VSLAM]
+        systems = peer_names + [VSLAM] + ([] if args.no_end_to_end else [VSLAM_RUN])
         s = summarise(results, systems, peer_names)
         print_report(results, systems, peer_names, s)
         mid = results[s["median_round"]][VSLAM]
