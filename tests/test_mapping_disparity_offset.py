@@ -15,6 +15,7 @@ from vslam.mapping.disparity_offset import (
     DisparityOffset,
     DisparityOffsetParams,
     OffsetProblem,
+    offset_given_poses,
     solve_offset_problem,
 )
 from vslam.params import StereoParams
@@ -107,13 +108,16 @@ def _offset_odometry(camera: StereoCamera, params: DisparityOffsetParams):
     return StereoOdometry(camera, FrontendParams(disparity_offset=params))
 
 
-def _run_sample(shift_px: float, n_frames: int, params: DisparityOffsetParams) -> DisparityOffset:
+def _run_sample(shift_px: float, n_frames: int, params: DisparityOffsetParams, record: bool = False
+                ) -> DisparityOffset:
     """Front-end with the offset hook on the first frames of the built-in sample, every right image shifted right
-    by shift_px (so the true offset is +shift_px)."""
+    by shift_px (so the true offset is +shift_px); `record` keeps every solved window's problem."""
     from vslam.datasets import open_sequence
 
     seq = open_sequence(ROOT / "sequences" / "sample")
     odo = _offset_odometry(seq.camera, params)
+    if record:
+        odo.offset.recorded = []
     M = np.array([[1.0, 0.0, shift_px], [0.0, 1.0, 0.0]])
     try:
         for i in range(n_frames):
@@ -149,6 +153,26 @@ def test_unshifted_sample_is_left_alone():
     assert len(off.history) == 2
     assert all(abs(e.delta) < p.min_offset_px and not e.adopted for e in off.history), off.summary()
     assert off.delta == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("shift", [0.0, 0.5])
+def test_offset_with_ground_truth_poses_measures_the_rig(shift):
+    """With every keyframe pose held at the renderer's exact poses, each window's measurements give the true offset
+    (0, or the right images' interpolated shift) to 0.06 px, and their weighted mean to 0.03 px: the check
+    scripts/bench_offset_gt.py makes of a clip's calibration against its ground truth. Measured on the 4 windows of
+    60 frames: +0.039/+0.026/+0.001/-0.010 (mean +0.014) px unshifted."""
+    from vslam.datasets import open_sequence
+
+    seq = open_sequence(ROOT / "sequences" / "sample")
+    gt = seq.ground_truth.poses
+    gt = np.linalg.inv(gt[0]) @ gt
+    off = _run_sample(shift, 60, DisparityOffsetParams(max_windows=10, converged_sigma_px=0.0), record=True)
+    assert len(off.recorded) >= 3
+    d, s = np.array([offset_given_poses(prob, gt[frames], seq.camera)[:2] for frames, prob in off.recorded]).T
+    assert np.all(np.abs(d - shift) < 0.06) and np.all(s < 0.05), (d, s)
+    w = 1.0 / s**2
+    assert abs(np.sum(w * d) / np.sum(w) - shift) < 0.03, d
 
 
 def test_static_euroc_keeps_zero():

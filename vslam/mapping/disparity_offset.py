@@ -98,6 +98,27 @@ class OffsetSolution:
     ok: bool = True
 
 
+def offset_given_poses(
+    prob: OffsetProblem, poses: np.ndarray, camera: StereoCamera, iterations: int = 8, rounds: int = 2
+) -> tuple[float, float, float]:
+    """(delta px, its 1-sigma px, reduced chi2) the window's raw measurements need when its keyframe poses T_w_c
+    (K, 4, 4) are held at `poses` (e.g. ground truth): points and delta estimated, every pose fixed, points started
+    from their first stereo observation. A rig whose calibration agrees with the poses gives delta ~ 0."""
+    st = np.flatnonzero(np.isfinite(prob.disparity))
+    first = st[np.unique(prob.pt[st], return_index=True)[1]]
+    Xc = camera.backproject(prob.uv[first], camera.bf / np.maximum(prob.disparity[first], 0.25))
+    T = poses[prob.kf[first]]
+    points = np.einsum("pij,pj->pi", T[:, :3, :3], Xc) + T[:, :3, 3]
+    meas = np.column_stack([prob.uv, prob.uv[:, 0] - prob.disparity])
+    res = solve_bundle(
+        BundleProblem(prob.kf, prob.pt, meas, np.isfinite(prob.disparity), prob.sigma, prob.sigma_d,
+                      np.asarray(poses, np.float64), points, np.ones(len(poses), bool), offset=0.0),
+        camera, iterations=iterations, rounds=rounds, lam=1e-4, min_gain=1e-5,
+    )
+    sigma = res.offset_sigma * np.sqrt(max(1.0, res.reduced_chi2)) if np.isfinite(res.offset_sigma) else np.inf
+    return float(res.offset), float(sigma), float(res.reduced_chi2)
+
+
 def solve_offset_problem(
     prob: OffsetProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2
 ) -> OffsetSolution:
@@ -141,6 +162,8 @@ class DisparityOffset:
         self._pending: OffsetEstimate | None = None  # adopted, not yet rebased
         self._rebase_delta = 0.0  # delta the stored data were corrected with before the adoption
         self._fused: tuple[float, float] | None = None  # (delta, sigma) of all windows so far: the next prior
+        # A list to keep every solved window's (frame indices, problem) in, e.g. for offset_given_poses; None: off.
+        self.recorded: list[tuple[list[int], OffsetProblem]] | None = None
         if p.enabled and p.initial_sigma_px > 0:
             self._fused = (float(p.initial_px), float(p.initial_sigma_px))
 
@@ -240,6 +263,8 @@ class DisparityOffset:
         prob = self._gather()
         if prob is None:
             return None
+        if self.recorded is not None:
+            self.recorded.append(([c.keyframe.frame_index for c in self._window], prob))
         sol = solve_offset_problem(prob, self.camera, p.iterations, p.rounds)
         sol.sigma *= p.sigma_inflation
         # Depth spread of the points actually used: 90th / 10th percentile of their (corrected) disparities.

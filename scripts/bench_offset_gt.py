@@ -1,0 +1,126 @@
+#!/usr/bin/env python
+"""Does a clip's stereo calibration agree with its ground truth? The disparity offset its measurements need when
+the keyframe poses are held at the ground truth, window by window, beside the offset vslam's self-calibration read.
+
+    .venv/bin/python scripts/bench_offset_gt.py [CLIP ...] [--gt FILE] [--frames N] [--json OUT]
+
+For each clip (default: the built-in sample, KITTI raw 0001 and KITTI odometry S2 from ../shared/data) the front-end
+(`StereoOdometry`, defaults) runs over it and every disparity-offset window it forms (the self-calibration's
+windows of keyframes, about 16 baselines of travel each; here over the whole clip, not only the first four) is
+solved twice: as vslam does (poses free, slot 0 fixed: `solve_offset_problem`) and with every keyframe pose held
+at the ground truth (`offset_given_poses`: points and one offset free). The second needs no motion estimate, so it
+measures the rig: measured disparity = true disparity - delta. A rig whose projection matrices agree with its
+ground truth gives delta ~ 0 (the synthetic sample: exact by construction); a constant offset, or a baseline or
+ground-truth scale that disagrees, shows as delta away from 0 on every window (a pure scale error would also make
+delta change with the windows' depths). The metric scale of any odometry on that clip is then off by about
+delta / disparity, whatever the matcher.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import clip_views  # noqa: E402
+
+from vslam.config import Config  # noqa: E402
+from vslam.mapping.disparity_offset import offset_given_poses, solve_offset_problem  # noqa: E402
+from vslam.odometry import StereoOdometry  # noqa: E402
+
+S2 = clip_views.S2
+S2_GT = S2.parents[1] / "poses" / "S2.txt"
+
+
+def default_clips() -> list[tuple[Path, Path | None]]:
+    """(clip, ground truth or None = the clip's own) of the clips the report covers by default, where present."""
+    clips: list[tuple[Path, Path | None]] = [(clip_views.SAMPLE, None)]
+    if clip_views.RAW_0001.is_dir():
+        clips.append((clip_views.RAW_0001, clip_views.RAW_0001_GT))
+    if S2.is_dir():
+        clips.append((S2, S2_GT if S2_GT.is_file() else None))
+    return clips
+
+
+def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
+    """Run the front-end over `clip` (first n_frames; 0 = all) and solve every offset window with free and with
+    ground-truth poses; returns {clip, frames, windows: [{frames, points, delta_free, sigma_free, delta_gt,
+    sigma_gt, reduced_chi2_gt, mean_disparity}], weighted means}."""
+    seq = clip_views.open_clip(clip, gt)
+    n = len(seq) if n_frames <= 0 else min(n_frames, len(seq))
+    G = clip_views._ground_truth_poses(seq, np.arange(n))
+    if G is None:
+        raise SystemExit(f"{clip}: no ground truth for its frames (give --gt FILE)")
+    cfg = Config()
+    dp = cfg.frontend.disparity_offset
+    dp.max_windows, dp.converged_sigma_px = 10**6, 0.0  # windows along the whole clip
+    vo = StereoOdometry(seq.camera, cfg.frontend)
+    offset = vo.mapping.offset
+    offset.recorded = []
+    try:
+        for i in range(n):
+            f = seq[i]
+            vo.process(f.index, f.left, f.right)
+    finally:
+        vo.close()
+    rows = []
+    for frames, prob in offset.recorded:
+        free = solve_offset_problem(prob, seq.camera)
+        d_gt, s_gt, chi2 = offset_given_poses(prob, G[frames], seq.camera)
+        rows.append({"frames": [int(frames[0]), int(frames[-1])], "points": int(len(prob.points)),
+                     "delta_free": float(free.delta), "sigma_free": float(free.sigma), "delta_gt": d_gt,
+                     "sigma_gt": s_gt, "reduced_chi2_gt": chi2,
+                     "mean_disparity": float(np.nanmean(prob.disparity))})
+    out = {"clip": str(clip), "frames": n, "windows": rows}
+    for key in ("gt", "free"):
+        d = np.array([r[f"delta_{key}"] for r in rows])
+        s = np.array([r[f"sigma_{key}"] for r in rows])
+        ok = np.isfinite(s) & (s > 0)
+        if ok.any():
+            w = 1.0 / s[ok] ** 2
+            out[f"delta_{key}"] = float(np.sum(w * d[ok]) / np.sum(w))
+            out[f"sigma_{key}"] = float(1.0 / np.sqrt(np.sum(w)))
+            out[f"scatter_{key}"] = float(np.std(d[ok])) if ok.sum() > 1 else float("nan")
+    return out
+
+
+def print_report(r: dict) -> None:
+    """One table per clip and its weighted means."""
+    print(f"\n{r['clip']} ({r['frames']} frames, {len(r['windows'])} windows)")
+    print(f"{'frames':>11} {'points':>7} {'mean d px':>10} {'delta GT poses':>16} {'delta free poses':>18}")
+    for w in r["windows"]:
+        print(f"{w['frames'][0]:>5}-{w['frames'][1]:<5} {w['points']:>7} {w['mean_disparity']:>10.1f} "
+              f"{w['delta_gt']:>+8.3f} ± {w['sigma_gt']:.3f} {w['delta_free']:>+10.3f} ± {w['sigma_free']:.3f}")
+    if "delta_gt" in r:
+        print(f"weighted mean: ground-truth poses {r['delta_gt']:+.3f} ± {r['sigma_gt']:.3f} px (window scatter "
+              f"{r['scatter_gt']:.3f}); free poses {r.get('delta_free', float('nan')):+.3f} ± "
+              f"{r.get('sigma_free', float('nan')):.3f} px")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
+    ap.add_argument("clips", nargs="*", help="stereo clips with ground truth (default: sample, raw 0001, S2)")
+    ap.add_argument("--gt", default=None, help="ground-truth file (one clip only) when the clip has none of its own")
+    ap.add_argument("--frames", type=int, default=0, help="first N frames (default all)")
+    ap.add_argument("--json", default=None, help="also write the results as JSON here")
+    args = ap.parse_args(argv)
+    if args.gt and len(args.clips) != 1:
+        ap.error("--gt needs exactly one clip")
+    clips = [(Path(c), Path(args.gt) if args.gt else None) for c in args.clips] or default_clips()
+    results = []
+    for clip, gt in clips:
+        r = offset_windows(clip, gt, args.frames)
+        print_report(r)
+        results.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
