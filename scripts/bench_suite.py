@@ -14,7 +14,7 @@ trajectories (../shared/data/peers) are evaluated by vslam.evaluation, and `--pe
 ORB-SLAM3 (../shared/peers/run.sh) on each real row's view. One table is printed and written as WORK/suite.md and
 WORK/suite.csv (or under --out), with summary lines (geometric means of APE SE(3), the worst row per metre of
 path, rows failing the issue's targets). `--compare` prints per-row deltas of two CSVs and both summaries: a
-change of defaults is kept only if the geometric mean and the worst row both improve.
+change of defaults is kept only if the geometric mean improves and the worst row does not get worse.
 """
 
 from __future__ import annotations
@@ -544,7 +544,10 @@ def compare(old_csv: Path, new_csv: Path) -> int:
     co, cn = summarize([old[k] for k in common]), summarize([new[k] for k in common])
     better_mean = co["geomean_all"] is not None and cn["geomean_all"] is not None and cn["geomean_all"] < co[
         "geomean_all"]
-    better_worst = co["worst"] is not None and cn["worst"] is not None and cn["worst"][0] < co["worst"][0]
+    # The worst row must not get worse: a row no candidate touches (a clip that collapses the same way, identical
+    # APE) would otherwise veto every change.
+    better_worst = co["worst"] is not None and cn["worst"] is not None and cn["worst"][0] <= co["worst"][0]
+    same_worst = better_worst and cn["worst"][0] == co["worst"][0]
     no_new_failures = cn["fail_counts"]["run failed"] <= co["fail_counts"]["run failed"]
 
     def worst(s: dict) -> str:
@@ -553,7 +556,7 @@ def compare(old_csv: Path, new_csv: Path) -> int:
     keep = better_mean and better_worst and no_new_failures
     print(f"\nverdict on the {len(common)} common rows: geometric mean {_fmt(co['geomean_all'], '.4f')} -> "
           f"{_fmt(cn['geomean_all'], '.4f')} m ({'better' if better_mean else 'not better'}); worst row {worst(co)}"
-          f" -> {worst(cn)} ({'better' if better_worst else 'not better'}); failed runs "
+          f" -> {worst(cn)} ({'unchanged' if same_worst else 'better' if better_worst else 'worse'}); failed runs "
           f"{co['fail_counts']['run failed']} -> {cn['fail_counts']['run failed']}: "
           f"{'KEEP the change' if keep else 'do not keep the change'}")
     return 0

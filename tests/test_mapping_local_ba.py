@@ -219,3 +219,50 @@ def test_compiled_passes_match_numpy_rows():
     np.testing.assert_allclose(Hg, Hg_np, rtol=1e-9, atol=1e-6)
     np.testing.assert_allclose(chi2, e**2, rtol=1e-9)
     np.testing.assert_allclose(zc, Xc1[2], rtol=1e-14)
+
+
+def test_fixed_observers_join_the_window_with_their_kept_measurements():
+    """map.ba_fixed_keyframes: on the built-in sample, the keyframes outside the window that observed most of its
+    points are added held fixed, with exactly the measurements they kept when their per-feature data was released,
+    only of points the window observes; an outlier found among them is dropped from their kept record."""
+    from pathlib import Path
+
+    from vslam.datasets import open_sequence
+    from vslam.mapping.bundle_jobs import apply_bundle, prepare_bundle
+    from vslam.odometry import StereoOdometry
+    from vslam.params import FrontendParams
+
+    seq = open_sequence(Path(__file__).resolve().parents[1] / "sequences" / "sample")
+    params = FrontendParams()
+    params.map.ba_fixed_keyframes = 3
+    params.map.ba_async = False
+    odo = StereoOdometry(seq.camera, params)
+    try:
+        for i in range(30):
+            f = seq[i]
+            odo.process(i, f.left, f.right)
+        job = prepare_bundle(odo.log, odo.points, params, odo.mapping.scales)
+    finally:
+        odo.close()
+    assert job is not None and 1 <= len(job.fixed_kfs) <= 3
+    n_win = len(job.window)
+    window_ids = {kf.id for kf in job.window}
+    assert all(kf.id not in window_ids and kf.kept is not None for kf in job.fixed_kfs)
+    assert list(job.problem.fixed) == [True] + [False] * (n_win - 1) + [True] * len(job.fixed_kfs)
+    seen_by_window = set(job.point_ids[job.problem.pt[job.kf_slot < n_win]])
+    for j, kf in enumerate(job.fixed_kfs):
+        rows = np.flatnonzero(job.kf_slot == n_win + j)
+        assert len(rows) > 0
+        i = job.feat[rows]
+        np.testing.assert_array_equal(job.point_ids[job.problem.pt[rows]], kf.kept.point_ids[i])
+        assert set(kf.kept.point_ids[i]) <= seen_by_window
+        np.testing.assert_array_equal(job.problem.meas[rows, :2], kf.kept.uv[i])
+        np.testing.assert_array_equal(job.problem.stereo[rows], kf.kept.stereo[i])
+        np.testing.assert_array_equal(job.problem.poses[n_win + j], kf.pose)
+    res = solve_bundle(job.problem, seq.camera)
+    np.testing.assert_array_equal(res.poses[n_win:], job.problem.poses[n_win:])  # held fixed
+    res.inliers[np.flatnonzero(job.kf_slot == n_win)[0]] = False  # an outlier in the first fixed keyframe
+    first = job.fixed_kfs[0]
+    k = job.feat[np.flatnonzero(job.kf_slot == n_win)[0]]
+    apply_bundle(job, res, odo.points)
+    assert first.kept.point_ids[k] == -1

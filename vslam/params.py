@@ -109,6 +109,8 @@ class MapParams:
     # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; APE of all three clips unchanged)
     ba_nice: int = 10  # OS priority increment of that process, so it takes the cores' idle time first
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
+    ba_fixed_keyframes: int = 0  # older keyframes observing the window's points, held fixed with their observations
+    # (the most such points first; ORB-SLAM's fixed keyframes): the window is tied to the map it revisits
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
     ba_far_disparity_factor: float = 4.0  # far points' disparities enter the BA with this times the disparity
     # sigma; 0 = not at all (rotation only, as in tracking). Measured APE raw 0001 / S2 / sample (m), with 8 ORB

@@ -3,7 +3,7 @@ solved elsewhere while tracking goes on), and its result written back to keyfram
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,8 +22,9 @@ class BundleJob:
     problem: BundleProblem
     window: list[Keyframe]
     kf_slot: np.ndarray
-    feat: np.ndarray
+    feat: np.ndarray  # window slots: feature index; fixed slots: index into the keyframe's kept observations
     point_ids: np.ndarray
+    fixed_kfs: list[Keyframe] = field(default_factory=list)  # older observers held fixed (slots after the window)
 
 
 def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, scales: np.ndarray
@@ -40,6 +41,16 @@ def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, 
         pid.append(kf.point_ids[f])
         feat.append(f)
     kf_slot, pid, feat = np.concatenate(kf_slot), np.concatenate(pid), np.concatenate(feat)
+    n_window_obs = len(pid)
+    fixed_kfs = fixed_observers(log, points, window, pid, mp.ba_fixed_keyframes)
+    in_window = np.zeros(pts.n, bool)
+    in_window[pid[:n_window_obs]] = True
+    for j, kf in enumerate(fixed_kfs):  # their measurements of the window's points
+        o = kf.kept
+        i = np.flatnonzero((o.point_ids >= 0) & in_window[np.maximum(o.point_ids, 0)])
+        kf_slot = np.r_[kf_slot, np.full(len(i), len(window) + j)]
+        pid = np.r_[pid, o.point_ids[i]]
+        feat = np.r_[feat, i]
     counts = np.bincount(pid, minlength=pts.n)
     keep = counts[pid] >= 2
     cand = np.unique(pid[keep])
@@ -64,17 +75,46 @@ def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, 
         stereo[sel] = kf.stereo.valid[f]
         far[sel] = kf.stereo.far[f]
         sigma[sel] = params.motion.pixel_sigma * scales[kf.features.octave[f]]
+    for j, kf in enumerate(fixed_kfs):
+        sel = np.flatnonzero(kf_slot == len(window) + j)
+        i, o = feat[sel], kf.kept
+        meas[sel] = np.column_stack([o.uv[i], o.u_right[i]])
+        stereo[sel] = o.stereo[i]
+        far[sel] = o.far[i]
+        sigma[sel] = params.motion.pixel_sigma * scales[o.octave[i]]
     # Far points' disparities enter with a wider sigma (or not at all, as in tracking, with a factor of 0).
     sigma_d = np.full(len(pid), params.stereo.disparity_sigma_px)
     if mp.ba_far_disparity_factor > 0:
         sigma_d[far] *= mp.ba_far_disparity_factor
     else:
         stereo &= ~far
-    fixed = np.zeros(len(window), bool)
+    fixed = np.zeros(len(window) + len(fixed_kfs), bool)
     fixed[0] = True
+    fixed[len(window):] = True
     prob = BundleProblem(kf_slot, pt_slot, meas, stereo, sigma, sigma_d,
-                         np.array([kf.pose for kf in window]), pts.pos[uniq].copy(), fixed)
-    return BundleJob(prob, window, kf_slot, feat, uniq)
+                         np.array([kf.pose for kf in window + fixed_kfs]), pts.pos[uniq].copy(), fixed)
+    return BundleJob(prob, window, kf_slot, feat, uniq, fixed_kfs)
+
+
+def fixed_observers(log: KeyframeLog, points: MapPoints, window: list[Keyframe], window_pids: np.ndarray,
+                    n_fixed: int) -> list[Keyframe]:
+    """Up to n_fixed keyframes outside the window that observed most of its points `window_pids` (among each
+    point's creating keyframe and its last MapPoints.OBSERVERS observers; newer first on ties), with their
+    measurements kept."""
+    if n_fixed <= 0 or len(window_pids) == 0:
+        return []
+    pts = points
+    wp = np.unique(window_pids)
+    obs = np.column_stack([pts.kf_obs[wp], pts.first_kf[wp]]).astype(np.int64)
+    n_kf = len(log.keyframes)
+    in_window = np.zeros(n_kf + 1, bool)
+    in_window[[kf.id for kf in window]] = True
+    ok = (obs >= 0) & ~in_window[np.where(obs >= 0, obs, n_kf)]
+    pairs = np.unique(np.repeat(np.arange(len(wp)), obs.shape[1])[ok.ravel()] * (n_kf + 1) + obs.ravel()[ok.ravel()])
+    counts = np.bincount(pairs % (n_kf + 1), minlength=n_kf)
+    order = np.lexsort((-np.arange(n_kf), -counts))
+    chosen = [int(k) for k in order[:n_fixed] if counts[k] > 0 and log.keyframes[int(k)].kept is not None]
+    return [log.keyframes[k] for k in chosen]
 
 
 def apply_bundle(job: BundleJob, res: BundleResult, points: MapPoints) -> None:
@@ -92,6 +132,9 @@ def apply_bundle(job: BundleJob, res: BundleResult, points: MapPoints) -> None:
         kf.pose = res.poses[slot]
         bad = (job.kf_slot == slot) & ~res.inliers
         kf.point_ids[job.feat[bad]] = -1
+    for j, kf in enumerate(job.fixed_kfs):  # held fixed: only their outlier observations go
+        bad = (job.kf_slot == len(job.window) + j) & ~res.inliers
+        kf.kept.point_ids[job.feat[bad]] = -1
     alive = pts.alive[job.point_ids]
     pts.pos[job.point_ids[alive]] = res.points[alive]
     well = alive & (condition_number_spd_3x3(res.point_info) < 1e12)

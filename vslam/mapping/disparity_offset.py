@@ -308,9 +308,12 @@ class DisparityOffset:
         for kf in log.keyframes:
             if kf.id > est.keyframe_ids[-1]:
                 kf.pose = corr @ kf.pose
+        far_depth = self.stereo.far_baselines * self.camera.baseline
         for kf in log.keyframes:
             if len(kf.point_ids):
                 kf.stereo = correct_depth(kf.stereo, step, self.camera, self.stereo)
+            elif kf.kept is not None:
+                kf.kept.add_disparity(step, self.camera.bf, far_depth, self.stereo.min_disparity_px)
         st, sig_d = self.stereo, self.stereo.disparity_sigma_px
         for c in self._solved_window:  # oldest first: newer observations overwrite older ones
             d = c.disparity + self.delta

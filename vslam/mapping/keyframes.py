@@ -105,4 +105,7 @@ def compact_map(log: KeyframeLog, points: MapPoints, params: FrontendParams, new
     for kf in log.keyframes[-max(2, params.map.ba_keyframes):]:
         has = kf.point_ids >= 0
         kf.point_ids[has] = new_id[kf.point_ids[has]]
+    for kf in log.keyframes:
+        if kf.kept is not None:
+            kf.kept.remap(new_id)
     return new_id

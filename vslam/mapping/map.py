@@ -13,6 +13,36 @@ from vslam.geometry.camera import StereoCamera
 
 
 @dataclass
+class KeyframeObservations:
+    """What a keyframe measured of its map points, kept for its whole life (about 30 kB) so a bundle adjustment can
+    hold it fixed beside newer keyframes: map-point id (M,), pixel (M, 2), right column (M,) px (nan: none), stereo
+    and far flags (M,), ORB octave (M,)."""
+
+    point_ids: np.ndarray
+    uv: np.ndarray
+    u_right: np.ndarray
+    stereo: np.ndarray
+    far: np.ndarray
+    octave: np.ndarray
+
+    def add_disparity(self, step: float, bf: float, far_depth: float, min_disparity: float) -> None:
+        """Follow a change of the disparity offset by `step` px as correct_depth does to a keyframe's stereo: right
+        columns move by -step; stereo only where the new disparity >= min_disparity px; far flags from the new
+        depth bf / d against far_depth (m)."""
+        s = np.flatnonzero(self.stereo)
+        self.u_right[s] -= step
+        d = self.uv[s, 0] - self.u_right[s]
+        self.stereo[s] = d >= min_disparity
+        self.far[s] = bf / np.maximum(d, 1e-9) > far_depth
+        self.u_right[s[d < min_disparity]] = np.nan
+
+    def remap(self, new_id: np.ndarray) -> None:
+        """Follow a map compaction (new id per old id, -1: dropped); dropped points become -1."""
+        has = self.point_ids >= 0
+        self.point_ids[has] = new_id[self.point_ids[has]]
+
+
+@dataclass
 class Keyframe:
     """A keyframe: its id, frame index, pose T_w_c, features, stereo depths and map-point id per feature (-1: none)."""
 
@@ -22,10 +52,23 @@ class Keyframe:
     features: Features
     stereo: StereoDepth
     point_ids: np.ndarray
+    kept: KeyframeObservations | None = None  # set when the per-feature data is released
+
+    def observations(self) -> KeyframeObservations:
+        """Its measurements of map points (the kept ones once the per-feature data is released)."""
+        if self.kept is not None:
+            return self.kept
+        f = np.flatnonzero(self.point_ids >= 0)
+        return KeyframeObservations(self.point_ids[f], self.features.uv[f], self.stereo.u_right[f],
+                                    self.stereo.valid[f], self.stereo.far[f], self.features.octave[f])
 
     def release_observations(self) -> None:
         """Drop the per-feature data (about 250 kB) once the keyframe has left every window that reads it; the
-        pose stays (trajectory, pose graph)."""
+        pose (trajectory, pose graph) and the measurements of its map points (`kept`) stay."""
+        if self.kept is None:
+            o = self.observations()
+            self.kept = KeyframeObservations(o.point_ids.copy(), o.uv.astype(np.float32), o.u_right.astype(np.float32),
+                                             o.stereo.copy(), o.far.copy(), o.octave.astype(np.int8))
         self.features = Features.empty()
         self.stereo = StereoDepth(*(np.zeros(0, a.dtype) for a in vars(self.stereo).values()))
         self.point_ids = np.zeros(0, np.int64)
