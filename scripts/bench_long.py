@@ -4,6 +4,7 @@ per lap (one forward and one backward pass) the cost per frame, loop closing per
 resident memory and APE.
 
     .venv/bin/python scripts/bench_long.py [CLIP] [--gt FILE] [--laps 10] [--work DIR] [--config FILE] [--peers]
+    .venv/bin/python scripts/bench_long.py sequences/sample --circuit --laps 3     # laps of a closed circuit
 
 After the first forward pass every frame revisits a mapped place, so a SLAM system whose cost grows with the area
 (not with time) keeps lap 10 as cheap as lap 1 and adds no keyframes after lap 1. With --peers, LIBVISO2 and
@@ -113,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", default="/tmp/vslam-long", help="folder for the view and the run (default /tmp/vslam-long)")
     ap.add_argument("--config", default=None, help="YAML config for vslam run")
     ap.add_argument("--peers", action="store_true", help="also run LIBVISO2 and ORB-SLAM3 on the same frames")
+    ap.add_argument("--circuit", action="store_true",
+                    help="the clip is a closed circuit (e.g. the built-in sample): a lap is one forward pass, so "
+                         "drift makes every lap after the first a loop closure")
     args = ap.parse_args(argv)
 
     reason = clip_views.shared_data_missing()
@@ -121,11 +125,15 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     gt = args.gt or (str(clip_views.RAW_0001_GT) if args.clip == str(clip_views.RAW_0001) else None)
     clip = clip_views.open_clip(args.clip, gt)
-    frames_idx = clip_views.forward_backward_laps(len(clip), 2 * args.laps)
+    if args.circuit:
+        frames_idx = np.tile(np.arange(len(clip)), args.laps)
+        bounds = [(k * len(clip), (k + 1) * len(clip)) for k in range(args.laps)]
+    else:
+        frames_idx = clip_views.forward_backward_laps(len(clip), 2 * args.laps)
+        bounds = lap_bounds(len(clip), args.laps)
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     view = clip_views.write_view(clip, work / "view", frames_idx)
-    bounds = lap_bounds(len(clip), args.laps)
     print(f"{args.laps} laps of {Path(args.clip).name} ({len(clip)} frames): {len(frames_idx)} frames -> {view}")
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
 

@@ -43,6 +43,8 @@ class LoopClosingParams:
     map_min_observations: int = 2  # map.ply keeps map points seen by at least this many keyframes
     events: LoopEventParams = field(default_factory=LoopEventParams)  # consistency of detections, re-solve rule
     background: bool = True  # optimise in a background thread (applied at the next keyframe: deterministic)
+    correct_map: bool = False  # move local mapping's keyframes and points into the corrected world when an
+    # optimisation is applied, so a place seen again after a loop is tracked against its old map (map reuse)
 
 
 @dataclass

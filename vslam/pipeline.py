@@ -66,7 +66,7 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
     if lp.solver not in ("gn", "lm"):
         raise VslamError(f"config loop.solver = {lp.solver!r}: choose 'gn' or 'lm'")
     return LoopClosing(camera, lp.detector, lp.kernel, lp.kernel_width, lp.odometry_information_scale, lp.solver,
-                       lp.max_iterations, lp.accept_weight, lp.events, lp.background)
+                       lp.max_iterations, lp.accept_weight, lp.events, lp.background, lp.correct_map)
 
 
 def prefetched(seq: Sequence, n: int) -> Iterator[tuple[int, StereoFrame, tuple[float, float]]]:

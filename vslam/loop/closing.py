@@ -74,6 +74,7 @@ class LoopClosing:
         self, camera: StereoCamera, detector: LoopConfig, kernel: str = "dcs", kernel_width: float = 3.0,
         odometry_information_scale: float = 0.1, solver: str = "gn", max_iterations: int = 50,
         accept_weight: float = 0.5, events: LoopEventParams | None = None, background: bool = True,
+        correct_map: bool = False,
     ) -> None:
         self.camera = camera
         self.detector = LoopDetector(detector, camera)
@@ -91,6 +92,8 @@ class LoopClosing:
         self.events = LoopEvents(events)
         self._pool = ThreadPoolExecutor(max_workers=1) if background else None
         self._pending: tuple[Future, np.ndarray, list[int], PoseGraph] | None = None  # result, newest pose, ids, graph
+        self.correct_map = bool(correct_map)
+        self._hinted = 0  # loops whose older keyframes were handed to local mapping by a map correction
 
     # ------------------------------------------------------------------ per frame / keyframe
     def add_keyframe(self, kf: Keyframe, log: KeyframeLog, connected: np.ndarray | None = None) -> int:
@@ -135,10 +138,26 @@ class LoopClosing:
     def process(self, res: FrameResult, mapping: LocalMapping) -> np.ndarray:
         """One frame of the pipeline: its keyframe (if any) to the detector, keyframes sharing map points with it
         being no candidates; returns the frame's pose T_w_c in the corrected world, with the corrections known now."""
+        pose = res.pose
         if res.is_keyframe:
+            if self.correct_map and self._pending is not None:
+                self._collect()
+                pose = self._move_map(mapping, res.keyframe.id)[res.keyframe.id] @ pose
             self.add_keyframe(res.keyframe, mapping.log, mapping.connected_keyframes(res.keyframe))
         ref = res.keyframe if res.is_keyframe else mapping.reference_keyframe
-        return self.add_frame(ref, res.pose)
+        return self.add_frame(ref, pose)
+
+    def _move_map(self, mapping: LocalMapping, reference_id: int) -> dict[int, np.ndarray]:
+        """Local mapping takes the corrected world (correct_map): its keyframes move to their corrected poses;
+        every frame recorded so far keeps its corrected pose, the corrections start again from identity.
+        Returns C_k (4x4) per keyframe id."""
+        hint = np.array([c.i for c in self.loops[self._hinted:]], np.int64)
+        self._hinted = len(self.loops)
+        moved = mapping.adopt_loop_correction(lambda kf: self.keyframe_pose(kf.id, kf.pose), reference_id, hint)
+        self._frames = [(r, self.keyframe_pose(r, T), rel) for r, T, rel in self._frames]
+        self.corrected = {}
+        self._correction = np.eye(4)
+        return moved
 
     def finish(self, log: KeyframeLog) -> int:
         """End of the sequence: flush the detector (short sequences), final optimisation when there are loops.

@@ -18,6 +18,8 @@ class Covisibility:
         self.log, self.points, self.params = log, points, params
         self.covisible = np.zeros(0, np.int64)
         self.reference_id = 0
+        self.hint = np.zeros(0, np.int64)  # keyframes a loop closure joined to the current place (and neighbours)
+        self._hint_frames = 0
 
     @property
     def reference_keyframe(self) -> Keyframe:
@@ -36,11 +38,25 @@ class Covisibility:
         n_kf = len(self.log.keyframes)
         r = self.reference_id
         kfs = np.concatenate([self.covisible, np.arange(max(0, r - 2), min(n_kf, r + 3)),
-                              np.arange(max(0, newest - 2), newest + 1)])
+                              np.arange(max(0, newest - 2), newest + 1), self.hint])
         return self.points.observed_by(kfs, n_kf)
+
+    HINT_FRAMES = 10  # frames a loop's keyframes stay in the local map unless tracking's covisibility keeps them
+
+    def add_hint(self, kf_ids: np.ndarray) -> None:
+        """Search the points of keyframes kf_ids (and their +-2 neighbours) for the next HINT_FRAMES frames: after a
+        loop closure moved the map, the place's older keyframes are not yet covisible with the current frame."""
+        n_kf = len(self.log.keyframes)
+        near = (np.asarray(kf_ids, np.int64)[:, None] + np.arange(-2, 3)[None, :]).ravel()
+        self.hint = np.unique(np.concatenate([self.hint, near[(near >= 0) & (near < n_kf)]]))
+        self._hint_frames = self.HINT_FRAMES
 
     def update(self, inlier_ids: np.ndarray) -> None:
         """Covisible keyframes (the local map's) and the reference keyframe from a tracked frame's inlier points."""
+        if self._hint_frames > 0:
+            self._hint_frames -= 1
+            if self._hint_frames == 0:
+                self.hint = np.zeros(0, np.int64)
         if len(inlier_ids) == 0 or not self.params.reuse_map:
             return
         counts = self.points.observer_counts(inlier_ids, len(self.log.keyframes))

@@ -84,6 +84,9 @@ def insert_keyframe(
         # A lost frame has no refinement Hessian: a weak information says so to the back-end.
         info = hessian if hessian is not None else np.eye(6) * 1e-6
         log.edges.append((prev.id, kf_id, info))
+        old = _covisible_old_keyframe(points, ids, kf_id, mp.local_keyframes, mp.covisibility_edge_min_points)
+        if old is not None and hessian is not None:
+            log.covisibility_edges.append((old, kf_id, info))
     log.keyframes.append(kf)
     # Only the newest keyframes' features are read again (keyframe rule, bundle adjustment window).
     keep = max(2, mp.ba_keyframes)
@@ -91,6 +94,19 @@ def insert_keyframe(
         log.keyframes[-keep - 1].release_observations()
     pts.cull(kf_id, mp.cull_min_found_ratio, mp.cull_after_keyframes)
     return kf
+
+
+def _covisible_old_keyframe(points: MapPoints, ids: np.ndarray, kf_id: int, local_keyframes: int,
+                            min_points: int) -> int | None:
+    """The keyframe of an earlier pass (older than the local_keyframes before kf_id) that observed most of the
+    tracked points `ids`, if at least min_points (0: never); the newest among equals."""
+    first_old = kf_id - local_keyframes
+    if min_points <= 0 or first_old <= 0 or len(ids) == 0:
+        return None
+    counts = points.observer_counts(ids, kf_id + 1)[:first_old]
+    if counts.max(initial=0) < min_points:
+        return None
+    return int(np.flatnonzero(counts == counts.max())[-1])
 
 
 def compact_map(log: KeyframeLog, points: MapPoints, params: FrontendParams, newest_kf: int) -> np.ndarray:

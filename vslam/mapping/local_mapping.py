@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from vslam.mapping.disparity_offset import DisparityOffset
 from vslam.mapping.keyframes import compact_map, insert_keyframe, need_keyframe
 from vslam.mapping.local_ba import BundleResult, solve_bundle
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
+from vslam.mapping.world_correction import move_map
 from vslam.params import FrontendParams
 from vslam.tracking.features import pyramid_scales
 from vslam.tracking.tracker import KeyframeCorrection, LocalMap, MotionUpdate, TrackedFrame
@@ -66,13 +68,15 @@ class LocalMapping:
         # keyframe windows re-estimate it at the end of process().
         self.offset = DisparityOffset(camera, self.scales, self.params.disparity_offset, self.params.stereo,
                                       self.params.motion.pixel_sigma)
+        self._world_correction: np.ndarray | None = None  # W the map moved by since the last local_map()
 
     # ---------------------------------------------------------------- what tracking reads
     def local_map(self) -> LocalMap:
         """The map-point ids the next frame searches, the point arrays and the disparity offset to apply."""
         if not self.log.keyframes:
             return LocalMap(self.points, np.zeros(0, np.int64), self.offset.delta, empty=True)
-        return LocalMap(self.points, self.covisibility.local_map_ids(), self.offset.delta)
+        W, self._world_correction = self._world_correction, None
+        return LocalMap(self.points, self.covisibility.local_map_ids(), self.offset.delta, world_correction=W)
 
     @property
     def reference_keyframe(self) -> Keyframe:
@@ -159,6 +163,23 @@ class LocalMapping:
             if n > 1e-9:
                 return float(np.linalg.norm(after[:3, 3]) / n)
         return None
+
+    def adopt_loop_correction(self, target: Callable[[Keyframe], np.ndarray], reference_id: int,
+                              loop_keyframes: np.ndarray) -> dict[int, np.ndarray]:
+        """Move the map into the loop-corrected world: a pending bundle adjustment is applied first, then every
+        keyframe takes target(kf) (its corrected T_w_c) and every point moves with its creating keyframe; the next
+        frame's tracking follows keyframe `reference_id` (the last frame's reference) and also searches the points
+        of `loop_keyframes` (the older ends of the loops, and their neighbours). Returns C_k per keyframe id."""
+        W = np.eye(4)
+        if self._ba_pending is not None:
+            moved = self._finish_bundle()
+            if moved is not None:
+                W = moved.new @ se3_inverse(moved.old)
+        corrections = move_map(self.log, self.points, target)
+        W = corrections[reference_id] @ W
+        self._world_correction = W if self._world_correction is None else W @ self._world_correction
+        self.covisibility.add_hint(np.asarray(loop_keyframes, np.int64))
+        return corrections
 
     # ---------------------------------------------------------------- bundle adjustment schedule
     def _run_bundle(self, job: BundleJob) -> BundleResult:

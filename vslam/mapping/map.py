@@ -222,10 +222,14 @@ class KeyframeLog:
 
     keyframes: list[Keyframe] = field(default_factory=list)
     edges: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
+    # Map reuse: (old keyframe id, new keyframe id, information) where a new keyframe tracked the points of a
+    # keyframe of an earlier pass; in the pose graph beside the odometry edges (ORB-SLAM's covisibility edges).
+    covisibility_edges: list[tuple[int, int, np.ndarray]] = field(default_factory=list)
 
     def odometry_edges(self) -> list[tuple[int, int, np.ndarray, np.ndarray]]:
-        """Edges (i, j, Z_ij = X_i^-1 X_j from the current, bundle-adjusted keyframe poses, information)."""
+        """Edges (i, j, Z_ij = X_i^-1 X_j from the current, bundle-adjusted keyframe poses, information): the
+        consecutive keyframes' and then the covisibility edges."""
         from vslam.geometry.se3 import se3_inverse
 
         poses = {kf.id: kf.pose for kf in self.keyframes}
-        return [(i, j, se3_inverse(poses[i]) @ poses[j], info) for i, j, info in self.edges]
+        return [(i, j, se3_inverse(poses[i]) @ poses[j], info) for i, j, info in self.edges + self.covisibility_edges]

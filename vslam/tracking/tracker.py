@@ -43,12 +43,15 @@ class StageTimer:
 class LocalMap:
     """What tracking reads of the map, handed over by local mapping each frame: the map-point arrays (MapPoints:
     pos, desc, angle, octave, ref_distance, covariance(ids); tracking counts n_visible), the ids to search, and the
-    disparity offset (px) the stereo depths are corrected by. `empty`: no keyframe yet, the frame starts the map."""
+    disparity offset (px) the stereo depths are corrected by. `empty`: no keyframe yet, the frame starts the map.
+    `world_correction`: local mapping moved its keyframes and points into the loop-corrected world since the last
+    frame; the last pose follows (T <- W T)."""
 
     points: Any
     ids: np.ndarray
     disparity_offset: float = 0.0
     empty: bool = False
+    world_correction: np.ndarray | None = None  # 4x4 W: the map moved by W since the last frame (a loop closed)
 
 
 @dataclass
@@ -132,6 +135,8 @@ class Tracker:
             timer.lap("stereo")
             return TrackedFrame(index, self.pose.copy(), "init", feats, depth, none, none, timer=timer)
 
+        if local_map.world_correction is not None:
+            self.pose = rigid(local_map.world_correction @ self.pose)  # the velocity is relative: unchanged
         T_pred = self.pose @ self.velocity
         # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
         cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
