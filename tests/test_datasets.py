@@ -11,7 +11,7 @@ import yaml
 
 from conftest import data_path
 from vslam.datasets import detect_dataset_format, open_sequence
-from vslam.datasets.base import read_grey
+from vslam.datasets.base import DamagedFrame, read_grey
 from vslam.errors import VslamError
 from vslam.trajectory import read_tum
 
@@ -366,8 +366,25 @@ def test_missing_folder(tmp_path):
         open_sequence(missing, fmt="euroc")
 
 
-def test_left_right_counts_differ(tmp_path):
+def test_left_without_right_is_a_damaged_frame(tmp_path):
+    """Images paired by name: a left image whose right one is missing is a frame of its own, skipped when read."""
     seq = write_kitti_odometry(tmp_path, n_left=3, n_right=2)
+    s = open_sequence(seq)
+    assert len(s) == 3
+    s[1]
+    with pytest.raises(DamagedFrame, match="other image of this stereo pair is missing") as e:
+        s[2]
+    assert e.value.reason == "missing partner" and e.value.path == seq / "image_0" / "000002.png"
+    (seq / "image_0" / "000001.png").unlink()  # now a right image without its left one
+    with pytest.raises(DamagedFrame, match="missing") as e:
+        open_sequence(seq)[1]
+    assert e.value.path == seq / "image_1" / "000001.png"
+
+
+def test_left_right_counts_differ_when_names_do_not_pair(tmp_path):
+    seq = write_kitti_odometry(tmp_path, n_left=3, n_right=2)
+    for i, p in enumerate(sorted((seq / "image_1").glob("*.png"))):
+        p.rename(p.with_name(f"right_{i:06d}.png"))
     with pytest.raises(VslamError, match="3 images.*has 2") as e:
         open_sequence(seq)
     assert str(seq / "image_0") in str(e.value) and str(seq / "image_1") in str(e.value)
@@ -377,6 +394,11 @@ def test_folder_counts_differ(tmp_path):
     ref = open_sequence(euroc_dir())
     folder = make_folder(tmp_path / "f", ref._left[:3], ref._right[:3], euroc_calibration())
     (folder / "right" / "0002.png").unlink()
+    s = open_sequence(folder)
+    with pytest.raises(DamagedFrame, match="missing"):
+        s[2]
+    for p in sorted((folder / "right").glob("*.png")):
+        p.rename(p.with_name("r" + p.name))
     with pytest.raises(VslamError, match="one image each per frame"):
         open_sequence(folder)
 
@@ -388,14 +410,33 @@ def test_unreadable_or_empty_image(tmp_path, content):
     bad.write_bytes(content)
     s = open_sequence(seq)  # the first frame is fine; frames are read lazily
     s[1]
-    with pytest.raises(VslamError, match="unreadable or empty") as e:
+    with pytest.raises(DamagedFrame, match="unreadable or empty") as e:
         s[2]
-    assert str(bad) in str(e.value)
+    assert str(bad) in str(e.value) and e.value.reason == "unreadable"
     first = seq / "image_0" / "000000.png"
     first.write_bytes(content)
-    with pytest.raises(VslamError, match="unreadable or empty") as e:
+    s = open_sequence(seq)  # a damaged first frame is skipped like any other: the size comes from the next one
+    with pytest.raises(DamagedFrame, match="unreadable or empty"):
+        s[0]
+    for p in (seq / "image_0").glob("*.png"):
+        p.write_bytes(content)
+    with pytest.raises(VslamError, match="unreadable or empty.*none of the first") as e:
         open_sequence(seq)
     assert str(first) in str(e.value)
+
+
+def test_truncated_and_wrong_size_images(tmp_path):
+    seq = write_kitti_odometry(tmp_path)
+    png = seq / "image_0" / "000001.png"
+    png.write_bytes(png.read_bytes()[:-20])
+    cv2.imwrite(str(seq / "image_1" / "000002.png"), np.zeros((40, 64), np.uint8))
+    s = open_sequence(seq)
+    with pytest.raises(DamagedFrame, match="truncated") as e:
+        s[1]
+    assert e.value.reason == "truncated" and e.value.path == png
+    with pytest.raises(DamagedFrame, match="64x40 but the sequence is 64x48") as e:
+        s[2]
+    assert e.value.reason == "wrong size"
 
 
 def test_calib_without_p1(tmp_path):

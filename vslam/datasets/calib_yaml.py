@@ -94,7 +94,7 @@ def _matrix(value: object, shape: tuple[int, ...], key: str, path: Path) -> np.n
     """`value` as a float64 array of `shape` with finite entries; VslamError naming the file and the key otherwise."""
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         a = None
     if a is None or a.size != int(np.prod(shape)) or not np.all(np.isfinite(a)):
         raise VslamError(
@@ -110,7 +110,7 @@ def _distortion(value: object, key: str, path: Path) -> np.ndarray:
         return np.zeros(5)
     try:
         a = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         a = None
     if a is None or a.size not in _DISTORTION_SIZES or not np.all(np.isfinite(a)):
         found = f"{a.size} coefficients" if a is not None else f"{value!r}"
@@ -123,7 +123,11 @@ def _camera(doc: dict, side: str, path: Path) -> tuple[np.ndarray, np.ndarray]:
     c = doc[side]
     if not isinstance(c, dict) or "K" not in c:
         raise VslamError(f"{path}: '{side}' must be a mapping with K (3x3) and D (distortion)")
-    return _matrix(c["K"], (3, 3), f"{side}.K", path), _distortion(c.get("D"), f"{side}.D", path)
+    K = _matrix(c["K"], (3, 3), f"{side}.K", path)
+    if not (K[0, 0] > 0 and K[1, 1] > 0 and np.allclose(K[2], [0, 0, 1]) and K[1, 0] == 0):
+        raise VslamError(f"{path}: '{side}.K' must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with positive focal "
+                         f"lengths; found {K.tolist()}")
+    return K, _distortion(c.get("D"), f"{side}.D", path)
 
 
 def _rectification(value: object, path: Path) -> dict[str, np.ndarray | None]:
@@ -151,12 +155,14 @@ def read_calib_yaml(path: str | Path) -> StereoCalibration:
                 "(write it with `vslam calibrate`)"
             )
     w, h = _matrix(doc["image_size"], (2,), "image_size", path)
-    if not (w > 0 and h > 0 and w == int(w) and h == int(h)):
+    if not (0 < w <= 100_000 and 0 < h <= 100_000 and w == int(w) and h == int(h)):
         raise VslamError(f"{path}: 'image_size' must be [width, height] in whole pixels; found {doc['image_size']!r}")
     image_size = (int(w), int(h))
     (K1, D1), (K2, D2) = _camera(doc, "left", path), _camera(doc, "right", path)
     R = _matrix(doc["R"], (3, 3), "R", path)
     T = _matrix(doc["T"], (3,), "T", path)
+    if not np.linalg.norm(T) > 0:
+        raise VslamError(f"{path}: 'T' is zero: the two cameras need a baseline (x_right = R x_left + T, metres)")
     det = float(np.linalg.det(R))
     if abs(det - 1.0) > 1e-3:
         raise VslamError(
@@ -164,10 +170,23 @@ def read_calib_yaml(path: str | Path) -> StereoCalibration:
             "of cv2.stereoCalibrate, row by row"
         )
     rms = doc.get("rms_px")
-    rms_px = float(rms) if rms is not None else float("nan")
+    try:
+        rms_px = float(rms) if rms is not None else float("nan")
+    except (TypeError, ValueError):
+        raise VslamError(f"{path}: 'rms_px' must be a number of pixels; found {rms!r}") from None
     extra = {k: v for k, v in doc.items() if k not in _KNOWN_KEYS}
     if doc.get("rectification") is None:
-        return StereoCalibration.from_extrinsics(image_size, K1, D1, K2, D2, R, T, rms_px, extra)
+        import cv2
+
+        try:
+            calib = StereoCalibration.from_extrinsics(image_size, K1, D1, K2, D2, R, T, rms_px, extra)
+        except cv2.error as exc:
+            raise VslamError(f"{path}: OpenCV cannot rectify this calibration ({str(exc).strip().splitlines()[-1][:80]});"
+                             " check K, D, R and T, or recalibrate") from None
+        if not all(np.all(np.isfinite(m)) for m in (calib.R1, calib.R2, calib.P1, calib.P2)):
+            raise VslamError(f"{path}: the stereo rectification of this calibration is degenerate (not finite); "
+                             "check K, D, R and T, or recalibrate")
+        return calib
     rect = _rectification(doc["rectification"], path)
     return StereoCalibration(image_size, K1, D1, K2, D2, R, T, rect["R1"], rect["R2"], rect["P1"], rect["P2"],
                              rect["Q"], rms_px, extra)

@@ -17,7 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.datasets.base import ImagePairSequence, read_yaml, require_dir, require_file
+from vslam.datasets.base import (
+    ImagePairSequence,
+    check_increasing,
+    first_image,
+    read_text,
+    read_yaml,
+    require_dir,
+    require_file,
+)
 from vslam.datasets.ground_truth import ground_truth_for_frames
 from vslam.datasets.rectify import StereoRectifier, stereo_rectify
 from vslam.errors import VslamError
@@ -36,11 +44,25 @@ def camera_params(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple
         fu, fv, cu, cv = (float(x) for x in data["intrinsics"])
         D = np.asarray(data["distortion_coefficients"], dtype=np.float64).reshape(-1)
         width, height = (int(x) for x in data["resolution"])
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OverflowError, IndexError) as exc:
         raise VslamError(
-            f"{path}: missing or malformed entry ({exc}); a EuRoC sensor.yaml needs T_BS (4x4 data), "
+            f"{path}: missing or malformed entry ({str(exc)[:60]}); a EuRoC sensor.yaml needs T_BS (4x4 data), "
             "intrinsics [fu, fv, cu, cv], distortion_coefficients and resolution [w, h]"
         ) from None
+    if not (np.all(np.isfinite(T_BS)) and np.all(np.isfinite(D)) and np.isfinite([fu, fv, cu, cv]).all()):
+        raise VslamError(f"{path}: T_BS, intrinsics or distortion_coefficients hold NaN or infinite numbers; restore "
+                         "the dataset's sensor.yaml")
+    if not (fu > 0 and fv > 0 and width > 0 and height > 0):
+        raise VslamError(f"{path}: focal lengths fu, fv ({fu:g}, {fv:g}) and resolution ({width}x{height}) must be "
+                         "positive; restore the dataset's sensor.yaml")
+    if not (0 < cu < width and 0 < cv < height):
+        raise VslamError(f"{path}: principal point ({cu:g}, {cv:g}) px lies outside the {width}x{height} image; "
+                         "restore the dataset's sensor.yaml")
+    R = T_BS[:3, :3]
+    if not (np.allclose(T_BS[3], [0, 0, 0, 1]) and np.allclose(R @ R.T, np.eye(3), atol=1e-3)
+            and abs(np.linalg.det(R) - 1) < 1e-3):
+        raise VslamError(f"{path}: T_BS is not a rigid transform (rotation and translation, last row 0 0 0 1); "
+                         "restore the dataset's sensor.yaml")
     model = str(data.get("distortion_model", "radial-tangential"))
     if model not in ("radial-tangential", "radtan", "plumb_bob") or D.size not in (4, 5, 8):
         raise VslamError(
@@ -55,7 +77,7 @@ def read_image_list(path: Path) -> tuple[np.ndarray, list[str]]:
     """(timestamps in ns (N,) int64, file names) from a EuRoC camera data.csv."""
     require_file(path, "EuRoC camera image list data.csv")
     stamps, names = [], []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "EuRoC camera image list data.csv").splitlines(), 1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
@@ -65,9 +87,14 @@ def read_image_list(path: Path) -> tuple[np.ndarray, list[str]]:
             names.append(parts[1])
         except (ValueError, IndexError):
             raise VslamError(f"{path}:{lineno}: expected 'timestamp_ns,filename', found {s[:60]!r}") from None
+        if not (0 <= stamps[-1] < 2**63) or not names[-1]:
+            raise VslamError(f"{path}:{lineno}: expected 'timestamp_ns,filename' with a non-negative 64-bit "
+                             f"timestamp and a file name, found {s[:60]!r}")
     if not stamps:
         raise VslamError(f"{path}: lists no images; restore the dataset's data.csv")
-    return np.array(stamps, dtype=np.int64), names
+    t = np.array(stamps, dtype=np.int64)
+    check_increasing(t.astype(np.float64), path)
+    return t, names
 
 
 def pair_by_timestamp(t_left: np.ndarray, t_right: np.ndarray, tol_ns: int) -> tuple[np.ndarray, np.ndarray]:
@@ -122,14 +149,18 @@ class Euroc(ImagePairSequence):
                 f"{cams[0] / 'data.csv'} and {cams[1] / 'data.csv'}: no left and right images share a timestamp "
                 f"(within {PAIR_TOLERANCE_NS / 1e6:g} ms); use the two cameras of one recording"
             )
+        # An image listed in data.csv but missing on disk is a damaged frame, skipped when read.
         self._left = [cams[0] / "data" / n0[i] for i in i0]
         self._right = [cams[1] / "data" / n1[i] for i in i1]
-        for p in (*self._left, *self._right):
-            if not p.is_file():
-                raise VslamError(f"{p}: image listed in data.csv is missing; restore it or remove its line from data.csv")
         self.timestamps_ns = t0[i0]
         self._times = self.timestamps_ns.astype(np.float64) * 1e-9
         self._shape = (size0[1], size0[0])
+        first = first_image([p if p.is_file() else None for p in self._left])
+        if first.shape != self._shape:
+            raise VslamError(
+                f"{cams[0] / 'data'}: images are {first.shape[1]}x{first.shape[0]} but {cams[0] / 'sensor.yaml'} has "
+                f"resolution {size0[0]}x{size0[1]}; use the sensor.yaml of this camera"
+            )
         self.T_B_c0 = T_B_c0
 
         if gt is None and (mav0 / "state_groundtruth_estimate0" / "data.csv").is_file():

@@ -17,9 +17,9 @@ import numpy as np
 
 from vslam.datasets.base import (
     ImagePairSequence,
-    check_pair_counts,
+    first_image,
     list_images,
-    read_grey,
+    pair_images,
     read_times,
     require_dir,
 )
@@ -36,6 +36,9 @@ NOMINAL_RATE_HZ = 10.0
 def camera_from_rectification(rect: StereoRectification, size: tuple[int, int], path: Path) -> StereoCamera:
     """Rectified StereoCamera from P1, P2: baseline -P2[0,3]/P2[0,0] metres, which must be > 0."""
     P1, P2 = rect.P1, rect.P2
+    if not (np.all(np.isfinite(P1)) and np.all(np.isfinite(P2)) and P1[0, 0] > 0 and P1[1, 1] > 0 and P2[0, 0] > 0):
+        raise VslamError(f"{path}: the rectification's projections P1, P2 are not finite with positive focal lengths; "
+                         "recalibrate, or delete the 'rectification' entry to let vslam compute it")
     baseline = float(-P2[0, 3] / P2[0, 0])
     if not baseline > 0:
         raise VslamError(
@@ -61,17 +64,15 @@ class StereoFolder(ImagePairSequence):
         self.path = require_dir(Path(path), "stereo folder with left/, right/ and calib.yaml")
         left_dir = require_dir(self.path / "left", "left images")
         right_dir = require_dir(self.path / "right", "right images")
-        self._left = list_images(left_dir)
-        self._right = list_images(right_dir)
-        check_pair_counts(self._left, self._right, left_dir, right_dir)
+        self._left, self._right = pair_images(list_images(left_dir), list_images(right_dir), left_dir, right_dir)
         calib_path = self.path / "calib.yaml"
         self.calibration = read_calib_yaml(calib_path)
         c = self.calibration
         size = c.image_size
-        first = read_grey(self._left[0])
+        first = first_image(self._left)
         if (first.shape[1], first.shape[0]) != size:
             raise VslamError(
-                f"{self._left[0]}: image is {first.shape[1]}x{first.shape[0]} but {calib_path} has image_size "
+                f"{left_dir}: images are {first.shape[1]}x{first.shape[0]} but {calib_path} has image_size "
                 f"{size[0]}x{size[1]}; use the calibration of this camera"
             )
         self._shape = first.shape

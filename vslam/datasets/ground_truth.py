@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vslam.datasets.base import check_increasing
 from vslam.errors import VslamError
 from vslam.trajectory.core import Trajectory
 from vslam.trajectory.io import detect_format, read_trajectory
@@ -20,8 +21,8 @@ def ground_truth_for_frames(
 ) -> tuple[Trajectory, np.ndarray, str]:
     """(trajectory, frame indices, file format) of ground truth poses matched to frames, frame timestamps in s.
 
-    A KITTI pose file has no timestamps: it must hold exactly one pose per frame. A TUM or EuRoC file is
-    associated by timestamp (nearest within `max_diff` s); frames without a ground-truth pose are left out,
+    A KITTI pose file has no timestamps: it must hold exactly one pose per frame. A TUM or EuRoC file (timestamps
+    increasing) is associated by timestamp (nearest within `max_diff` s); frames without a ground-truth pose are left out,
     so the returned trajectory carries the *frame* timestamps of the frames that have one, in frame order.
     """
     path = Path(path)
@@ -38,6 +39,7 @@ def ground_truth_for_frames(
             )
         return Trajectory(frame_times.copy(), gt.poses), np.arange(len(frame_times)), fmt
     gt = read_trajectory(path, fmt)
+    check_increasing(gt.timestamps, path, "ground-truth timestamp")
     # Per frame the nearest ground-truth stamp (not evo's shorter-trajectory base): each frame gets at most one pose.
     i_frame, i_gt = nearest_stamps(frame_times, gt.timestamps, max_diff)
     if len(i_frame) == 0:

@@ -15,9 +15,10 @@ import numpy as np
 
 from vslam.datasets.base import (
     ImagePairSequence,
-    check_pair_counts,
+    first_image,
     list_images,
-    read_grey,
+    pair_images,
+    read_text,
     read_times,
     require_dir,
     require_file,
@@ -35,16 +36,15 @@ def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
     """All 'KEY: v1 v2 ...' rows of a KITTI calibration file as float arrays (no reshaping)."""
     require_file(path, "KITTI calibration")
     out: dict[str, np.ndarray] = {}
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            if ":" not in line:
-                continue
-            key, _, rest = line.partition(":")
-            try:
-                out[key.strip()] = np.array([float(x) for x in rest.split()], dtype=np.float64)
-            except ValueError:
-                # Non-numeric rows (e.g. calib_time in calib_cam_to_cam.txt) are not needed.
-                continue
+    for line in read_text(path, "KITTI calibration").splitlines():
+        if ":" not in line:
+            continue
+        key, _, rest = line.partition(":")
+        try:
+            out[key.strip()] = np.array([float(x) for x in rest.split()], dtype=np.float64)
+        except ValueError:
+            # Non-numeric rows (e.g. calib_time in calib_cam_to_cam.txt) are not needed.
+            continue
     return out
 
 
@@ -55,16 +55,33 @@ def projection(calib: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray
     v = calib[key]
     if v.size != 12:
         raise VslamError(f"{path}: row '{key}:' has {v.size} numbers, expected 12 (3x4 projection matrix)")
-    return v.reshape(3, 4)
+    if not np.all(np.isfinite(v)):
+        raise VslamError(f"{path}: row '{key}:' holds NaN or infinite numbers; restore the calibration file")
+    P = v.reshape(3, 4)
+    for name, value in (("fx", P[0, 0]), ("fy", P[1, 1])):
+        if not value > 0:
+            raise VslamError(f"{path}: row '{key}:' has focal length {name} = {value:g}, which must be positive; "
+                             "the calibration is wrong")
+    if abs(np.linalg.det(P[:, :3])) < 1e-12 * P[0, 0] * P[1, 1] or not np.allclose(P[2, :3], [0, 0, 1], atol=1e-6):
+        raise VslamError(f"{path}: row '{key}:' is not a rectified projection (K [R | t] with the third row "
+                         "[0 0 1 tz]); use the calibration of this sequence")
+    return P
 
 
 def stereo_camera_from_projections(
     P_left: np.ndarray, P_right: np.ndarray, width: int, height: int, path: Path
 ) -> StereoCamera:
-    """Rectified StereoCamera from two KITTI projections; baseline (P_l[0,3] - P_r[0,3]) / fx must be > 0 m."""
+    """Rectified StereoCamera from two KITTI projections; baseline (P_l[0,3] - P_r[0,3]) / fx must be > 0 m, the
+    focal lengths positive and the principal point inside the width x height image (px)."""
     fx = float(P_left[0, 0])
-    if fx <= 0:
+    if not fx > 0 or not P_right[0, 0] > 0:
         raise VslamError(f"{path}: focal length fx = {fx} is not positive; the calibration is wrong")
+    cx, cy = float(P_left[0, 2]), float(P_left[1, 2])
+    if not (0 < cx < width and 0 < cy < height):
+        raise VslamError(
+            f"{path}: principal point ({cx:g}, {cy:g}) px lies outside the {width}x{height} images; the "
+            "calibration is for another camera or image size: use this sequence's calibration"
+        )
     baseline = float((P_left[0, 3] - P_right[0, 3]) / P_right[0, 0])
     if not baseline > 0:
         raise VslamError(
@@ -101,6 +118,9 @@ class KittiOdometry(ImagePairSequence):
         self.path = _find_sequence_dir(root)
         calib_path = self.path / "calib.txt"
         calib = read_kitti_calib(calib_path)
+        for key in ("P0", "P1"):
+            if key not in calib:
+                projection(calib, key, calib_path)  # names the missing row before any other row is checked
         P0 = projection(calib, "P0", calib_path)
         P1 = projection(calib, "P1", calib_path)
         if (self.path / "image_0").is_dir() or not (self.path / "image_2").is_dir():
@@ -111,10 +131,8 @@ class KittiOdometry(ImagePairSequence):
             P_left, P_right = projection(calib, "P2", calib_path), projection(calib, "P3", calib_path)
         require_dir(left_dir, "left images")
         require_dir(right_dir, "right images")
-        self._left = list_images(left_dir)
-        self._right = list_images(right_dir)
-        check_pair_counts(self._left, self._right, left_dir, right_dir)
-        first = read_grey(self._left[0])
+        self._left, self._right = pair_images(list_images(left_dir), list_images(right_dir), left_dir, right_dir)
+        first = first_image(self._left)
         self._shape = first.shape
         self.camera = stereo_camera_from_projections(P_left, P_right, first.shape[1], first.shape[0], calib_path)
 

@@ -11,15 +11,18 @@ of cam0 poses given as `gt` (one per frame), or a TUM/EuRoC file on the same rel
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 
 from vslam.datasets.base import (
     ImagePairSequence,
-    check_pair_counts,
+    check_increasing,
+    first_image,
     list_images,
-    read_grey,
+    pair_images,
+    read_text,
     require_dir,
     require_file,
 )
@@ -28,22 +31,35 @@ from vslam.datasets.kitti_odometry import projection, read_kitti_calib, stereo_c
 from vslam.datasets.rectify import StereoRectification, StereoRectifier
 from vslam.errors import VslamError
 
+_DATE_TIME = re.compile(r"\d{4}-\d{2}-\d{2}[ T]\d{2}:\d{2}:\d{2}(\.\d{1,9})?")
+
 
 def read_kitti_raw_timestamps(path: Path, n_frames: int) -> tuple[np.ndarray, np.datetime64]:
     """(seconds since the first line (N,), absolute datetime64 of the first line) of a KITTI raw timestamps.txt."""
     require_file(path, "KITTI raw timestamps")
-    lines = [s.strip() for s in path.read_text().splitlines() if s.strip()]
-    try:
-        stamps = np.array([np.datetime64(s.replace(" ", "T"), "ns") for s in lines])
-    except ValueError as exc:
-        raise VslamError(f"{path}: not a KITTI date-time line ({exc}); expected 'YYYY-MM-DD hh:mm:ss.fffffffff'") from None
+    lines = [s.strip() for s in read_text(path, "KITTI raw timestamps").splitlines() if s.strip()]
+    stamps = np.empty(len(lines), "datetime64[ns]")
+    for lineno, line in enumerate(lines, 1):
+        if not _DATE_TIME.fullmatch(line):
+            raise VslamError(f"{path}: line {lineno} is not a KITTI date-time ({line[:40]!r}); expected "
+                             "'YYYY-MM-DD hh:mm:ss.fffffffff'")
+        try:
+            stamps[lineno - 1] = np.datetime64(line.replace(" ", "T"), "ns")
+        except (ValueError, TypeError, OverflowError) as exc:
+            raise VslamError(f"{path}: line {lineno} is not a KITTI date-time ({str(exc)[:60]}); expected "
+                             "'YYYY-MM-DD hh:mm:ss.fffffffff'") from None
+        if np.isnat(stamps[lineno - 1]):
+            raise VslamError(f"{path}: line {lineno} is not a KITTI date-time ({line[:40]!r}); expected "
+                             "'YYYY-MM-DD hh:mm:ss.fffffffff'")
     if len(stamps) != n_frames:
         raise VslamError(
             f"{path} has {len(stamps)} timestamps but there are {n_frames} frames; "
             "give one timestamp per frame"
         )
     rel_ns = (stamps - stamps[0]).astype(np.int64)
-    return rel_ns.astype(np.float64) * 1e-9, stamps[0]
+    rel = rel_ns.astype(np.float64) * 1e-9
+    check_increasing(rel, path)
+    return rel, stamps[0]
 
 
 def calib_vector(calib: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
@@ -64,9 +80,7 @@ class KittiRaw(ImagePairSequence):
         self.path = require_dir(Path(path), "KITTI raw drive folder")
         left_dir = require_dir(self.path / "image_00" / "data", "left images of a KITTI raw drive")
         right_dir = require_dir(self.path / "image_01" / "data", "right images of a KITTI raw drive")
-        self._left = list_images(left_dir)
-        self._right = list_images(right_dir)
-        check_pair_counts(self._left, self._right, left_dir, right_dir)
+        self._left, self._right = pair_images(list_images(left_dir), list_images(right_dir), left_dir, right_dir)
 
         calib_path = self.path.parent / "calib_cam_to_cam.txt"
         if not calib_path.is_file() and (self.path / "calib_cam_to_cam.txt").is_file():
@@ -78,12 +92,17 @@ class KittiRaw(ImagePairSequence):
         calib = read_kitti_calib(calib_path)
         P_left = projection(calib, "P_rect_00", calib_path)
         P_right = projection(calib, "P_rect_01", calib_path)
-        w_rect, h_rect = (int(x) for x in calib_vector(calib, "S_rect_00", 2, calib_path))
+        s_rect = calib_vector(calib, "S_rect_00", 2, calib_path)
+        if not (np.all(np.isfinite(s_rect)) and np.all(s_rect >= 1)):
+            raise VslamError(f"{calib_path}: row 'S_rect_00:' must be the image width and height in pixels; found "
+                             f"{s_rect.tolist()}")
+        w_rect, h_rect = (int(x) for x in s_rect)
 
-        first = read_grey(self._left[0])
+        first = first_image(self._left)
         h, w = first.shape
         s00 = calib.get("S_00")
-        raw_size = (int(s00[0]), int(s00[1])) if s00 is not None and s00.size == 2 else None
+        raw_size = (int(s00[0]), int(s00[1])) if s00 is not None and s00.size == 2 and np.all(np.isfinite(s00)) \
+            else None
         self._rectifier: StereoRectifier | None = None
         if (w, h) == (w_rect, h_rect) and not self.path.name.endswith("_extract"):
             self._shape = (h, w)
