@@ -14,21 +14,34 @@ from vslam.trajectory.core import Trajectory
 FORMATS = ("kitti", "tum", "euroc")
 
 
-def _load_numbers(path: Path, delimiter: str | None = None) -> np.ndarray:
-    """Numeric rows of a text file, skipping blank lines and lines starting with '#'."""
+def _text_lines(path: Path) -> list[str]:
+    """The lines of a trajectory file; VslamError naming it when it is missing, unreadable or not text."""
     path = Path(path)
     if not path.is_file():
         raise VslamError(f"{path}: trajectory file not found; check the path")
+    try:
+        return path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise VslamError(f"{path}: not a text file; a trajectory file holds lines of numbers") from None
+    except OSError as exc:
+        raise VslamError(f"{path}: cannot read it ({exc.strerror}); check its permissions") from None
+
+
+def _load_numbers(path: Path, delimiter: str | None = None) -> np.ndarray:
+    """Numeric rows of a text file, skipping blank lines and lines starting with '#' (or a letter: headers);
+    VslamError for a line that is not numbers, a NaN or infinite value, or rows of different lengths."""
+    path = Path(path)
     rows = []
-    with open(path) as f:
-        for lineno, line in enumerate(f, 1):
-            s = line.strip()
-            if not s or s.startswith("#") or s[0].isalpha():
-                continue
-            try:
-                rows.append([float(x) for x in (s.split(delimiter) if delimiter else s.replace(",", " ").split())])
-            except ValueError:
-                raise VslamError(f"{path}:{lineno}: not a line of numbers: {s[:60]!r}") from None
+    for lineno, line in enumerate(_text_lines(path), 1):
+        s = line.strip()
+        if not s or s.startswith("#") or s[0].isalpha():
+            continue
+        try:
+            rows.append([float(x) for x in (s.split(delimiter) if delimiter else s.replace(",", " ").split())])
+        except ValueError:
+            raise VslamError(f"{path}:{lineno}: not a line of numbers: {s[:60]!r}") from None
+        if not np.all(np.isfinite(rows[-1])):
+            raise VslamError(f"{path}:{lineno}: NaN or infinite value in {s[:60]!r}; the file is damaged")
     if not rows:
         raise VslamError(f"{path}: no poses found; the file is empty")
     widths = {len(r) for r in rows}
@@ -40,24 +53,21 @@ def _load_numbers(path: Path, delimiter: str | None = None) -> np.ndarray:
 def detect_format(path: str | Path) -> str:
     """Guess 'kitti', 'tum' or 'euroc' from a trajectory file's first data line."""
     path = Path(path)
-    if not path.is_file():
-        raise VslamError(f"{path}: trajectory file not found; check the path")
-    with open(path) as f:
-        for line in f:
-            s = line.strip()
-            if not s or s.startswith("#") or s[0].isalpha():
-                continue
-            n_comma = s.count(",")
-            n = len(s.replace(",", " ").split())
-            if n == 12:
-                return "kitti"
-            if n == 8 and n_comma == 0:
-                return "tum"
-            if n_comma > 0 and n >= 8:
-                return "euroc"
-            if n == 8:
-                return "tum"
-            break
+    for line in _text_lines(path):
+        s = line.strip()
+        if not s or s.startswith("#") or s[0].isalpha():
+            continue
+        n_comma = s.count(",")
+        n = len(s.replace(",", " ").split())
+        if n == 12:
+            return "kitti"
+        if n == 8 and n_comma == 0:
+            return "tum"
+        if n_comma > 0 and n >= 8:
+            return "euroc"
+        if n == 8:
+            return "tum"
+        break
     raise VslamError(
         f"{path}: cannot tell the trajectory format (expected 12 numbers a line for KITTI, 8 for TUM, "
         "or a EuRoC csv); pass the format explicitly"
@@ -93,7 +103,18 @@ def read_tum(path: str | Path) -> Trajectory:
     data = _load_numbers(Path(path))
     if data.shape[1] != 8:
         raise VslamError(f"{path}: a TUM file has 8 numbers a line (t x y z qx qy qz qw), found {data.shape[1]}")
-    return Trajectory(data[:, 0], make_pose(quat_to_rotmat(data[:, 4:8]), data[:, 1:4]))
+    return Trajectory(data[:, 0], make_pose(quat_to_rotmat(_unit_quaternions(data[:, 4:8], path)), data[:, 1:4]))
+
+
+def _unit_quaternions(q: np.ndarray, path: Path) -> np.ndarray:
+    """Quaternions (N, 4) as given (quat_to_rotmat normalises them); VslamError naming the first pose whose
+    quaternion has (nearly) zero length."""
+    norm = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(~(norm > 1e-6))
+    if len(bad):
+        raise VslamError(f"{path}: pose {int(bad[0]) + 1} has a quaternion of length {norm[bad[0]]:.3g}; a rotation "
+                         "needs a unit quaternion: the file is damaged")
+    return q
 
 
 def write_tum(path: str | Path, traj: Trajectory) -> None:
@@ -107,7 +128,7 @@ def read_euroc(path: str | Path) -> Trajectory:
     data = _load_numbers(Path(path))
     if data.shape[1] < 8:
         raise VslamError(f"{path}: a EuRoC csv needs at least 8 columns (t_ns, p xyz, q wxyz), found {data.shape[1]}")
-    q_xyzw = data[:, [5, 6, 7, 4]]
+    q_xyzw = _unit_quaternions(data[:, [5, 6, 7, 4]], path)
     return Trajectory(data[:, 0] * 1e-9, make_pose(quat_to_rotmat(q_xyzw), data[:, 1:4]))
 
 
