@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,8 @@ class RunParams:
     evaluate: bool = True  # metrics.json + report when ground truth exists
     export_map: bool = True  # map.ply: map points in the (corrected) world frame
     export_colmap: bool = True  # colmap/: COLMAP model of the keyframes and map points
+    strict: bool = False  # stop at the first damaged frame (exit 2) instead of skipping it (--strict)
+    max_skipped_share: float = 0.2  # stop (exit 2) once more than this share of the frames is skipped as damaged
 
 
 @dataclass
@@ -74,6 +77,8 @@ def _apply(obj: Any, values: dict, where: str, source: str) -> None:
             _apply(current, value or {}, path, source)
             continue
         kind = hints[key]
+        if kind in (int, float) and isinstance(value, float) and not math.isfinite(value):
+            raise VslamError(f"{source}: setting '{path}' = {value!r} is not a finite number")
         try:
             if kind is bool:
                 if not isinstance(value, bool):
@@ -87,28 +92,131 @@ def _apply(obj: Any, values: dict, where: str, source: str) -> None:
                 setattr(obj, key, kind(value))
             else:
                 setattr(obj, key, value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise VslamError(
-                f"{source}: setting '{path}' = {value!r} is not a valid {getattr(kind, '__name__', kind)}"
+                f"{source}: setting '{path}' = {str(value)[:40]!r} is not a valid {getattr(kind, '__name__', kind)}"
             ) from None
 
 
+# Ranges of the numeric settings (dotted name -> (lowest, highest, lowest excluded)); every other number must be
+# finite and >= 0 (counts, thresholds, distances), except those in _SIGNED. A bound of None is open.
+_POSITIVE = (0.0, None, True)
+_AT_LEAST_ONE = (1, None, False)
+_SHARE = (0.0, 1.0, False)
+_RANGES: dict[str, tuple[float | None, float | None, bool]] = {
+    **{f"frontend.features.{k}": _AT_LEAST_ONE for k in ("n_features", "n_levels", "cell_size", "patch_size")},
+    "frontend.features.pool_factor": (1.0, None, False),
+    "frontend.features.scale_factor": (1.0, None, True),
+    "frontend.features.fast_threshold": (1, 255, False),
+    "frontend.features.fast_threshold_low": (1, 255, False),
+    "frontend.stereo.min_depth": _POSITIVE,
+    "frontend.stereo.max_hamming": (0, 256, False),
+    "frontend.stereo.ratio": (0.0, 1.0, True),
+    "frontend.stereo.far_baselines": _POSITIVE,
+    "frontend.stereo.disparity_sigma_px": _POSITIVE,
+    "frontend.tracking.search_radius": _POSITIVE,
+    "frontend.tracking.wide_radius": _POSITIVE,
+    "frontend.tracking.max_hamming": (0, 256, False),
+    "frontend.tracking.ratio": (0.0, 1.0, True),
+    "frontend.tracking.orientation_bins": _AT_LEAST_ONE,
+    "frontend.tracking.orientation_keep": _AT_LEAST_ONE,
+    "frontend.motion.ransac_reproj_px": _POSITIVE,
+    "frontend.motion.ransac_iterations": _AT_LEAST_ONE,
+    "frontend.motion.ransac_confidence": (0.0, 1.0, True),
+    "frontend.motion.min_inliers": (4, None, False),  # PnP needs at least four points
+    "frontend.motion.pixel_sigma": _POSITIVE,
+    "frontend.motion.huber_stereo": _POSITIVE,
+    "frontend.motion.huber_mono": _POSITIVE,
+    "frontend.motion.refine_rounds": _AT_LEAST_ONE,
+    "frontend.motion.refine_iterations": _AT_LEAST_ONE,
+    "frontend.motion.converged_step": _POSITIVE,
+    "frontend.map.local_keyframes": _AT_LEAST_ONE,
+    "frontend.map.keyframe_tracked_ratio": _SHARE,
+    "frontend.map.keyframe_max_frames": _AT_LEAST_ONE,
+    "frontend.map.max_new_points": _AT_LEAST_ONE,
+    "frontend.map.cull_min_found_ratio": _SHARE,
+    "frontend.map.ba_iterations": _AT_LEAST_ONE,
+    "frontend.map.ba_min_gain": _SHARE,
+    "frontend.map.ba_nice": (-20, 19, False),
+    "frontend.map.ba_every": _AT_LEAST_ONE,
+    "frontend.map.ba_max_points": _AT_LEAST_ONE,
+    "frontend.disparity_offset.window_keyframes": (2, None, False),
+    "frontend.disparity_offset.min_keyframes": (2, None, False),
+    "frontend.disparity_offset.sigma_inflation": _POSITIVE,
+    "frontend.disparity_offset.iterations": _AT_LEAST_ONE,
+    "frontend.disparity_offset.rounds": _AT_LEAST_ONE,
+    "run.max_skipped_share": _SHARE,
+    "loop.detector.vocabulary_branching": (2, None, False),
+    "loop.detector.vocabulary_depth": _AT_LEAST_ONE,
+    "loop.detector.vocabulary_train_keyframes": _AT_LEAST_ONE,
+    "loop.detector.recent_keyframes": _AT_LEAST_ONE,
+    "loop.detector.max_candidates": _AT_LEAST_ONE,
+    "loop.detector.max_loops": _AT_LEAST_ONE,
+    "loop.detector.ratio": (0.0, 1.0, True),
+    "loop.detector.max_hamming": (0, 256, False),
+    "loop.detector.min_inliers": (4, None, False),
+    "loop.detector.ransac_reprojection_px": _POSITIVE,
+    "loop.detector.ransac_iterations": _AT_LEAST_ONE,
+    "loop.detector.pixel_sigma": _POSITIVE,
+    "loop.detector.max_translation": _POSITIVE,
+    "loop.detector.max_translation_std": _POSITIVE,
+    "loop.kernel_width": _POSITIVE,
+    "loop.odometry_information_scale": _POSITIVE,
+    "loop.max_iterations": _AT_LEAST_ONE,
+    "loop.accept_weight": _SHARE,
+    "loop.map_min_observations": _AT_LEAST_ONE,
+    "loop.events.consistent_detections": _AT_LEAST_ONE,
+    "loop.events.reoptimize_chi2": _POSITIVE,
+}
+_SIGNED = ("frontend.disparity_offset.initial_px",)
+
+
+def _numbers(obj: Any, where: str = "") -> typing.Iterator[tuple[str, float]]:
+    """(dotted name, value) of every int/float setting of a (nested dataclass) config."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{where}.{f.name}" if where else f.name
+        if dataclasses.is_dataclass(value):
+            yield from _numbers(value, name)
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            yield name, value
+
+
+def check_config(cfg: Config, source: str = "config") -> None:
+    """VslamError naming the first setting out of its range (see _RANGES: counts >= 1, shares in [0, 1], sigmas
+    > 0, other numbers finite and >= 0) and the file it came from."""
+    for name, value in _numbers(cfg):
+        lo, hi, lo_open = _RANGES.get(name, (None, None, False) if name in _SIGNED else (0, None, False))
+        ok = math.isfinite(value) and (lo is None or (value > lo if lo_open else value >= lo)) \
+            and (hi is None or value <= hi)
+        if not ok:
+            lo_text = None if lo is None else (f"above {lo:g}" if lo_open else f"at least {lo:g}")
+            want = " and ".join(t for t in (lo_text, None if hi is None else f"at most {hi:g}") if t) or "finite"
+            raise VslamError(f"{source}: setting '{name}' = {value!r} is out of range: it must be {want}; "
+                             "fix the value (config.yaml of a run lists every setting with its default)")
+    fp = cfg.frontend.features
+    if fp.fast_threshold_low > fp.fast_threshold:
+        raise VslamError(f"{source}: setting 'frontend.features.fast_threshold_low' = {fp.fast_threshold_low} is "
+                         f"above fast_threshold = {fp.fast_threshold}; the low threshold must not exceed it")
+
+
 def load_config(path: str | Path | None = None, overrides: dict | None = None) -> Config:
-    """Defaults, then the YAML file at `path` (if given), then `overrides` (nested dict)."""
-    import yaml
+    """Defaults, then the YAML file at `path` (if given), then `overrides` (nested dict); every value checked
+    against its type and range (VslamError naming the file and the setting)."""
+    from vslam.datasets.base import parse_yaml, read_text
 
     cfg = Config()
+    source = "config"
     if path is not None:
         p = Path(path)
         if not p.is_file():
             raise VslamError(f"{p}: config file not found; check the path (or run without --config)")
-        try:
-            data = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as exc:
-            raise VslamError(f"{p}: not valid YAML ({exc}); fix the syntax") from None
-        _apply(cfg, data, "", str(p))
+        data = parse_yaml(read_text(p, "YAML config"), p, "config syntax") or {}
+        source = str(p)
+        _apply(cfg, data, "", source)
     if overrides:
         _apply(cfg, overrides, "", "overrides")
+    check_config(cfg, source)
     return cfg
 
 
@@ -116,5 +224,4 @@ def dump_config(cfg: Config, path: str | Path) -> None:
     """Write the full config as YAML (loadable again with load_config)."""
     import yaml
 
-    with open(path, "w") as f:
-        yaml.safe_dump(config_to_dict(cfg), f, sort_keys=False)
+    Path(path).write_text(yaml.safe_dump(config_to_dict(cfg), sort_keys=False))
