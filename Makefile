@@ -49,7 +49,7 @@ $(SAMPLE): | $(STAMP)
 	$(BIN)/python scripts/make_sample.py -o sequences/sample
 
 demo: syslibs $(STAMP) $(SAMPLE)
-	$(BIN)/vslam run sequences/sample -o results/sample
+	$(BIN)/vslam run sequences/sample -o results/sample --overwrite
 
 test: syslibs $(STAMP)
 	$(BIN)/python -m pytest -q

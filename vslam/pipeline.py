@@ -1,9 +1,17 @@
 """The SLAM pipeline: per frame, tracking, local mapping and loop closing, one object each; results written as
-it goes, then the final trajectory, keyframe graph, map, timing, metrics and summary."""
+it goes, then the final trajectory, keyframe graph, map, timing, metrics and summary.
+
+A damaged frame (unreadable, truncated, wrong-size or unpaired image: `DamagedFrame` from the loader) is skipped:
+its pose comes from the motion model as for a lost frame, it is listed in summary.json and frames.csv, and the run
+goes on, unless run.strict or more than run.max_skipped_share of the frames are skipped (then it stops, writes
+what it has, and raises the VslamError). A stop request (`StopRequest`: SIGINT / SIGTERM) ends the frame loop at
+the next frame; the outputs are written for the frames done and `Interrupted` is raised.
+"""
 
 from __future__ import annotations
 
-import json
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -12,19 +20,65 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.config import Config, dump_config
-from vslam.datasets.base import Sequence, StereoFrame
+from vslam.config import Config, check_config, dump_config
+from vslam.datasets.base import DamagedFrame, Sequence, StereoFrame
+from vslam.errors import VslamError
 from vslam.loop.closing import LoopClosing, odometry_graph
 from vslam.mapping.keyframe_map import KeyframeMap
-from vslam.mapping.local_mapping import LocalMapping
+from vslam.mapping.local_mapping import FrameResult, LocalMapping
 from vslam.mapping.map import KeyframeLog
 from vslam.outputs import (
-    TIMED_STAGES, RunRecord, ape_rmse, export_map, keyframe_stats, memory_report, timing_summary, write_metrics,
+    TIMED_STAGES, RunRecord, ape_rmse, atomic_output, export_map, keyframe_stats, memory_report, prepare_output_dir,
+    timing_summary, write_json_atomic, write_metrics,
 )
 from vslam.trajectory.core import Trajectory
-from vslam.tracking.tracker import Tracker
+from vslam.tracking.tracker import MotionUpdate, Tracker
 
-__all__ = ["RunSummary", "run_pipeline", "make_loop_closing", "keyframe_graph", "ape_rmse", "TIMED_STAGES"]
+__all__ = ["RunSummary", "run_pipeline", "make_loop_closing", "keyframe_graph", "ape_rmse", "TIMED_STAGES",
+           "StopRequest", "Interrupted"]
+
+
+class Interrupted(KeyboardInterrupt):
+    """A run ended early by signal `signum` (SIGINT: Ctrl-C, SIGTERM), after writing its outputs for the frames done;
+    a KeyboardInterrupt, so callers that catch that one catch it too. The process exit status is 128 + signum."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class StopRequest:
+    """SIGINT and SIGTERM while a run is in progress (a context manager; main thread only): the first one asks the
+    frame loop to stop at the next frame, so the outputs are written for the frames done; a second one interrupts at
+    once (KeyboardInterrupt: the files already renamed into place and the streamed lines stay valid)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, object] = {}
+
+    def __enter__(self) -> "StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
+
+    def _handle(self, signum: int, _frame: object) -> None:
+        """First signal: note it; a second one: interrupt now."""
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    @property
+    def requested(self) -> bool:
+        """True once a stop signal arrived."""
+        return self.signum is not None
 
 
 @dataclass
@@ -38,6 +92,8 @@ class RunSummary:
     median_ms: float
     fps: float
     paths: dict[str, Path] = field(default_factory=dict)
+    skipped: list[dict] = field(default_factory=list)  # damaged frames skipped: frame, reason, file, message
+    stopped: str | None = None  # why the run stopped before the last frame (None: it did not, or was interrupted)
     metrics: dict | None = None
     metrics_sim3: dict | None = None
     trajectory: Trajectory | None = None
@@ -69,39 +125,89 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
                        lp.max_iterations, lp.accept_weight, lp.events, lp.background)
 
 
-def prefetched(seq: Sequence, n: int) -> Iterator[tuple[int, StereoFrame, tuple[float, float]]]:
+def prefetched(seq: Sequence, n: int) -> Iterator[tuple[int, StereoFrame | DamagedFrame, tuple[float, float]]]:
     """Frames 0..n-1 of `seq` with (perf_counter at the frame's start, ms waited for it): the next stereo pair is
-    read and decoded in a loader thread while this one is processed (image decoding releases the GIL)."""
+    read and decoded in a loader thread while this one is processed (image decoding releases the GIL). A frame whose
+    images are damaged comes as the loader's DamagedFrame instead of a StereoFrame."""
+    def load(i: int) -> StereoFrame | DamagedFrame:
+        try:
+            return seq[i]
+        except DamagedFrame as exc:
+            return exc
+
     loader = ThreadPoolExecutor(max_workers=1)
     try:
-        next_frame = loader.submit(seq.__getitem__, 0) if n else None
+        next_frame = loader.submit(load, 0) if n else None
         for i in range(n):
             t0 = time.perf_counter()
             frame = next_frame.result()
-            next_frame = loader.submit(seq.__getitem__, i + 1) if i + 1 < n else None
+            next_frame = loader.submit(load, i + 1) if i + 1 < n else None
             yield i, frame, (t0, (time.perf_counter() - t0) * 1e3)
     finally:
         loader.shutdown(wait=True, cancel_futures=True)
 
 
-def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) -> RunSummary:
+def coasted_frame(index: int, tracker: Tracker) -> FrameResult:
+    """The result of a frame that could not be tracked at all (skipped): its pose T_w_c from the constant-velocity
+    model, as a lost frame gets; the motion model steps on to it."""
+    pose = tracker.pose @ tracker.velocity
+    tracker.follow(MotionUpdate(pose, pose))
+    return FrameResult(index, pose, "skipped")
+
+
+def too_many_skipped(n_skipped: int, n_frames: int, share: float) -> bool:
+    """True when n_skipped frames exceed `share` (0..1) of a run of n_frames."""
+    return n_skipped > share * n_frames
+
+
+def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, stop: StopRequest | None = None,
+                 overwrite: bool = True) -> RunSummary:
     """Run tracking and local mapping over `seq` with loop closure on its keyframes (unless run.loop_closure is
-    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config and metrics."""
+    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config and metrics. Damaged frames are
+    skipped (see the module docstring); `stop` ends the run early on a signal (Interrupted raised after the outputs
+    are written); an output folder holding an earlier run's results is refused unless `overwrite`."""
     cfg = cfg or Config()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, out / "config.yaml")
+    check_config(cfg)
+    out = prepare_output_dir(Path(out_dir), overwrite)
+    with atomic_output(out / "config.yaml") as tmp:
+        dump_config(cfg, tmp)
     n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
+    times = seq.timestamps()
     tracker = Tracker(seq.camera, cfg.frontend)
     mapping = LocalMapping(seq.camera, cfg.frontend)
     closing = make_loop_closing(cfg, seq.camera)
     kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     record = RunRecord(out, n, cfg.run.progress)
     frames = prefetched(seq, n)
+    unmapped: list[int] = []  # frames skipped before the first keyframe: not in loop closing's frame list
     t_start = time.perf_counter()
     interrupted = False
+    stopped: VslamError | None = None
     try:
         for i, frame, started in frames:
+            if stop is not None and stop.requested:
+                interrupted = True
+                break
+            if isinstance(frame, DamagedFrame):
+                if cfg.run.strict:
+                    stopped = frame
+                    break
+                record.skip(i, frame.reason, frame.path, str(frame))
+                res = coasted_frame(i, tracker)
+                if not mapping.log.keyframes:
+                    unmapped.append(i)
+                    pose = res.pose
+                else:
+                    pose = res.pose if closing is None else closing.process(res, mapping)
+                record.append(float(times[i]), res, pose, started, len(mapping.log.keyframes), 0.0,
+                              0 if closing is None else len(closing.loops))
+                if too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
+                    stopped = VslamError(
+                        f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
+                        f"run.max_skipped_share = {cfg.run.max_skipped_share:g}; the run stopped at frame {i} "
+                        "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
+                    break
+                continue
             tracked = tracker.track(i, frame.left, frame.right, mapping.local_map())
             res = mapping.process(tracked)
             tracker.follow(res.motion)
@@ -119,18 +225,25 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None) 
         record.close()
         tracker.close()
         mapping.close()
-    summary = _finish(seq, out, cfg, mapping, closing, kmap, record, interrupted, time.perf_counter() - t_start)
-    paths = summary.paths
-    paths["summary"].write_text(json.dumps(_summary_json(summary, tracker.n_lost, interrupted), indent=2) + "\n")
+    partial = interrupted or stopped is not None
+    summary = _finish(seq, out, cfg, mapping, closing, kmap, record, partial, time.perf_counter() - t_start, unmapped)
+    summary.skipped = record.skipped
+    summary.stopped = None if stopped is None else str(stopped)
+    signum = stop.signum if stop is not None and stop.signum is not None else None
+    write_json_atomic(summary.paths["summary"], _summary_json(summary, tracker.n_lost, interrupted, signum))
+    if stopped is not None:
+        raise stopped
     if interrupted:
-        raise KeyboardInterrupt
+        raise Interrupted(signum) if signum is not None else KeyboardInterrupt
     return summary
 
 
 def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closing: LoopClosing | None,
-            kmap: KeyframeMap | None, record: RunRecord, interrupted: bool, elapsed: float) -> RunSummary:
+            kmap: KeyframeMap | None, record: RunRecord, interrupted: bool, elapsed: float,
+            unmapped: list[int]) -> RunSummary:
     """After the last frame: final loop closing (trajectory rewritten with it), keyframes.g2o, map exports,
-    timing.json and metrics; returns the run's summary (summary.json is written by the caller)."""
+    timing.json and metrics; returns the run's summary (summary.json is written by the caller). `unmapped`: frames
+    skipped before the first keyframe, whose poses loop closing does not hold."""
     log = mapping.log
     n = len(record.poses)
     paths = {"kitti": record.writer.kitti_path, "tum": record.writer.tum_path, "frames": record.frame_log.path,
@@ -139,11 +252,15 @@ def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closin
         closing.finish(log)
         if closing.loops:
             # Every frame again, with the final keyframe corrections (the streamed lines used earlier ones).
-            record.rewrite(closing.frame_poses())
+            poses = np.array(record.poses)
+            mapped = np.setdiff1d(np.arange(n), np.asarray(unmapped, np.int64))
+            poses[mapped] = closing.frame_poses()
+            record.rewrite(poses)
     from vslam.backend import write_g2o
 
     paths["g2o"] = out / "keyframes.g2o"
-    write_g2o(paths["g2o"], keyframe_graph(log) if closing is None else closing.graph(log))
+    with atomic_output(paths["g2o"]) as tmp:
+        write_g2o(tmp, keyframe_graph(log) if closing is None else closing.graph(log))
     if kmap is not None and log.keyframes and not interrupted:
         kmap.collect(log, mapping.points)
 
@@ -159,8 +276,7 @@ def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closin
                                       loop_events=closing.stats.n_events, unconfirmed_loops=closing.stats.n_dropped)
     if kmap is not None:
         timing["map_collection"] = keyframe_stats(kmap.keyframe_ms)
-    paths["timing"] = out / "timing.json"
-    paths["timing"].write_text(json.dumps(timing, indent=2) + "\n")
+    paths["timing"] = write_json_atomic(out / "timing.json", timing)
     traj = record.trajectory()
     summary = RunSummary(
         out, n, len(log.keyframes), record.lost, timing["frame"]["median_ms"], n / max(elapsed, 1e-9), paths,
@@ -177,13 +293,18 @@ def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closin
     return summary
 
 
-def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool) -> dict:
+def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool, signum: int | None = None) -> dict:
+    """summary.json content: counts, lost and skipped frames, why the run ended early (if it did), loops, memory."""
     d = {
         "frames": summary.n_frames,
         "interrupted": interrupted,
+        "signal": None if signum is None else signal.Signals(signum).name,
+        "stopped": summary.stopped,
         "keyframes": summary.n_keyframes,
         "lost_frames": summary.lost_frames,
         "n_lost": n_lost,
+        "skipped_frames": summary.skipped,
+        "n_skipped": len(summary.skipped),
         "median_ms": summary.median_ms,
         "fps": summary.fps,
         "n_loops": summary.n_loops,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 from vslam import __version__
@@ -52,9 +53,12 @@ def main(argv: list[str] | None = None) -> int:
     except VslamError as exc:
         print(f"vslam: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("vslam: interrupted; results written so far are kept", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        # 128 + the signal's number, as a shell reports a process ended by it (Ctrl-C: 130, SIGTERM: 143).
+        signum = getattr(exc, "signum", signal.SIGINT)
+        print(f"vslam: interrupted ({signal.Signals(signum).name}); results written so far are kept",
+              file=sys.stderr)
+        return 128 + int(signum)
 
 
 if __name__ == "__main__":

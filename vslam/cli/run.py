@@ -22,12 +22,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "poses, odometry edges with information from the refinement Hessian x loop.odometry_information_scale, "
         "loop edges), map.ply (map points in the world frame), colmap/ (COLMAP model of the keyframes), "
         "timing.json (median/mean ms per frame and per stage), config.yaml (the full configuration used), "
-        "summary.json (frames, keyframes, frames reported lost, loops), and, when ground truth exists, "
-        "metrics.json, metrics_sim3.json and a report from the evaluator.",
+        "summary.json (frames, keyframes, frames reported lost, frames skipped, loops), and, when ground truth "
+        "exists, metrics.json, metrics_sim3.json and a report from the evaluator. "
+        "Damaged frames (unreadable, truncated or wrong-size images, a left image without its right one) are "
+        "skipped with a warning (pose from the constant-velocity model, listed in summary.json and frames.csv) "
+        "unless --strict; more than --max-skipped of the frames skipped stops the run (exit 2). Ctrl-C or SIGTERM "
+        "stops at the next frame and writes every output for the frames done (summary.json: interrupted), exit "
+        "status 130 or 143. Outputs other than the streamed trajectories and frames.csv are written under a "
+        "temporary name and renamed, so none is ever half-written.",
     )
     p.add_argument("sequence", metavar="SEQUENCE", help="sequence folder (KITTI odometry/raw drive, EuRoC, or a "
                    "folder with left/, right/ and calib.yaml)")
-    p.add_argument("-o", "--output", metavar="OUT", required=True, help="output folder (created if missing)")
+    p.add_argument("-o", "--output", metavar="OUT", required=True,
+                   help="output folder (created if missing; one holding an earlier run's results is refused unless "
+                   "--overwrite)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="delete an earlier run's results in OUT first (only the files vslam writes)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="YAML file overriding the defaults (same layout as the config.yaml a run writes)")
     add_sequence_options(p)
@@ -35,6 +45,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-loop", action="store_true", help="disable loop closure (recorded in config.yaml)")
     p.add_argument("--seed", type=int, default=None, help="random seed for RANSAC (default from the config: 0)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--strict", action="store_true",
+                   help="stop at the first damaged frame (exit 2) instead of skipping it")
+    p.add_argument("--max-skipped", metavar="SHARE", type=float, default=None,
+                   help="largest share of the frames that may be skipped as damaged before the run stops "
+                   "(0..1, default from the config: 0.2)")
     return p
 
 
@@ -45,7 +60,7 @@ def main(args: argparse.Namespace) -> int:
     single_threaded_blas()
     from vslam.config import load_config
     from vslam.datasets import open_sequence
-    from vslam.pipeline import run_pipeline
+    from vslam.pipeline import StopRequest, run_pipeline
 
     overrides: dict = {"run": {}, "frontend": {}}
     if args.max_frames is not None:
@@ -57,9 +72,17 @@ def main(args: argparse.Namespace) -> int:
         overrides["run"]["progress"] = False
     if args.seed is not None:
         overrides["frontend"]["seed"] = args.seed
-    cfg = load_config(args.config, overrides)
-    seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
-    s = run_pipeline(seq, args.output, cfg)
+    if args.strict:
+        overrides["run"]["strict"] = True
+    if args.max_skipped is not None:
+        require(0 <= args.max_skipped <= 1, f"--max-skipped {args.max_skipped}: give a share between 0 and 1")
+        overrides["run"]["max_skipped_share"] = args.max_skipped
+    with StopRequest() as stop:
+        # Every input is checked before the first frame: config, sequence (calibration, timestamps, ground truth,
+        # image size), output folder.
+        cfg = load_config(args.config, overrides)
+        seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
+        s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
     if cfg.run.loop_closure:
@@ -70,6 +93,9 @@ def main(args: argparse.Namespace) -> int:
               f"({len(off['windows'])} windows); to reuse it: frontend.disparity_offset.initial_px in --config")
     if s.lost_frames:
         print(f"lost frames (constant-velocity pose used): {s.lost_frames}")
+    if s.skipped:
+        print(f"skipped damaged frames (constant-velocity pose used, reasons in summary.json): "
+              f"{[d['frame'] for d in s.skipped]}")
     if s.metrics is not None:
         from vslam.outputs import ape_rmse
 
