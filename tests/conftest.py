@@ -38,3 +38,10 @@ def run_quietly(seq_path: Path, out: Path, gt: Path | None = None, max_frames: i
     cfg.run.max_frames = max_frames
     cfg.run.loop_closure = loop_closure
     return seq, run_pipeline(seq, out, cfg)
+
+
+@pytest.fixture(scope="session")
+def s2_run(tmp_path_factory):
+    """(sequence, RunSummary) of `vslam run` with defaults on KITTI odometry S2 (51 frames), shared by the modules
+    that check its accuracy and compare runs with it."""
+    return run_quietly(data_path("kitti_odometry", "sequences", "S2"), tmp_path_factory.mktemp("s2"))

@@ -28,11 +28,6 @@ def raw_run(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def s2_run(tmp_path_factory):
-    return _run(KITTI_S2, tmp_path_factory.mktemp("s2"))
-
-
-@pytest.fixture(scope="module")
 def euroc_run(tmp_path_factory):
     return _run(EUROC, tmp_path_factory.mktemp("euroc"))
 
