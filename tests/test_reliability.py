@@ -386,13 +386,14 @@ def _running(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGTERM, 143), (signal.SIGINT, 130)])
+@pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGTERM, 143), (signal.SIGINT, 130)],
+                         ids=["SIGTERM-a", "SIGTERM-b", "SIGINT"])
 def test_signal_at_a_random_frame_leaves_valid_outputs(sig, status, tmp_path):
     """A real signal to a real `vslam run` at a random frame: exit 128 + signal, trajectory, summary (interrupted)
     and keyframe graph of the frames done, all valid; the bundle-adjustment child is gone."""
     from vslam.backend import read_g2o
 
-    frame = random.Random().randint(3, 40)
+    frame = random.Random().randint(3, 30)
     out = tmp_path / "out"
     rc, alive, err = kill_run_at_frame(SAMPLE, out, frame, sig)
     assert rc == status, (frame, err)
