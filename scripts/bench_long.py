@@ -54,7 +54,7 @@ def lap_ape(gt: np.ndarray, est: np.ndarray, sl: slice) -> float:
 
 def run_vslam(view: Path, out: Path, config: str | None) -> float:
     """`vslam run VIEW -o OUT` with defaults (or --config); returns its wall time in s."""
-    cmd = [str(ROOT / ".venv" / "bin" / "vslam"), "run", str(view), "-o", str(out)]
+    cmd = [str(ROOT / ".venv" / "bin" / "vslam"), "run", str(view), "-o", str(out), "--overwrite"]
     if config:
         cmd += ["--config", config]
     t0 = time.perf_counter()

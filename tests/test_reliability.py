@@ -156,6 +156,18 @@ def test_more_damaged_frames_than_the_share_stop_the_run(tmp_path, capsys):
     assert "max_skipped_share" in summary["stopped"]
 
 
+def test_six_damaged_frames_in_a_row_are_coasted_through(tmp_path, capsys):
+    """Frames 10-15 of the sample truncated (0.6 s without images): the prediction after the gap puts map points
+    behind the camera; tracking ignores them and recovers, exit 0 with every frame's pose, the six listed."""
+    view = damaged_view(SAMPLE, tmp_path / "view", {k: "truncate" for k in range(10, 16)})
+    out = tmp_path / "out"
+    rc, _ = run_main(["run", str(view), "-o", str(out), "--no-progress", "--no-loop", "--max-frames", "40"], capsys)
+    assert rc == 0
+    summary, poses, _ = read_outputs(out)
+    assert len(poses) == 40 and [d["frame"] for d in summary["skipped_frames"]] == list(range(10, 16))
+    assert np.all(np.isfinite(poses))
+
+
 def test_leading_damaged_frames_with_loop_closing(tmp_path, capsys):
     """Frames 0 and 1 damaged (no map yet): they keep the first pose (identity), the run goes on with loop closing
     and its final rewrite of every frame; warnings are rate-limited (5 shown, then a count)."""

@@ -90,6 +90,9 @@ def whitening(
     return W
 
 
+MIN_DEPTH_M = 0.1  # refinement: points nearer than this (or behind) the camera are not used
+
+
 def refine_pose(
     T_w_c: np.ndarray, pos_w: np.ndarray, meas: np.ndarray, stereo: np.ndarray, sigma_px: np.ndarray,
     sigma_d: float, camera: StereoCamera, params: MotionParams, point_cov_w: np.ndarray | None = None,
@@ -121,6 +124,12 @@ def refine_pose(
             if it == 0:
                 R_cw = T_c_w[:3, :3]
                 X = pts.T @ R_cw.T + T_c_w[:3, 3]
+                # A point at or behind the camera (after a long gap the prediction can be far off) has no usable
+                # projection: it is no inlier, and its whitening is taken at MIN_DEPTH_M (finite, ignored).
+                behind = X[:, 2] < MIN_DEPTH_M
+                if behind.any():
+                    inl &= ~behind
+                    X[behind, 2] = MIN_DEPTH_M
                 W = stereo_whitening(sigma_px, sigma_d, stereo, camera, X.T, R_cw, point_cov_w)
             if inl.sum() < 3:
                 break
