@@ -22,6 +22,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from vslam.backend.fast_se3 import se3_log_fast
+from vslam.backend.information import sqrt_information as _sqrt_information
 from vslam.backend.residuals import Group
 from vslam.geometry.jacobians import se3_right_jacobian_inverse_into
 
@@ -34,10 +35,19 @@ class EdgeBlocks:
     information (E, k, k))."""
 
     def __init__(
-        self, group: Group, i: np.ndarray, j: np.ndarray, Z_inv: np.ndarray, information: np.ndarray
+        self, group: Group, i: np.ndarray, j: np.ndarray, Z_inv: np.ndarray, information: np.ndarray,
+        sqrt_information: np.ndarray | None = None,
     ) -> None:
+        """Edges with node indices i, j (E,), inverse measurements Z_inv (E, d, d), information Ω (E, k, k) and its
+        upper-triangular factor R (E, k, k), Ω = R^T R (computed here when not given; Ω must be positive definite)."""
         self.group = group
         self.i, self.j, self.Z_inv, self.information = i, j, Z_inv, information
+        if sqrt_information is None:
+            sqrt_information, failed = _sqrt_information(information)
+            if failed.any():
+                first = int(np.flatnonzero(failed)[0])
+                raise np.linalg.LinAlgError(f"information of edge {first} is not positive definite")
+        self.sqrt_information = sqrt_information
         self._order: np.ndarray | None = None  # edge order (`orient`); None: as given
         self.num_forward = len(i)  # edges before the first reversed one
         self._minus_ad_z_inv: np.ndarray | None = None  # -Ad(Z^-1) (E, k, k), built on the first linearisation
@@ -98,11 +108,12 @@ class EdgeBlocks:
         return se3_log_fast(M)
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Errors e = Log(Z^-1 X_i^-1 X_j) (E, k) and squared whitened errors e^T Ω e (E,) at poses (N, d, d), in
-        this object's edge order (new arrays). All edges at once: in chunks (as `blocks`) the ~25 numpy calls per
-        chunk cost more than the cache gains (parking-garage 2.1 vs 1.7 ms per cost)."""
+        """Errors e = Log(Z^-1 X_i^-1 X_j) (E, k) and squared whitened errors |R e|^2 = e^T Ω e (E,) at poses
+        (N, d, d), in this object's edge order (new arrays): a sum of squares, never negative. All edges at once:
+        in chunks (as `blocks`) the ~25 numpy calls per chunk cost more than the cache gains (parking-garage 2.1
+        vs 1.7 ms per cost)."""
         e = self.errors(self.relative_poses(poses))
-        return e, quadratic_forms(self.information, e)
+        return e, whitened_squares(self.sqrt_information, e)
 
     def orient(self, flipped: np.ndarray, order: np.ndarray) -> None:
         """Use the edges where flipped (E,) is True reversed (the assembly wants every edge oriented one way,
@@ -115,6 +126,7 @@ class EdgeBlocks:
         self._order = np.asarray(order)
         self.i, self.j = self.i[order], self.j[order]
         self.Z_inv, self.information = self.Z_inv[order], self.information[order]
+        self.sqrt_information = self.sqrt_information[order]
         self._minus_ad_z_inv = None
 
     def public(self, x: np.ndarray) -> np.ndarray:
@@ -195,6 +207,14 @@ def _relative_poses_into(
     D[:, 3, :3] = 0.0
     D[:, 3, 3] = 1.0
     return D
+
+
+def whitened_squares(sqrt_information: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """|R e|^2 per edge (E,) for square-root information R (E, k, k) and errors (E, k): e^T Ω e as a sum of
+    squares of whitened errors, so non-negative by construction (0.13 ms more than `quadratic_forms` on
+    parking-garage's 6275 edges)."""
+    r = (sqrt_information @ e[:, :, None])[:, :, 0]
+    return np.einsum("ij,ij->i", r, r)
 
 
 def quadratic_forms(omega: np.ndarray, e: np.ndarray) -> np.ndarray:

@@ -23,7 +23,9 @@ from vslam.backend.graph import PoseGraph
 from vslam.backend.kernels import KernelSpec, RobustKernel, edge_losses_and_weights, resolve_kernels
 from vslam.backend.linear_system import NormalEquations, resolve_linear_solver
 from vslam.backend.edge_blocks import EdgeBlocks
+from vslam.backend.information import check_information, sqrt_information
 from vslam.backend.residuals import Group
+from vslam.errors import VslamError
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,10 @@ class PoseGraphProblem:
         self.robust = any(k is not None for k in self.kernels.values())
         self.linear_solver = resolve_linear_solver(linear_solver)  # fails here, not at the first solve
         self._system: NormalEquations | None = None
-        self.edge_blocks = EdgeBlocks(self.group, self.i, self.j, self.Z_inv, self.information)
+        R, failed = sqrt_information(self.information)
+        if failed.any():
+            raise VslamError(_not_positive_definite_message(graph, np.flatnonzero(sel_mask(sel, len(e)))[failed]))
+        self.edge_blocks = EdgeBlocks(self.group, self.i, self.j, self.Z_inv, self.information, R)
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._edge_is_loop = self.is_loop  # in edge_blocks' order (`system` may reorder the edges)
 
@@ -171,6 +176,55 @@ class PoseGraphProblem:
         return out
 
 
+def sel_mask(sel: slice | np.ndarray, num_edges: int) -> np.ndarray:
+    """Boolean mask (E,) of the edges a problem uses (all for a full slice)."""
+    return np.ones(num_edges, dtype=bool) if isinstance(sel, slice) else sel
+
+
+def _not_positive_definite_message(graph: PoseGraph, edges: np.ndarray) -> str:
+    """One line naming the first edges (indices into graph.edges(), node ids) whose information is not PD."""
+    id_i, id_j = graph.edge_node_ids()
+    check = check_information(graph.edges().information[edges[:5]])
+    named = ", ".join(
+        f"#{int(k)} ({int(id_i[k])} -> {int(id_j[k])}, smallest/largest eigenvalue {r:.3g})"
+        for k, r in zip(edges[:5].tolist(), check.eigenvalue_ratio.tolist())
+    )
+    return (
+        f"{len(edges)} edge(s) have an information matrix that is not positive definite: {named}; the cost would "
+        "not be a sum of squares. Repair them (vslam.backend.information.project_to_positive_definite, as "
+        "read_g2o does) or fix the code that made them"
+    )
+
+
+def unanchored_nodes(graph: PoseGraph, i: np.ndarray, j: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+    """Node indices not connected through edges (i, j) (E,) to any fixed node (N,): their poses are not defined."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    N = graph.num_nodes
+    A = coo_matrix((np.ones(len(i)), (i, j)), shape=(N, N))
+    _, label = connected_components(A, directed=False)
+    anchored = np.zeros(label.max() + 1 if N else 0, dtype=bool)
+    anchored[label[fixed]] = True
+    return np.flatnonzero(~anchored[label])
+
+
+def _singular_message(problem: "PoseGraphProblem", damping: float) -> str:
+    """Why the normal equations could not be solved: the nodes without an anchor, or a numerically singular H."""
+    loose = unanchored_nodes(problem.graph, problem.i, problem.j, problem.fixed)
+    ids = problem.graph.node_ids
+    if len(loose):
+        named = ", ".join(str(ids[n]) for n in loose[:5].tolist())
+        return (
+            f"the linear system is singular: {len(loose)} node(s) ({named}{', ...' if len(loose) > 5 else ''}) are "
+            "not connected by edges to a fixed node; add edges to them or fix one node per piece of the graph"
+        )
+    return (
+        f"the linear system is singular even with Levenberg-Marquardt damping {damping:.1e}; the information "
+        "matrices leave some direction unconstrained (check their smallest eigenvalues)"
+    )
+
+
 def graph_cost(graph: PoseGraph, kernel: KernelSpec = None) -> float:
     """Cost of a graph at its current poses, GTSAM's convention (0.5 Σ e^T Ω e without a kernel)."""
     return PoseGraphProblem(graph, kernel).cost(graph.poses)
@@ -205,6 +259,11 @@ def optimize(
     poses = (graph.poses if initial_poses is None else np.asarray(initial_poses, dtype=np.float64)).copy()
     problem.system  # noqa: B018 - set-up first: it orders the edges, which the first cost's cache depends on
     cost = problem.cost(poses, edge_weights)
+    if not np.isfinite(cost):
+        raise VslamError(
+            f"the initial cost is {cost} (an overflow: poses or measurements too large to compose); check the "
+            "graph's values"
+        )
     initial_cost = cost
     damping = initial_damping if solver == "lm" else 0.0
     log: list[IterationLog] = []
@@ -219,20 +278,28 @@ def optimize(
         iteration += 1
         data, grad = problem.linearize(poses, edge_weights)
         rejected = 0
+        singular = False
         while True:
             try:
                 step = problem.system.solve(data, grad, damping)
+                singular = False
+            except np.linalg.LinAlgError:
+                singular = True
+                if damping == 0.0 and len(unanchored_nodes(problem.graph, problem.i, problem.j, problem.fixed)):
+                    raise VslamError(_singular_message(problem, damping)) from None
+                new_cost = np.inf
+            else:
                 new_poses = problem.retract(poses, step)
                 new_cost = problem.cost(new_poses, edge_weights)
-            except np.linalg.LinAlgError:
-                new_cost = np.inf
             if np.isfinite(new_cost) and new_cost <= cost:
                 break
-            # The step raised the cost: fall back to (more) Levenberg-Marquardt damping.
+            # The step raised the cost (or H was singular): fall back to (more) Levenberg-Marquardt damping.
             rejected += 1
             damping = initial_damping if damping == 0.0 else damping * 10.0
             if damping > 1e10:
                 break
+        if damping > 1e10 and singular:
+            raise VslamError(_singular_message(problem, damping / 10.0))
         if damping > 1e10:
             converged, reason = True, "no cost decrease even with strong damping (local minimum)"
             iteration -= 1
