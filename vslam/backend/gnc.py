@@ -3,8 +3,24 @@
 The robust cost Σ ρ_μ(s_ij) (s = e^T Ω e) with a truncated-least-squares (TLS) or Geman-McClure (GM) surrogate
 is minimised by alternating (a) a weighted least-squares solve (our Gauss-Newton with fixed edge weights, warm
 started) and (b) the closed-form weight update of the paper, while μ moves the surrogate from convex to the
-original loss. Known inliers (by default the odometry edges) keep weight 1.
-The inlier threshold c̄^2 on s is the chi-square quantile of the edge dimension at `probability`.
+original loss. Known inliers (by default the odometry edges, as GTSAM's knownInliers) keep weight 1.
+
+The inlier threshold c̄^2 on s is the chi-square quantile of the edge dimension k at `probability` (per edge,
+GTSAM's setInlierCostThresholdsAtProbability). TLS then rejects the true loops that are the most inconsistent
+at its own solution, about a share 1 - probability of them: a number that grows with the graph, and a region
+whose loops are all rejected drifts with its odometry. So GNC's verdict is followed by a re-admission
+(`readmit`, on by default, `_readmit`): the rejected edges, most consistent first, are tried back a batch at a
+time; a batch joins when, solved with it, twice the cost increase (its joint innovation) is at most the batch
+size times the family-wise bound c_F^2 (the chi-square quantile at probability^(1/m) for the m tested edges,
+Šidák's correction: all true inliers are within it together with `probability`), and each of its edges ends
+within c_F^2. The family-wise bound inside GNC instead makes GNC itself fragile (M3500 + 100 false loops: a false
+loop kept at 0.99, 22 m RMSE at 0.95), and a per-edge test without the joint one cannot tell a drifting region.
+Measured on a generated 10k-pose Manhattan world (4630 true loops, noise as the information says) + 500 random
+false loops, per-edge 0.95: GNC rejects 240 true loops (0.064 m RMSE from the clean optimum; GTSAM's GNC-TLS,
+same threshold and known inliers, rejects the same number, 0.064 m); re-admission brings the 240 back and no
+false loop (2e-6 m). Limitation: on M3500 + 100 false loops at probability 0.999 (c_F^2 = 35) one false loop
+joins (0.04 m): M3500's information is ~100x weaker than its noise, so a false loop that bends the graph a
+little is, by the numbers, consistent; at 0.95 and 0.99 none does.
 """
 
 from __future__ import annotations
@@ -26,6 +42,17 @@ class GncResult(OptimizationResult):
     inliers: np.ndarray | None = None
 
 
+def inlier_threshold(probability: float, dof: int, num_tested: int = 1) -> float:
+    """Bound c̄^2 on s = e^T Ω e (whitened units, squared) that all of num_tested inliers of dimension dof pass
+    together with `probability`: the chi-square(dof) quantile at probability^(1/num_tested)."""
+    from scipy.stats import chi2  # imported here: scipy.stats is slow to import
+
+    if not 0.0 < probability < 1.0:
+        raise ValueError(f"GNC probability must be in (0, 1), got {probability}")
+    alpha = -np.expm1(np.log(probability) / max(num_tested, 1))  # per-edge 1 - p^(1/m), without cancellation
+    return float(chi2.isf(alpha, df=dof))
+
+
 def tls_weights(s: np.ndarray, mu: float, c2: float) -> np.ndarray:
     """TLS GNC weights (Yang et al. eq. 14) of squared whitened errors s for control parameter mu and threshold c2."""
     lo, hi = mu / (mu + 1.0) * c2, (mu + 1.0) / mu * c2
@@ -43,6 +70,7 @@ def gnc_optimize(
     loss: str = "tls",
     probability: float = 0.99,
     known_inliers: np.ndarray | str | None = "odometry",
+    readmit: bool = True,
     mu_step: float = 1.4,
     max_outer_iterations: int = 200,
     weights_tolerance: float = 1e-4,
@@ -50,7 +78,9 @@ def gnc_optimize(
     inner_relative_tolerance: float = 1e-5,
     verbose: bool = False,
 ) -> GncResult:
-    """Optimise `graph` by GNC; known_inliers is 'odometry', None or a boolean mask (E,) of edges kept at weight 1."""
+    """Optimise `graph` by GNC; known_inliers is 'odometry', None or a boolean mask (E,) of edges kept at weight 1;
+    probability: of an inlier passing GNC's per-edge threshold, and of all tested inliers passing the
+    re-admission's family-wise bound; readmit: try the rejected edges back afterwards (module docstring)."""
     if loss not in ("tls", "gm"):
         raise ValueError(f"GNC loss must be 'tls' or 'gm', got {loss!r}")
     start = time.perf_counter()
@@ -64,9 +94,7 @@ def gnc_optimize(
         known = np.zeros(E, dtype=bool)
     else:
         known = np.asarray(known_inliers, dtype=bool)
-    from scipy.stats import chi2  # imported here: scipy.stats is slow to import
-
-    c2 = float(chi2.ppf(probability, df=problem.k))
+    c2 = inlier_threshold(probability, problem.k)
     weights = np.ones(E)
     res = optimize(graph, problem=problem, max_iterations=inner_max_iterations,
                    relative_tolerance=inner_relative_tolerance)
@@ -118,9 +146,17 @@ def gnc_optimize(
                 converged, reason = True, "surrogate reached the Geman-McClure loss (mu = 1)"
             mu = max(mu / mu_step, 1.0)
     inliers = weights > 0.5
-    # Final polish on the inlier set with binary weights, so the result is an exact least-squares optimum.
+    # Final polish on the inlier set with binary weights, so the result is an exact least-squares optimum; then
+    # the re-admission of wrongly rejected loops (see the module docstring).
     final = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=inliers), initial_poses=poses)
     inner_total += final.iterations
+    if readmit and np.any(~inliers):
+        final, inliers, trials = _readmit(graph, problem, final, inliers, ~known, probability)
+        inner_total += trials
+        readmitted = int(np.count_nonzero(inliers & (weights <= 0.5)))
+        weights = np.where(inliers, 1.0, weights)
+        if readmitted:
+            reason += f"; {readmitted} rejected edges re-admitted (joint innovation test)"
     return GncResult(
         poses=final.poses,
         node_ids=graph.node_ids,
@@ -135,3 +171,44 @@ def gnc_optimize(
         weights=weights,
         inliers=inliers,
     )
+
+
+def _readmit(
+    graph: PoseGraph, problem: PoseGraphProblem, solution: OptimizationResult, inliers: np.ndarray,
+    tested: np.ndarray, probability: float, trial_iterations: int = 3,
+) -> tuple[OptimizationResult, np.ndarray, int]:
+    """Re-admit rejected edges that are consistent with the inliers (module docstring): the solution, the new
+    inlier mask (E,) and the Gauss-Newton iterations spent; tested (E,) marks the edges GNC could reject.
+
+    Candidates are tried in order of s at the current solution, a batch at a time (at most trial_iterations
+    Gauss-Newton iterations from the current solution: a consistent batch converges in two, a shortened
+    inconsistent one only fails sooner). A failed batch is halved; after a success the next batch has the same
+    size; the search ends when a single candidate fails. The solution is then polished on the new inliers."""
+    c2_family = inlier_threshold(probability, problem.k, int(np.count_nonzero(tested)))
+    inliers = inliers.copy()
+    spent = 0
+    _, s = problem.squared_errors(solution.poses)
+    candidates = np.flatnonzero(~inliers)
+    candidates = candidates[np.argsort(s[candidates], kind="stable")]
+    size = len(candidates)
+    joined = False
+    while len(candidates) and size >= 1:
+        batch = candidates[:size]
+        trial = inliers.copy()
+        trial[batch] = True
+        res = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=trial), initial_poses=solution.poses,
+                       max_iterations=trial_iterations)
+        spent += res.iterations
+        _, s_new = problem.squared_errors(res.poses)
+        joint = 2.0 * (res.final_cost - solution.final_cost)
+        if joint <= len(batch) * c2_family and np.all(s_new[batch] <= c2_family):
+            inliers, solution, joined = trial, res, True
+            rest = candidates[size:]
+            candidates = rest[np.argsort(s_new[rest], kind="stable")]
+            size = min(size, len(candidates))
+        else:
+            size //= 2
+    if joined:
+        solution = optimize(graph, problem=PoseGraphProblem(graph, edge_mask=inliers), initial_poses=solution.poses)
+        spent += solution.iterations
+    return solution, inliers, spent

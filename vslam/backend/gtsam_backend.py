@@ -88,7 +88,10 @@ def optimize_gtsam(
     gnc_probability: float = 0.95,
     verbose: bool = False,
 ) -> OptimizationResult:
-    """Optimise with GTSAM's GaussNewton/LevenbergMarquardt (or its GncOptimizer, odometry edges known inliers)."""
+    """Optimise with GTSAM's GaussNewton/LevenbergMarquardt (or its GncOptimizer, odometry edges known inliers).
+
+    GNC's inlier threshold: GTSAM's per-edge chi-square quantile at gnc_probability (as `gnc_optimize`). With gnc
+    the result is a GncResult: GNC's final edge weights and inliers (weight > 0.5)."""
     import gtsam
 
     if solver not in ("gn", "lm"):
@@ -140,7 +143,14 @@ def optimize_gtsam(
                 break
         result, iterations, final = opt.values(), opt.iterations(), opt.error()
     seconds = time.perf_counter() - start
-    return OptimizationResult(
+    fields = {}
+    result_type = OptimizationResult
+    if gnc:
+        from vslam.backend.gnc import GncResult
+
+        result_type = GncResult
+        fields = dict(weights=weights[: graph.num_edges], inliers=weights[: graph.num_edges] > 0.5)
+    return result_type(
         poses=poses_from_values(graph, result),
         node_ids=graph.node_ids,
         initial_cost=initial_cost,
@@ -151,4 +161,5 @@ def optimize_gtsam(
         solve_seconds=seconds,
         solver=f"gtsam-{'gnc-' if gnc else ''}{solver}",
         log=log,
+        **fields,
     )
