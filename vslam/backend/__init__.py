@@ -6,11 +6,12 @@ Typical use (the pipeline's interface):
     graph.add_edge(0, 1, Z_01, information_6x6, kind="odometry")   # information in [rotation, translation] order
     result = optimize(graph, solver="gn", kernel={"loop": Cauchy(1.0)})
     write_g2o("graph.g2o", result.to_graph(graph))
+    graph, report = read_g2o_checked("in.g2o")  # validated: repairs listed in report.warnings
 GTSAM is only imported by `vslam.backend.gtsam_backend`.
 """
 
 from vslam.backend.chordal import chordal_initialization
-from vslam.backend.g2o_io import read_g2o, write_g2o
+from vslam.backend.g2o_io import GraphWarning, ReadReport, read_g2o, read_g2o_checked, write_g2o
 from vslam.backend.gauss_newton import IterationLog, OptimizationResult, PoseGraphProblem, graph_cost, optimize
 from vslam.backend.gnc import GncResult, gnc_optimize
 from vslam.backend.graph import EdgeArrays, PoseGraph
@@ -20,6 +21,9 @@ __all__ = [
     "PoseGraph",
     "EdgeArrays",
     "read_g2o",
+    "read_g2o_checked",
+    "ReadReport",
+    "GraphWarning",
     "write_g2o",
     "optimize",
     "graph_cost",

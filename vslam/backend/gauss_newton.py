@@ -105,7 +105,7 @@ class PoseGraphProblem:
         self._system: NormalEquations | None = None
         R, failed = sqrt_information(self.information)
         if failed.any():
-            raise VslamError(_not_positive_definite_message(graph, np.flatnonzero(sel_mask(sel, len(e)))[failed]))
+            raise VslamError(_not_positive_definite_message(graph, np.flatnonzero(_sel_mask(sel, len(e)))[failed]))
         self.edge_blocks = EdgeBlocks(self.group, self.i, self.j, self.Z_inv, self.information, R)
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._edge_is_loop = self.is_loop  # in edge_blocks' order (`system` may reorder the edges)
@@ -176,7 +176,7 @@ class PoseGraphProblem:
         return out
 
 
-def sel_mask(sel: slice | np.ndarray, num_edges: int) -> np.ndarray:
+def _sel_mask(sel: slice | np.ndarray, num_edges: int) -> np.ndarray:
     """Boolean mask (E,) of the edges a problem uses (all for a full slice)."""
     return np.ones(num_edges, dtype=bool) if isinstance(sel, slice) else sel
 
