@@ -83,6 +83,8 @@ class MapParams:
     # and older points are dropped)
     redundant_translation: float = 1.0  # m: no keyframe where a covisible keyframe of an earlier pass lies this
     redundant_rotation_deg: float = 5.0  # ... close and turned less than this (map reuse: keyframes grow with area)
+    revisit_keyframe_rule: bool = False  # on a revisit, judge the keyframe rule (tracked share, motion) against
+    # the nearest covisible keyframe of the earlier pass instead of the newest keyframe
     covisibility_edge_min_points: int = 50  # a keyframe that tracked this many points of a keyframe of an earlier
     # pass (older than local_keyframes) gets a pose-graph edge to it (0: none), keeping revisits tied to the old map
     keyframe_tracked_ratio: float = 0.75  # new keyframe when tracked < ratio * well-observed points of the reference

@@ -72,6 +72,16 @@ class Covisibility:
         obs = np.unique(self.points.kf_obs[ids])
         return obs[(obs >= 0) & (obs != kf.id)]
 
+    def nearest_old_keyframe(self, pose: np.ndarray) -> Keyframe | None:
+        """Map reuse: the covisible keyframe of an earlier pass (not among the newest local_keyframes) nearest to
+        pose T_w_c, None when the last frame saw none."""
+        mp = self.params
+        old = self.covisible[self.covisible < len(self.log.keyframes) - mp.local_keyframes]
+        if len(old) == 0:
+            return None
+        centres = np.array([self.log.keyframes[int(k)].pose[:3, 3] for k in old])
+        return self.log.keyframes[int(old[np.argmin(np.linalg.norm(centres - pose[:3, 3], axis=1))])]
+
     def covered_by_old_keyframe(self, pose: np.ndarray) -> bool:
         """Map reuse: a keyframe of an earlier pass (not among the newest local_keyframes), covisible with this
         frame, lies within map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""

@@ -24,7 +24,14 @@ def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibilit
     if mp.reuse_map and status != "lost" and covisibility.covered_by_old_keyframe(pose):
         return False  # the map already has this view: track it, do not add to it
     ref = log.keyframes[-1]
-    ref_ids = ref.point_ids[ref.point_ids >= 0]
+    old = covisibility.nearest_old_keyframe(pose) if mp.reuse_map and mp.revisit_keyframe_rule else None
+    if old is not None and status != "lost":
+        # Revisiting a mapped place: tracked share and motion are judged against the nearest keyframe of the
+        # earlier pass, as if it were the newest (the metres since the newest keyframe say nothing here); the
+        # frame-count rule still adds a keyframe every keyframe_max_frames frames.
+        ref = old
+    ref_ids = ref.observations().point_ids  # kept measurements of an earlier pass's keyframe
+    ref_ids = ref_ids[ref_ids >= 0]
     ref_count = int(np.sum(points.alive[ref_ids] & (points.n_obs[ref_ids] >= 2)))
     if ref_count == 0:
         ref_count = len(ref_ids)
