@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from conftest import data_path
 from vslam.tracking.features import OrbExtractor, bucket_select, hamming, hamming_pairs
@@ -66,23 +65,3 @@ def test_orb_on_kitti_image_covers_the_image():
     # Deterministic.
     g = ex.extract(img)
     np.testing.assert_array_equal(f.uv, g.uv)
-
-
-def test_coarse_octave_positions_follow_the_rounded_level_size():
-    # OpenCV's level 1 is the image resized to (round(W / 1.2), round(H / 1.2)): a feature of octave 1 lies where
-    # a single-level ORB finds it in that resized image, mapped through the actual size ratio (375 rows -> 313:
-    # the nominal 1.2 would put it 0.16 % of v - cy off, a zoom that octave changes turn into forward motion).
-    img = cv2.imread(str(data_path("kitti_odometry", "sequences", "S2", "image_0", "000000.png")), cv2.IMREAD_GRAYSCALE)
-    h, w = img.shape
-    p = FeatureParams()
-    f = OrbExtractor(p).extract(img)
-    size1 = (int(np.floor(w / np.float32(1.2) + 0.5)), int(np.floor(h / np.float32(1.2) + 0.5)))
-    level1 = cv2.resize(img, size1, interpolation=cv2.INTER_LINEAR_EXACT)
-    orb1 = cv2.ORB_create(nfeatures=20000, nlevels=1, edgeThreshold=p.edge_threshold, patchSize=p.patch_size,
-                          fastThreshold=p.fast_threshold_low, scoreType=cv2.ORB_FAST_SCORE)
-    pts1 = cv2.KeyPoint_convert(orb1.detect(level1, None)).astype(np.float64)
-    ratio = np.array([w / size1[0], h / size1[1]])
-    expected = (f.uv[f.octave == 1] + 0.5) / ratio - 0.5
-    dist, _ = cKDTree(pts1).query(expected)
-    assert len(expected) > 100
-    assert np.mean(dist < 1e-3) > 0.9

@@ -137,17 +137,6 @@ class OrbExtractor:
             patchSize=p.patch_size,
         )
         self.scales = pyramid_scales(p)
-        self._ratio_shape: tuple[int, int] = (0, 0)
-        self._ratios = np.ones((p.n_levels, 2))
-
-    def _level_ratios(self, h: int, w: int) -> np.ndarray:
-        """(n_levels, 2) level-0 over level-L image size, (W / W_L, H / H_L), as OpenCV's ORB pyramid rounds it."""
-        if self._ratio_shape != (h, w):
-            # cv::ORB: level size (cvRound(W / s^L), cvRound(H / s^L)), s^L in float32.
-            inv = (1.0 / self.scales.astype(np.float32)).astype(np.float64)
-            self._ratios = np.column_stack([w / np.floor(w * inv + 0.5), h / np.floor(h * inv + 0.5)])
-            self._ratio_shape = (h, w)
-        return self._ratios
 
     def extract(self, image: np.ndarray) -> Features:
         """Bucketed ORB features of a uint8 grey image (positions in level-0 pixels)."""
@@ -168,13 +157,10 @@ class OrbExtractor:
             return Features.empty()
         n = len(kept)
         octave = np.fromiter(map(_OCTAVE, kept), np.int32, n)
-        # OpenCV reports a level-L position as x_L s^L, but the level image is a linear resize to the rounded size
-        # W_L = round(W / s^L) (pixel centres at integers), so the level-0 position is (x_L + 0.5) W / W_L - 0.5,
-        # in v with H / H_L. The nominal s^L alone put coarse-octave keypoints up to 1.3 px (level 7) off towards the
-        # origin; the rounding alone is a zoom of up to 0.33 % in v on KITTI (375 rows), which changes of octave
-        # between two views of a point turn into forward motion, i.e. translation scale.
-        ratio = self._level_ratios(h, w)[octave]
-        uv = (cv2.KeyPoint_convert(kept).astype(np.float64) / self.scales[octave, None] + 0.5) * ratio - 0.5
+        # OpenCV scales a level-L position by s^L only; the level image is a linear resize (pixel centres at
+        # integers: x_0 = (x_L + 0.5) s^L - 0.5), so the level-0 position is x_L s^L + (s^L - 1) / 2. Without this,
+        # coarse-octave keypoints sit up to 1.3 px (level 7) off towards the origin, in u and v.
+        uv = cv2.KeyPoint_convert(kept).astype(np.float64) + (0.5 * (self.scales[octave] - 1.0))[:, None]
         return Features(
             uv=uv,
             octave=octave,
