@@ -113,12 +113,12 @@ class MapParams:
     # (bench_frontend on KITTI raw 0001: 39.5 -> 36.3 ms per frame with ba_nice 10; APE of all three clips unchanged)
     ba_nice: int = 10  # OS priority increment of that process, so it takes the cores' idle time first
     ba_every: int = 1  # run the bundle adjustment on every n-th keyframe
-    ba_fixed_keyframes: int = 0  # older keyframes observing the window's points, held fixed with their observations
+    ba_fixed_keyframes: int = 2  # older keyframes observing the window's points, held fixed with their observations
     # (the most such points first; ORB-SLAM's fixed keyframes): the window is tied to the map it revisits. Suite
-    # (21 rows), geometric mean of APE SE(3) 0.1298 m with 0: 2 -> 0.1271 (raw 0001 every 3rd frame 0.135 -> 0.119,
+    # (21 rows), geometric mean of APE SE(3): 0 -> 0.1298 m, 2 -> 0.1271 (raw 0001 every 3rd frame 0.135 -> 0.119,
     # reversed -11 %, gain x1.4 -12 %, seeds 2-3 -11 %; S2 +2.6 %, sample 0.0333 -> 0.0345 m), 4 -> 0.1271 (S2 +8 %);
-    # but with 2 (and the exact ORB level positions) the 10-lap raw 0001 run stopped reusing its map (lap 2 added
-    # 105 keyframes instead of 8): off until that is understood.
+    # the 10-lap raw 0001 run: APE 0.048 -> 0.046 m, keyframes 106 + 6 both. (With the exact ORB level positions too,
+    # the suite gave 0.1244 but the 10-lap run broke: 104 keyframes added in lap 6, APE 1.67 m.)
     ba_max_points: int = 100000  # cap on the points adjusted (those seen by most window keyframes first)
     ba_far_disparity_factor: float = 4.0  # far points' disparities enter the BA with this times the disparity
     # sigma; 0 = not at all (rotation only, as in tracking). Measured APE raw 0001 / S2 / sample (m), with 8 ORB
