@@ -92,6 +92,7 @@ class LoopClosing:
         self.events = LoopEvents(events)
         self._pool = ThreadPoolExecutor(max_workers=1) if background else None
         self._pending: tuple[Future, np.ndarray, list[int], PoseGraph] | None = None  # result, newest pose, ids, graph
+        self._detection: tuple[int, Future] | None = None  # (keyframe id, its detection running in the pool)
         self.correct_map = bool(correct_map)
         self._hinted = 0  # loops whose older keyframes were handed to local mapping by a map correction
 
@@ -102,19 +103,38 @@ class LoopClosing:
         Returns the number of loop edges added."""
         t0 = time.perf_counter()
         self._collect()
+        n_before = len(self.loops)
+        self._collect_detection(log)
         uv = kf.features.uv
         pts_c = np.full((len(uv), 3), np.nan)
         ok = kf.stereo.valid & np.isfinite(kf.stereo.depth)
         pts_c[ok] = self.camera.backproject(uv[ok], kf.stereo.depth[ok])
-        found = self.detector.add_keyframe(kf.id, uv, kf.features.desc, pts_c, connected)
+        args = (kf.id, uv, kf.features.desc, pts_c, connected)
+        if self._pool is None:
+            self._accept(kf.id, self.detector.add_keyframe(*args), log)
+        else:
+            # Place recognition and verification of this keyframe run in the loop-closing thread while the next
+            # frames are tracked; its loops are taken at the next keyframe (or the end), whatever the timing.
+            self._detection = (kf.id, self._pool.submit(self.detector.add_keyframe, *args))
+        self.stats.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
+        return len(self.loops) - n_before
+
+    def _collect_detection(self, log: KeyframeLog) -> None:
+        """Take the loops the previous keyframe's detection found (waiting for it if needed) into the events."""
+        if self._detection is None:
+            return
+        kf_id, fut = self._detection
+        self._detection = None
+        self._accept(kf_id, fut.result(), log)
+
+    def _accept(self, kf_id: int, found: list[LoopConstraint], log: KeyframeLog) -> None:
+        """Verified loops of query keyframe kf_id through the events; re-optimise when an accepted one disagrees."""
         # The detector's flush (vocabulary learnt) returns the loops of many keyframes at once.
-        new = self.events.push(kf.id, found) if all(c.j == kf.id for c in found) else self.events.push_many(found)
+        new = self.events.push(kf_id, found) if all(c.j == kf_id for c in found) else self.events.push_many(found)
         self.loops.extend(new)
         if new and self._adds_information(new, log):
             self._submit(log)
         self._count_events()
-        self.stats.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
-        return len(new)
 
     def _adds_information(self, new: list[LoopConstraint], log: KeyframeLog) -> bool:
         """Whether an accepted loop edge disagrees with the current estimate (whitened squared error above the
@@ -162,6 +182,8 @@ class LoopClosing:
     def finish(self, log: KeyframeLog) -> int:
         """End of the sequence: flush the detector (short sequences), final optimisation when there are loops.
         Returns the number of loop edges the flush added."""
+        self._collect()
+        self._collect_detection(log)
         self._collect()
         new = self.events.push_many(self.detector.flush())
         self.loops.extend(new)

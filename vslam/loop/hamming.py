@@ -33,7 +33,7 @@ def pairwise_hamming(a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndar
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _nearest_kernel(dw: np.ndarray, cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per descriptor word row of dw (N, 4): index of the nearest row of cw (K, 4) (the first on ties), distance."""
     n, k = dw.shape[0], cw.shape[0]
@@ -57,7 +57,7 @@ def nearest(desc: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return _nearest_kernel(descriptor_words(desc), descriptor_words(centres))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _descend_kernel(dw: np.ndarray, cw: np.ndarray, children: np.ndarray, depth: int,
                     node_level: int) -> tuple[np.ndarray, np.ndarray]:
     """Greedy descent of the tree (children (n_nodes, k), -1 = none) from the root: (final node, node at
@@ -94,7 +94,7 @@ def descend(desc: np.ndarray, centroids: np.ndarray, children: np.ndarray, depth
                            np.ascontiguousarray(children, np.int64), int(depth), int(node_level))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _group_best_two_kernel(order_t: np.ndarray, lo: np.ndarray, cnt: np.ndarray, qw: np.ndarray,
                            tw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per query: over train features order_t[lo:lo+cnt] the nearest (first on ties, -1 if none), its distance and
@@ -129,7 +129,7 @@ def group_best_two(desc_query: np.ndarray, groups_query: np.ndarray, desc_train:
                                   descriptor_words(desc_query), descriptor_words(desc_train))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bit_counts_kernel(desc: np.ndarray, labels: np.ndarray, k: int) -> np.ndarray:
     """ones (k, 8 B): per cluster, how many member descriptors have each bit set (np.unpackbits bit order)."""
     n, nb = desc.shape
