@@ -24,6 +24,9 @@ import pytest
 
 from conftest import ROOT, data_path
 
+sys.path.insert(0, str(ROOT / "scripts"))
+from sigterm_kills import children, running  # noqa: E402  (the script's /proc helpers, one copy)
+
 SAMPLE = ROOT / "sequences" / "sample" / "sequences" / "00"
 S2 = ("kitti_odometry", "sequences", "S2")
 
@@ -355,19 +358,6 @@ def test_atomic_output_keeps_the_old_file_on_failure(tmp_path):
 # Signals
 
 
-def _children(pid: int) -> list[int]:
-    """Process ids whose parent is `pid` (Linux /proc)."""
-    out = []
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
-                    out.append(int(d.name))
-            except (OSError, IndexError, ValueError):
-                continue
-    return out
-
-
 def kill_run_at_frame(seq: Path, out: Path, frame: int, sig: int) -> tuple[int, list[int], str]:
     """Start `vslam run SEQ -o OUT`, send `sig` once frames.csv holds `frame` rows; (exit status, the run's child
     processes seen before the signal that are still alive after it ended, stderr)."""
@@ -383,19 +373,11 @@ def kill_run_at_frame(seq: Path, out: Path, frame: int, sig: int) -> tuple[int, 
         except OSError:
             pass
         time.sleep(0.005)
-    children = _children(proc.pid)
+    kids = children(proc.pid)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     time.sleep(0.1)
-    return proc.returncode, [c for c in children if _running(c)], err
-
-
-def _running(pid: int) -> bool:
-    """True when process `pid` exists and is not a zombie."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return False
+    return proc.returncode, [c for c in kids if running(c)], err
 
 
 @pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGTERM, 143), (signal.SIGINT, 130)],
