@@ -10,7 +10,8 @@ After the first forward pass every frame revisits a mapped place, so a SLAM syst
 (not with time) keeps lap 10 as cheap as lap 1 and adds no keyframes after lap 1. With --peers, LIBVISO2 and
 ORB-SLAM3 (../shared/peers/run.sh) run on the same frames in the same run, before vslam, and their per-lap
 medians and the ratios vslam/peer are printed beside. Writes WORK/run/ (what `vslam run` writes, including
-frames.csv and long_run.png: ms/frame and RSS against the frame index) and WORK/long_run.md.
+frames.csv and long_run.png: ms/frame and RSS against the frame index, also embedded in the run's report.html
+when the clip has ground truth) and WORK/long_run.md.
 """
 
 from __future__ import annotations
@@ -198,7 +199,31 @@ def main(argv: list[str] | None = None) -> int:
     (work / "long_run.md").write_text(text + "\n")
     plot = plot_long_run(fr, bounds, out / "long_run.png")
     print(f"plot: {plot}")
+    report = add_to_report(out, plot, text)
+    if report is not None:
+        print(f"added to the run report: {report}")
     return 0
+
+
+def add_to_report(run_dir: Path, plot: Path, table: str) -> Path | None:
+    """Append the long-run section (the lap table and the ms/frame + RSS plot, embedded) to the run's report.html
+    (written by `vslam run` when the view has ground truth) and link it from report.md; None without a report."""
+    import base64
+    import html
+
+    page = run_dir / "report.html"
+    if not page.is_file():
+        return None
+    b64 = base64.b64encode(plot.read_bytes()).decode("ascii")
+    section = (f"<h2>Long run (scripts/bench_long.py)</h2><pre>{html.escape(table)}</pre>"
+               f'<img alt="long_run" src="data:image/png;base64,{b64}">')
+    text = page.read_text()
+    text = text.replace("</body></html>", section + "</body></html>") if "</body></html>" in text else text + section
+    page.write_text(text)
+    md = run_dir / "report.md"
+    if md.is_file():
+        md.write_text(md.read_text() + f"\n## Long run (scripts/bench_long.py)\n\n{table}\n\n![long_run]({plot.name})\n")
+    return page
 
 
 if __name__ == "__main__":
