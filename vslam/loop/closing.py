@@ -100,7 +100,8 @@ class LoopClosing:
     def add_keyframe(self, kf: Keyframe, log: KeyframeLog, connected: np.ndarray | None = None) -> int:
         """Feed a new keyframe (features, stereo depths) to the detector, add its loop edges and re-optimise the
         graph when loops were found; keyframes in `connected` (sharing map points with it) are no loop candidates.
-        Returns the number of loop edges added."""
+        With the background thread the keyframe's detection runs there and its loops are taken at the next call.
+        Returns the number of loop edges accepted during this call."""
         t0 = time.perf_counter()
         self._collect()
         n_before = len(self.loops)
