@@ -5,6 +5,6 @@ The g2o pose-graph writer lives with the graph itself, in `vslam.backend`.
 """
 
 from vslam.export.ply import read_ply, write_ply
-from vslam.export.colmap import write_colmap_model
+from vslam.export.colmap import reprojection_errors, write_colmap_model
 
-__all__ = ["write_ply", "read_ply", "write_colmap_model"]
+__all__ = ["write_ply", "read_ply", "write_colmap_model", "reprojection_errors"]

@@ -2,6 +2,11 @@
 
 Numbering in the written model: camera_id 1 (PINHOLE, the rectified left camera), image_id = image index + 1,
 point3D_id = point index + 1, and in each image the 2-D points keep the order of `observations`.
+
+Each point's error is COLMAP's (`Reconstruction::UpdatePoint3DErrors`): the mean over its track of the distance in
+pixels between the observation and the point projected through the written pose and camera; an observation behind
+its camera (depth below machine epsilon) counts as sqrt(DBL_MAX), as in COLMAP, and a point without observations is
+written with no error (-1), which `compute_mean_reprojection_error()` skips.
 """
 
 from __future__ import annotations
@@ -37,6 +42,22 @@ def _split_observations(observations, out_dir: Path) -> tuple[np.ndarray, np.nda
     return pid.astype(np.int64), img.astype(np.int64), uv
 
 
+def reprojection_errors(
+    camera: StereoCamera, poses_T_w_c: np.ndarray, points_w: np.ndarray, point_id: np.ndarray,
+    image_index: np.ndarray, uv: np.ndarray,
+) -> np.ndarray:
+    """Distance (L,) in left-image px between each observation uv (L, 2) and its world point (M, 3, m) projected
+    through the pinhole left camera at pose T_w_c (K, 4, 4); sqrt(DBL_MAX) where the point is behind the camera."""
+    T_c_w = se3_inverse(np.asarray(poses_T_w_c, dtype=np.float64))[np.asarray(image_index, np.int64)]
+    p_w = np.asarray(points_w, dtype=np.float64)[np.asarray(point_id, np.int64)]
+    p_c = np.einsum("lij,lj->li", T_c_w[:, :3, :3], p_w) + T_c_w[:, :3, 3]
+    front = p_c[:, 2] >= np.finfo(np.float64).eps
+    err = np.full(len(p_c), np.sqrt(np.finfo(np.float64).max))
+    if front.any():
+        err[front] = np.linalg.norm(camera.project(p_c[front]) - np.asarray(uv, np.float64)[front], axis=1)
+    return err
+
+
 def write_colmap_model(
     out_dir: str | Path,
     camera: StereoCamera,
@@ -51,6 +72,7 @@ def write_colmap_model(
     observations (point_id, image_index, u, v in left-image pixels) into out_dir; returns the pycolmap.Reconstruction.
 
     Binary (cameras.bin, images.bin, ...) by default, the text format with `text=True`; colours (M, 3) uint8.
+    Each point carries its mean reprojection error in px under these poses and camera (see the module docstring).
     """
     import pycolmap
 
@@ -98,6 +120,11 @@ def write_colmap_model(
         image = pycolmap.Image(name=names[k], keypoints=uv[sel], camera_id=1, image_id=k + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(cam_from_world[k, :3, :]))
 
+    # COLMAP's point error: the mean over the track of the per-observation reprojection error; -1 is "no error".
+    track_len = np.bincount(pid, minlength=len(pts))
+    err_sum = np.bincount(pid, weights=reprojection_errors(camera, T, pts, pid, img, uv), minlength=len(pts))
+    point_err = np.where(track_len > 0, err_sum / np.maximum(track_len, 1), -1.0)
+
     # pycolmap has no batch call for points; one Track per point, elements grouped by point with one sort.
     by_point = np.argsort(pid, kind="stable")
     pstarts = np.searchsorted(pid[by_point], np.arange(len(pts) + 1))
@@ -107,6 +134,7 @@ def write_colmap_model(
         new_id = rec.add_point3D(pts[m], track, rgb[m])
         if new_id != m + 1:  # ids are sequential in a fresh model; the documented numbering relies on it
             raise RuntimeError(f"pycolmap gave point3D_id {new_id} to point {m}, expected {m + 1}")
+        rec.points3D[new_id].error = float(point_err[m])
 
     out_dir.mkdir(parents=True, exist_ok=True)
     if text:
