@@ -1,4 +1,5 @@
-"""Export layer: PLY through Open3D and COLMAP models through pycolmap round-trip unchanged."""
+"""Export layer: PLY through Open3D and COLMAP models through pycolmap round-trip unchanged, and the COLMAP model
+carries each point's mean reprojection error (checked against pycolmap and an independent projection)."""
 
 from __future__ import annotations
 
@@ -88,8 +89,8 @@ def test_colmap_model_round_trip(tmp_path, text):
         np.testing.assert_allclose(p3.xyz, pts[m], atol=1e-12)
         np.testing.assert_array_equal(p3.color, cols[m])
         assert p3.track.length() == int((obs[:, 0] == m).sum())
-    # COLMAP's own projection of the points must reproduce the observations (frames and intrinsics agree).
-    rec.update_point_3d_errors()
+    # The stored errors: exact observations reproject exactly (frames and intrinsics agree); untracked points have none.
+    assert all(p.has_error() == (p.track.length() > 0) for p in rec.points3D.values())
     assert rec.compute_mean_reprojection_error() < 1e-6
     assert rec.compute_num_observations() == len(obs)
 
@@ -103,3 +104,102 @@ def test_colmap_model_rejects_bad_input(tmp_path):
         write_colmap_model(tmp_path, CAM, T, ["a.png", "b.png"], pts, np.array([[3, 0, 10.0, 10.0]]))
     with pytest.raises(VslamError):
         write_colmap_model(tmp_path, CAM, T, ["a.png", "b.png"], pts, np.array([[0, 5, 10.0, 10.0]]))
+
+
+def _independent_point_errors(rec) -> dict[int, float]:
+    """point3D_id -> mean over its track of |observed - projected| px, projecting through the model as read: each
+    image's cam_from_world matrix and the PINHOLE camera's (fx, fy, cx, cy), without pycolmap's projection."""
+    ids = np.array(sorted(rec.points3D.keys()))
+    pid, xyz, M, K, uv = [], [], [], [], []
+    for i in ids:
+        p3 = rec.points3D[int(i)]
+        for el in p3.track.elements:
+            image = rec.images[el.image_id]
+            pid.append(i)
+            xyz.append(p3.xyz)
+            M.append(image.cam_from_world().matrix())
+            K.append(rec.cameras[image.camera_id].params)
+            uv.append(image.points2D[el.point2D_idx].xy)
+    pid, xyz, M, K, uv = map(np.asarray, (pid, xyz, M, K, uv))
+    p_c = np.einsum("lij,lj->li", M[:, :, :3], xyz) + M[:, :, 3]
+    proj = np.c_[K[:, 0] * p_c[:, 0] / p_c[:, 2] + K[:, 2], K[:, 1] * p_c[:, 1] / p_c[:, 2] + K[:, 3]]
+    err = np.linalg.norm(proj - uv, axis=1)
+    return {int(i): float(err[pid == i].mean()) for i in ids if np.any(pid == i)}
+
+
+@pytest.mark.parametrize("text", [False, True])
+def test_colmap_points_carry_their_mean_reprojection_error(tmp_path, text):
+    """With noisy observations and perturbed poses, each written point's error is the mean reprojection error of
+    its track (independent projection of the model as read), pycolmap's compute_mean_reprojection_error() is their
+    mean over points, and COLMAP's own update_point_3d_errors() changes nothing."""
+    import pycolmap
+
+    rng = np.random.default_rng(2)
+    T_w_c, pts, obs = _synthetic_model(rng, n_images=8, n_points=400)
+    obs[:, 2:] += rng.normal(scale=0.5, size=(len(obs), 2))  # ~0.63 px mean error per observation
+    T_w_c = T_w_c @ se3_exp(np.c_[rng.normal(scale=2e-4, size=(len(T_w_c), 3)), rng.normal(scale=5e-3, size=(len(T_w_c), 3))])
+    names = [f"{k:06d}.png" for k in range(len(T_w_c))]
+    write_colmap_model(tmp_path, CAM, T_w_c, names, pts, obs, text=text)
+
+    rec = pycolmap.Reconstruction(str(tmp_path))
+    expected = _independent_point_errors(rec)
+    assert len(expected) > 300
+    stored = {i: p.error for i, p in rec.points3D.items()}
+    assert all(not rec.points3D[i].has_error() for i in set(stored) - set(expected))  # untracked: no error
+    np.testing.assert_allclose([stored[i] for i in expected], [expected[i] for i in expected], rtol=1e-9, atol=1e-9)
+    mean = float(np.mean(list(expected.values())))
+    assert 0.4 < mean < 2.0  # noise and pose error, not 0
+    assert rec.compute_mean_reprojection_error() == pytest.approx(mean, rel=1e-9)
+    rec.update_point_3d_errors()  # COLMAP's definition, computed by COLMAP
+    np.testing.assert_allclose([rec.points3D[i].error for i in expected], [stored[i] for i in expected], rtol=1e-9)
+
+
+def test_colmap_errors_of_untracked_and_behind_camera_points(tmp_path):
+    """A point without observations has no error (skipped by the mean); one observed from behind its camera gets
+    COLMAP's value (sqrt(DBL_MAX) over the track), the same as update_point_3d_errors()."""
+    import pycolmap
+
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[1, 2, 3] = 20.0  # second camera 20 m ahead: the point at z = 10 is behind it
+    pts = np.array([[0.0, 0.0, 10.0], [1.0, 0.0, 8.0], [0.0, 1.0, 30.0]])
+    uv = CAM.project(pts[:2])
+    obs = np.array([
+        [0, 0, uv[0, 0] + 3.0, uv[0, 1] + 4.0],  # point 0 in camera 0: 5 px off
+        [0, 1, 100.0, 100.0],  # point 0 in camera 1, from behind
+        [1, 0, uv[1, 0], uv[1, 1] + 1.0],  # point 1 in camera 0: 1 px off; point 2 seen by none
+    ])
+    write_colmap_model(tmp_path, CAM, T, ["a.png", "b.png"], pts, obs)
+    rec = pycolmap.Reconstruction(str(tmp_path))
+    assert not rec.points3D[3].has_error()
+    assert rec.points3D[2].error == pytest.approx(1.0, abs=1e-9)
+    big = np.sqrt(np.finfo(np.float64).max)
+    assert rec.points3D[1].error == pytest.approx((5.0 + big) / 2, rel=1e-12)
+    assert rec.compute_mean_reprojection_error() == pytest.approx((rec.points3D[1].error + 1.0) / 2, rel=1e-12)
+    written = {i: p.error for i, p in rec.points3D.items() if p.has_error()}
+    rec.update_point_3d_errors()
+    for i, e in written.items():
+        assert rec.points3D[i].error == pytest.approx(e, rel=1e-12)
+
+
+@pytest.mark.slow
+def test_run_colmap_model_carries_its_errors(s2_run):
+    """`vslam run` on S2: the written model's images sit at the run's final keyframe poses (the vertices of its
+    keyframes.g2o, read by GTSAM), and pycolmap reports the mean of the points' real reprojection errors under them
+    (independent projection), not 0."""
+    import gtsam
+    import pycolmap
+
+    _, s = s2_run
+    rec = pycolmap.Reconstruction(str(s.out_dir / "colmap"))
+    _, values = gtsam.readG2o(str(s.out_dir / "keyframes.g2o"), True)
+    keys = sorted(values.keys())
+    assert rec.num_images() == len(keys)
+    for k, key in enumerate(keys):
+        cfw = np.vstack([rec.images[k + 1].cam_from_world().matrix(), [0, 0, 0, 1]])
+        np.testing.assert_allclose(np.linalg.inv(cfw), values.atPose3(key).matrix(), atol=1e-9)
+    expected = _independent_point_errors(rec)
+    assert len(expected) == rec.num_points3D() > 1000
+    np.testing.assert_allclose([rec.points3D[i].error for i in expected], list(expected.values()), rtol=1e-9)
+    mean = rec.compute_mean_reprojection_error()
+    assert mean == pytest.approx(np.mean(list(expected.values())), rel=1e-9)
+    assert 0.1 < mean < 1.5  # measured 0.86 px
