@@ -139,8 +139,9 @@ def test_map_ply_and_colmap_model(runs):
     rec = pycolmap.Reconstruction(str(s.out_dir / "colmap"))
     assert rec.num_images() == s.n_keyframes
     assert rec.num_points3D() == len(pts)
-    rec.update_point_3d_errors()  # the errors are not stored in the files
-    assert rec.compute_mean_reprojection_error() < 1.5  # measured 0.59 px
+    stored = rec.compute_mean_reprojection_error()  # the per-point errors the model carries
+    rec.update_point_3d_errors()  # COLMAP's own recomputation from the written poses, camera and tracks
+    assert stored < 1.5 and abs(rec.compute_mean_reprojection_error() - stored) < 1e-6  # measured 0.57 px
 
 
 def test_loop_section_in_config_round_trips(tmp_path):
