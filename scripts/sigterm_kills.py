@@ -48,17 +48,16 @@ def running(pid: int) -> bool:
         return False
 
 
-def kill_once(clip: Path, out: Path, frame: int, sig: int) -> dict:
-    """One run killed by `sig` once `frame` frames are done; the checks' results as a dict."""
-    sys.path.insert(0, str(ROOT))
-    from vslam.backend import read_g2o
-    from vslam.trajectory import read_kitti, read_tum
-
+def kill_run_at_frame(clip: Path, out: Path, frame: int, sig: int, timeout: float = 120.0
+                      ) -> tuple[int, list[int], list[int], str]:
+    """Start `vslam run CLIP -o OUT`, send `sig` once frames.csv holds `frame` rows (or after 240 s); returns (exit
+    status, the run's child processes seen before the signal still alive after it ended, those children, stderr)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "vslam", "run", str(clip), "-o", str(out), "--no-progress"],
                             cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     csv = out / "frames.csv"
-    while proc.poll() is None:
+    deadline = time.monotonic() + 240
+    while proc.poll() is None and time.monotonic() < deadline:
         try:
             if csv.read_text().count("\n") - 1 >= frame:
                 break
@@ -67,9 +66,19 @@ def kill_once(clip: Path, out: Path, frame: int, sig: int) -> dict:
         time.sleep(0.005)
     kids = children(proc.pid)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=300)
+    _, err = proc.communicate(timeout=timeout)
     time.sleep(0.1)
-    res = {"frame": frame, "status": proc.returncode, "stray": [c for c in kids if running(c)], "children": kids}
+    return proc.returncode, [c for c in kids if running(c)], kids, err
+
+
+def kill_once(clip: Path, out: Path, frame: int, sig: int) -> dict:
+    """One run killed by `sig` once `frame` frames are done; the checks' results as a dict."""
+    sys.path.insert(0, str(ROOT))
+    from vslam.backend import read_g2o
+    from vslam.trajectory import read_kitti, read_tum
+
+    status, stray, kids, _ = kill_run_at_frame(clip, out, frame, sig, timeout=300)
+    res = {"frame": frame, "status": status, "stray": stray, "children": kids}
     try:
         summary = json.loads((out / "summary.json").read_text())
         kitti, tum = read_kitti(out / "trajectory.kitti.txt"), read_tum(out / "trajectory.tum")

@@ -25,7 +25,7 @@ import pytest
 from conftest import ROOT, data_path
 
 sys.path.insert(0, str(ROOT / "scripts"))
-from sigterm_kills import children, running  # noqa: E402  (the script's /proc helpers, one copy)
+from sigterm_kills import kill_run_at_frame  # noqa: E402  (one copy of the kill loop and its /proc helpers)
 
 SAMPLE = ROOT / "sequences" / "sample" / "sequences" / "00"
 S2 = ("kitti_odometry", "sequences", "S2")
@@ -358,28 +358,6 @@ def test_atomic_output_keeps_the_old_file_on_failure(tmp_path):
 # Signals
 
 
-def kill_run_at_frame(seq: Path, out: Path, frame: int, sig: int) -> tuple[int, list[int], str]:
-    """Start `vslam run SEQ -o OUT`, send `sig` once frames.csv holds `frame` rows; (exit status, the run's child
-    processes seen before the signal that are still alive after it ended, stderr)."""
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "vslam", "run", str(seq), "-o", str(out), "--no-progress"],
-                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    csv = out / "frames.csv"
-    deadline = time.monotonic() + 240
-    while proc.poll() is None and time.monotonic() < deadline:
-        try:
-            if csv.read_text().count("\n") - 1 >= frame:
-                break
-        except OSError:
-            pass
-        time.sleep(0.005)
-    kids = children(proc.pid)
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    time.sleep(0.1)
-    return proc.returncode, [c for c in kids if running(c)], err
-
-
 @pytest.mark.parametrize("sig,status", [(signal.SIGTERM, 143), (signal.SIGTERM, 143), (signal.SIGINT, 130)],
                          ids=["SIGTERM-a", "SIGTERM-b", "SIGINT"])
 def test_signal_at_a_random_frame_leaves_valid_outputs(sig, status, tmp_path):
@@ -389,7 +367,7 @@ def test_signal_at_a_random_frame_leaves_valid_outputs(sig, status, tmp_path):
 
     frame = random.Random().randint(3, 30)
     out = tmp_path / "out"
-    rc, alive, err = kill_run_at_frame(SAMPLE, out, frame, sig)
+    rc, alive, _, err = kill_run_at_frame(SAMPLE, out, frame, sig)
     assert rc == status, (frame, err)
     assert alive == []
     summary, poses, _ = read_outputs(out)
