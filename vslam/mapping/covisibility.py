@@ -72,11 +72,14 @@ class Covisibility:
         obs = np.unique(self.points.kf_obs[ids])
         return obs[(obs >= 0) & (obs != kf.id)]
 
+    def _old_covisible(self) -> np.ndarray:
+        """Ids of the last frame's covisible keyframes of an earlier pass (not among the newest local_keyframes)."""
+        return self.covisible[self.covisible < len(self.log.keyframes) - self.params.local_keyframes]
+
     def nearest_old_keyframe(self, pose: np.ndarray) -> Keyframe | None:
         """Map reuse: the covisible keyframe of an earlier pass (not among the newest local_keyframes) nearest to
         pose T_w_c, None when the last frame saw none."""
-        mp = self.params
-        old = self.covisible[self.covisible < len(self.log.keyframes) - mp.local_keyframes]
+        old = self._old_covisible()
         if len(old) == 0:
             return None
         centres = np.array([self.log.keyframes[int(k)].pose[:3, 3] for k in old])
@@ -86,8 +89,7 @@ class Covisibility:
         """Map reuse: a keyframe of an earlier pass (not among the newest local_keyframes), covisible with this
         frame, lies within map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""
         mp = self.params
-        old = self.covisible[self.covisible < len(self.log.keyframes) - mp.local_keyframes]
-        for k in old:
+        for k in self._old_covisible():
             rel = se3_inverse(self.log.keyframes[int(k)].pose) @ pose
             if (np.linalg.norm(rel[:3, 3]) < mp.redundant_translation
                     and np.degrees(np.linalg.norm(se3_log(rel)[:3])) < mp.redundant_rotation_deg):
