@@ -84,13 +84,21 @@ def measure_vslam(sequence: str, n_frames: int, config: str | None) -> dict:
     worker = vo.bundle_worker  # the child process solving the windowed BA (None: solved in this process)
     worker_cpu = worker.cpu_seconds if worker is not None else (lambda: 0.0)
     load_avg = os.getloadavg()[0]
-    for f in frames:
+    # As `vslam run` does: each pair's features start in the tracker's workers one frame ahead (there the loader
+    # starts them once the pair is decoded), so the next pair's extraction runs while this one is tracked; it is
+    # started inside the timed frame, and the per-frame figure is the steady-state time between frames.
+    pending = vo.extract_ahead(frames[0].left, frames[0].right) if frames else None
+    t_all = time.perf_counter()
+    for k, f in enumerate(frames):
         t, c, cw = time.perf_counter(), time.process_time(), worker_cpu()
-        res = vo.process(f.index, f.left, f.right)
+        ahead = vo.extract_ahead(frames[k + 1].left, frames[k + 1].right) if k + 1 < n else None
+        res = vo.process(f.index, f.left, f.right, pending)
+        pending = ahead
         frame_ms.append((time.perf_counter() - t) * 1e3)
         cpu_ms.append((time.process_time() - c + worker_cpu() - cw) * 1e3)
         for s in STAGES:
             stage_ms[s].append(res.timings.get(s, 0.0))
+    total_ms = (time.perf_counter() - t_all) * 1e3 / max(n, 1)
     vo.close()
     h, w = frames[0].left.shape
     return {
@@ -105,6 +113,7 @@ def measure_vslam(sequence: str, n_frames: int, config: str | None) -> dict:
                    for s in STAGES},
         "median_ms": float(np.median(frame_ms)),
         "mean_ms": float(np.mean(frame_ms)),
+        "total_ms_per_frame": total_ms,  # the whole loop's wall time / frames (equals mean_ms up to the loop's own)
         "cpu_median_ms": float(np.median(cpu_ms)),
         "cpu_mean_ms": float(np.mean(cpu_ms)),
         "load_average": load_avg,

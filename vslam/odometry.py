@@ -3,6 +3,8 @@ benchmarks and scripts; the pipeline calls the two stages itself).
 
     vo = StereoOdometry(sequence.camera, FrontendParams())
     result = vo.process(index, left, right)      # FrameResult: pose T_w_c, status, Hessian, timings
+    ahead = vo.extract_ahead(left2, right2)      # optional: the next pair's features start in the workers ...
+    vo.process(index + 1, left2, right2, ahead)  # ... while this one is tracked
     vo.log.odometry_edges()                      # keyframe edges (i, j, Z_ij, information [rot, trans])
 """
 
@@ -13,7 +15,7 @@ import numpy as np
 from vslam.geometry.camera import StereoCamera
 from vslam.mapping.local_mapping import FrameResult, LocalMapping
 from vslam.params import FrontendParams
-from vslam.tracking.tracker import STAGES, Tracker
+from vslam.tracking.tracker import STAGES, PendingFeatures, Tracker
 
 __all__ = ["STAGES", "FrameResult", "StereoOdometry"]
 
@@ -30,9 +32,15 @@ class StereoOdometry:
         self.log, self.points, self.offset = self.mapping.log, self.mapping.points, self.mapping.offset
         self.bundle_worker = self.mapping.bundle_worker  # the BA's child process (None: solved in this process)
 
-    def process(self, index: int, left: np.ndarray, right: np.ndarray) -> FrameResult:
-        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) and update the map."""
-        res = self.mapping.process(self.tracker.track(index, left, right, self.mapping.local_map()))
+    def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures:
+        """Start extracting the features of a later stereo pair (uint8 rectified images) in the worker threads."""
+        return self.tracker.extract_ahead(left, right)
+
+    def process(self, index: int, left: np.ndarray, right: np.ndarray,
+                pending: PendingFeatures | None = None) -> FrameResult:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) and update the map; `pending`:
+        its features started by `extract_ahead` (None: extracted now)."""
+        res = self.mapping.process(self.tracker.track(index, left, right, self.mapping.local_map(), pending))
         self.tracker.follow(res.motion)
         return res
 

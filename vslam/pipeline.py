@@ -13,7 +13,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +32,7 @@ from vslam.outputs import (
     timing_summary, write_json_atomic, write_metrics,
 )
 from vslam.trajectory.core import Trajectory
-from vslam.tracking.tracker import MotionUpdate, Tracker
+from vslam.tracking.tracker import MotionUpdate, PendingFeatures, Tracker
 
 __all__ = ["RunSummary", "run_pipeline", "make_loop_closing", "keyframe_graph", "ape_rmse", "TIMED_STAGES",
            "StopRequest", "Interrupted"]
@@ -125,26 +125,29 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
                        lp.max_iterations, lp.accept_weight, lp.events, lp.background, lp.correct_map)
 
 
-def prefetched(seq: Sequence, n: int) -> Iterator[tuple[int, StereoFrame | DamagedFrame, tuple[float, float]]]:
-    """Frames 0..n-1 of `seq` with (perf_counter at the frame's start, ms waited for it): the next stereo pair is
-    read and decoded in a loader thread while this one is processed (image decoding releases the GIL). A frame whose
-    images are damaged comes as the loader's DamagedFrame instead of a StereoFrame."""
-    def load(i: int) -> StereoFrame | DamagedFrame:
+def prefetched(seq: Sequence, n: int, extract_ahead: Callable[[np.ndarray, np.ndarray], PendingFeatures]
+               ) -> Iterator[tuple[int, StereoFrame | DamagedFrame, PendingFeatures | None, tuple[float, float]]]:
+    """Frames 0..n-1 of `seq` with their features' extraction and (perf_counter at the frame's start, ms waited for
+    it): the next stereo pair is read and decoded in a loader thread while this one is processed (image decoding
+    releases the GIL), and the loader starts its feature extraction (`extract_ahead`) as soon as it is decoded. A
+    frame whose images are damaged comes as the loader's DamagedFrame instead of a StereoFrame, with no features."""
+    def load(i: int) -> tuple[StereoFrame | DamagedFrame, PendingFeatures | None]:
         try:
-            return seq[i]
+            frame = seq[i]
         except DamagedFrame as exc:
-            return exc
+            return exc, None
+        return frame, extract_ahead(frame.left, frame.right)
 
     loader = ThreadPoolExecutor(max_workers=1)
+    next_frame = loader.submit(load, 0) if n else None
     try:
-        next_frame = loader.submit(load, 0) if n else None
         for i in range(n):
             t0 = time.perf_counter()
-            frame = next_frame.result()
+            frame, pending = next_frame.result()
             next_frame = loader.submit(load, i + 1) if i + 1 < n else None
-            yield i, frame, (t0, (time.perf_counter() - t0) * 1e3)
+            yield i, frame, pending, (t0, (time.perf_counter() - t0) * 1e3)
     finally:
-        loader.shutdown(wait=True, cancel_futures=True)
+        loader.shutdown(wait=True, cancel_futures=True)  # the tracker's close() drops extractions not started
 
 
 def coasted_frame(index: int, tracker: Tracker) -> FrameResult:
@@ -178,13 +181,13 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     closing = make_loop_closing(cfg, seq.camera)
     kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     record = RunRecord(out, n, cfg.run.progress)
-    frames = prefetched(seq, n)
+    frames = prefetched(seq, n, tracker.extract_ahead)
     unmapped: list[int] = []  # frames skipped before the first keyframe: not in loop closing's frame list
     t_start = time.perf_counter()
     interrupted = False
     stopped: VslamError | None = None
     try:
-        for i, frame, started in frames:
+        for i, frame, pending, started in frames:
             if stop is not None and stop.requested:
                 interrupted = True
                 break
@@ -208,7 +211,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
                         "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
                     break
                 continue
-            tracked = tracker.track(i, frame.left, frame.right, mapping.local_map())
+            tracked = tracker.track(i, frame.left, frame.right, mapping.local_map(), pending)
             res = mapping.process(tracked)
             tracker.follow(res.motion)
             if kmap is not None and res.is_keyframe:

@@ -15,7 +15,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.tracking.whitened_stereo import whitened_pose_jacobian
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bundle_residual_kernel(
     R: np.ndarray, t: np.ndarray, kf: np.ndarray, points: np.ndarray, pt: np.ndarray, meas: np.ndarray,
     W: np.ndarray, offset: float, fx: float, fy: float, cx: float, cy: float, bf: float,
@@ -58,7 +58,7 @@ def bundle_residuals(
                                    camera.fx, camera.fy, camera.cx, camera.cy, camera.bf)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _bundle_system_kernel(
     X: np.ndarray, rw: np.ndarray, W: np.ndarray, R: np.ndarray, kf: np.ndarray, free_slot: np.ndarray,
     pt: np.ndarray, w: np.ndarray, n_points: int, n_cam: int, with_offset: bool, fx: float, fy: float, bf: float,

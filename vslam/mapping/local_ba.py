@@ -72,7 +72,7 @@ def _cost(chi2: np.ndarray, delta2: np.ndarray, inl: np.ndarray) -> float:
     return float(np.sum(rho[inl]))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _damped_point_inverses(Hpp: np.ndarray, lam: float, eps: float, Wf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Inverses (P, 3, 3) of the point blocks Hpp + diag(lam diag(Hpp) + eps) (adjugate, upper triangle, as
     batched_3x3.inverse_sym_3x3) and Y = Wf Hpp^-1 (C, 3P)."""

@@ -65,7 +65,7 @@ def orientation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int, 
     return np.isin(b, top)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _candidates_best_two(
     cand: np.ndarray, dist_px: np.ndarray, radius: np.ndarray, octave_q: np.ndarray, desc_q: np.ndarray,
     octave: np.ndarray, desc: np.ndarray, no_match: int,
@@ -100,7 +100,7 @@ def _candidates_best_two(
     numba.types.Tuple((numba.float64[:, ::1], numba.int64[:, ::1], numba.bool_[::1]))(
         numba.float64[:, :], numba.float64[::1], numba.float64[:, :], numba.int64, numba.float64,
     ),
-    cache=True,
+    cache=True, nogil=True,
 )
 def _grid_nearest(
     uv_q: np.ndarray, bound: np.ndarray, feat_uv: np.ndarray, k: int, cell: float

@@ -77,7 +77,7 @@ def bucket_select(
 
 @numba.njit(
     numba.int64[::1](numba.int64[::1], numba.int64[::1], numba.int64, numba.float64[::1], numba.int64, numba.float64),
-    cache=True,
+    cache=True, nogil=True,
 )
 def _bucket_select_kernel(
     order: np.ndarray, cell_id: np.ndarray, n_cells: int, response: np.ndarray, n: int, strong: float

@@ -81,7 +81,7 @@ def best_two(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return j, best, masked.min(axis=1, initial=NO_MATCH_DISTANCE)
 
 
-@numba.njit(numba.int64(numba.uint64), cache=True)
+@numba.njit(numba.int64(numba.uint64), cache=True, nogil=True)
 def _popcount64(x: np.uint64) -> np.int64:
     """Set bits of a 64-bit word (SWAR)."""
     x = x - ((x >> np.uint64(1)) & np.uint64(0x5555555555555555))
@@ -90,7 +90,7 @@ def _popcount64(x: np.uint64) -> np.int64:
     return np.int64((x * np.uint64(0x0101010101010101)) >> np.uint64(56))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def hamming_words(a: np.ndarray, b: np.ndarray) -> np.int64:
     """Hamming distance (bits) of two 256-bit descriptors given as 4 uint64 words each."""
     return (_popcount64(a[0] ^ b[0]) + _popcount64(a[1] ^ b[1])
@@ -103,7 +103,7 @@ def hamming_words(a: np.ndarray, b: np.ndarray) -> np.int64:
         numba.uint64[:, ::1], numba.float64[::1], numba.int64[::1], numba.uint64[:, ::1], numba.float64,
         numba.int64, numba.int64,
     ),
-    cache=True,
+    cache=True, nogil=True,
 )
 def _band_best_two(
     order: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_q: np.ndarray, oct_q: np.ndarray, desc_q: np.ndarray,
@@ -164,7 +164,7 @@ def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray)
     return keep
 
 
-@numba.njit(numba.float32(numba.float32[::1], numba.int64), cache=True)
+@numba.njit(numba.float32(numba.float32[::1], numba.int64), cache=True, nogil=True)
 def _pairwise_sum_f32(buf: np.ndarray, n: int) -> np.float32:
     """Sum of buf[:n] (n <= 128, float32, grey levels) in numpy's pairwise order: eight strided accumulators
     combined pairwise, then the remaining terms in order; so the result equals ndarray.sum bit for bit."""
@@ -199,7 +199,7 @@ def _pairwise_sum_f32(buf: np.ndarray, n: int) -> np.float32:
         numba.uint8[:, :], numba.uint8[:, :], numba.int64[::1], numba.int64[::1], numba.int64[::1],
         numba.int64, numba.int64,
     ),
-    cache=True,
+    cache=True, nogil=True,
 )
 def _zero_mean_sad(
     left_img: np.ndarray, right_img: np.ndarray, v: np.ndarray, ul: np.ndarray, ur: np.ndarray, w: int, L: int

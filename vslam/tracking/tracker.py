@@ -81,6 +81,27 @@ def rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
+class PendingFeatures:
+    """The ORB extraction of one stereo pair, started in the tracker's worker threads before the pair is tracked
+    (`Tracker.extract_ahead`): while frame k is tracked, frame k+1's features are already being extracted."""
+
+    def __init__(self, extractor: OrbExtractor, pool: ThreadPoolExecutor, left: np.ndarray, right: np.ndarray):
+        self._extractor, self._left_image = extractor, left
+        self.left_future: Future = pool.submit(extractor.extract, left)
+        self.right_future: Future = pool.submit(extractor.extract, right)
+
+    def left(self) -> Features:
+        """The left image's features: waited for, or extracted in this thread if no worker has started them."""
+        if self.left_future.cancel():
+            return self._extractor.extract(self._left_image)
+        return self.left_future.result()
+
+    def cancel(self) -> None:
+        """Drop the extraction if it has not started (the pair will not be tracked)."""
+        self.left_future.cancel()
+        self.right_future.cancel()
+
+
 @dataclass
 class KeyframeCorrection:
     """A keyframe moved by local mapping from T_w_kf `old` to `new`: poses tracked relative to it follow it."""
@@ -116,19 +137,34 @@ class Tracker:
         self.pose = np.eye(4)  # last T_w_c
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.n_lost = 0
-        self._pool = ThreadPoolExecutor(max_workers=1)
+        # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
+        # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb")
+        self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo")
 
-    def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap) -> TrackedFrame:
-        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) against `local_map`."""
+    def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures:
+        """Start extracting the features of a stereo pair (uint8 rectified images) that `track` will get later."""
+        return PendingFeatures(self.extractor, self._pool, left, right)
+
+    def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap,
+              pending: PendingFeatures | None = None) -> TrackedFrame:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) against `local_map`; `pending`:
+        the pair's extraction started earlier by `extract_ahead` (None: extracted now)."""
         timer = StageTimer()
         # The right image is extracted in a worker thread (OpenCV releases the GIL, so both cores work), which then
         # matches the stereo pair while this thread tracks the map in the left image: tracking and PnP RANSAC need
-        # only left features, the refinement waits for the depths. "orb" times the left extraction, "stereo" the
-        # wait for the worker (right extraction and stereo matching beyond what overlapped).
-        fut_r = self._pool.submit(self.extractor.extract, right)
-        feats = self.extractor.extract(left)
+        # only left features, the refinement waits for the depths. With `pending`, both images were started while
+        # the previous frame was tracked (the workers keep both cores busy). "orb" times the left extraction (or
+        # the wait for it), "stereo" the wait for the worker (right extraction and stereo matching beyond what
+        # overlapped).
+        if pending is None:
+            fut_r = self._pool.submit(self.extractor.extract, right)
+            feats = self.extractor.extract(left)
+        else:
+            fut_r = pending.right_future
+            feats = pending.left()
         timer.lap("orb")
-        fut_depth = self._pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
+        fut_depth = self._stereo_pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
         none = np.zeros(0, np.int64)
         if local_map.empty:
             depth = fut_depth.result()
@@ -250,5 +286,6 @@ class Tracker:
         return est2, ids2, fi2
 
     def close(self) -> None:
-        """Stop the stereo worker thread."""
-        self._pool.shutdown(wait=True)
+        """Stop the worker threads (extractions not started are dropped)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._stereo_pool.shutdown(wait=True)

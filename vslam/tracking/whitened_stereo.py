@@ -110,7 +110,7 @@ def chi2_values(rw: np.ndarray) -> np.ndarray:
 # residual_jacobians above; sums in another order, so results agree to rounding, ~1e-16 relative).
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _stereo_whitening_kernel(
     X: np.ndarray, R: np.ndarray, cov_w: np.ndarray, has_cov: bool, sigma_px: np.ndarray, sigma_d: np.ndarray,
     stereo: np.ndarray, fx: float, fy: float, bf: float,
@@ -215,7 +215,7 @@ def stereo_whitening(
 
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def whitened_pose_jacobian(J: np.ndarray, fx: float, fy: float, bf: float, x: float, y: float, z: float, iz: float,
                            w00: float, w01: float, w02: float, w11: float, w12: float, w22: float) -> None:
     """Fill J[:, :6] (3, >= 6) with the whitened stereo residual's Jacobian [rotation | translation] for the
@@ -240,7 +240,7 @@ def whitened_pose_jacobian(J: np.ndarray, fx: float, fy: float, bf: float, x: fl
         J[q, 1] = J[q, 3] * z - J[q, 5] * x
         J[q, 2] = J[q, 4] * x - J[q, 3] * y
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _pose_system_kernel(
     R: np.ndarray, t: np.ndarray, pts: np.ndarray, meas: np.ndarray, W: np.ndarray, fx: float, fy: float,
     cx: float, cy: float, bf: float, huber: np.ndarray, robust: bool, weight: np.ndarray,
