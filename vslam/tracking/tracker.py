@@ -179,6 +179,15 @@ class Tracker:
         ids, feat_idx, search = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
+        if search != "brute" and (est is None or est.inliers.sum() < self.params.motion.min_inliers):
+            # The motion model was wrong (a turn, a jump in speed, frames dropped): the projections found too
+            # few true matches. Match the local map by descriptor alone, as ORB-SLAM tracks its reference
+            # keyframe when the motion model fails, and estimate again from those matches.
+            rows, feat_idx = match_brute_force(local_map.points.desc[local_map.ids], feats, self.params.tracking)
+            ids, search = local_map.ids[rows], "brute"
+            timer.lap("track")
+            n_matches = len(ids)
+            est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
         if est is not None and self.params.tracking.second_pass_radius > 0:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer)
         if est is None or est.inliers.sum() < self.params.motion.min_inliers:
