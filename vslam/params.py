@@ -54,6 +54,9 @@ class TrackingParams:
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
     second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
+    research_after_miss: bool = True  # when the narrow search failed (the motion model was off: the first frames,
+    # a turn, frames dropped), search the local map again within search_radius of the projections from the
+    # estimated pose and refine once more (the near points the wrong prediction missed)
 
 
 @dataclass
