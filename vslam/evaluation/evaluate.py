@@ -10,6 +10,7 @@ import numpy as np
 
 from vslam.errors import VslamError
 from vslam.evaluation.alignment import ALIGNMENTS, Alignment, align_trajectory
+from vslam.evaluation.gt_noise import scatter_or_none
 from vslam.evaluation.kitti_metric import LENGTHS_M, KittiSegments, kitti_metric, trajectory_distances
 from vslam.evaluation.metrics import (
     DELTA_UNITS,
@@ -75,6 +76,10 @@ class Evaluation:
             "ground_truth": float(self.gt.path_lengths()[-1]),
             "estimate_aligned": float(self.est_aligned.path_lengths()[-1]),
         }
+        # The reference's own per-frame scatter about a smooth motion: about the APE RMSE of a perfect estimate.
+        scatter = scatter_or_none(self.gt.timestamps, self.gt.poses[:, :3, 3])
+        if scatter is not None:
+            out["ground_truth_scatter_m"] = scatter
         out["settings"] = dict(self.settings)
         if self.notes:
             out["notes"] = list(self.notes)

@@ -166,6 +166,9 @@ def _context_lines(metrics: dict) -> list[str]:
     ]
     if "path_length_m" in metrics:
         lines.append(f"ground-truth path length: {metrics['path_length_m']['ground_truth']:.1f} m")
+    if "ground_truth_scatter_m" in metrics:
+        lines.append(f"ground truth's own per-frame scatter about a smooth motion: "
+                     f"{metrics['ground_truth_scatter_m']:.4f} m (about the APE RMSE of a perfect estimate)")
     lines.extend(metrics.get("notes", []))
     return lines
 
