@@ -54,9 +54,11 @@ class TrackingParams:
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
     second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
-    research_after_miss: bool = True  # when the narrow search failed (the motion model was off: the first frames,
-    # a turn, frames dropped), search the local map again within search_radius of the projections from the
-    # estimated pose and refine once more (the near points the wrong prediction missed)
+    research_after_miss: bool = True  # when the motion model was off (the first frames, a turn, frames dropped),
+    # search the local map again within search_radius of the projections from the estimated pose and refine once
+    # more (the near points the wrong prediction missed) ...
+    research_shift_px: float = 6.0  # ... i.e. when the estimate moved the projections of the local map by more
+    # than this (90th percentile, level-0 px) from the predicted ones, or the narrow search had failed
 
 
 @dataclass

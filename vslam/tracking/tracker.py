@@ -194,9 +194,10 @@ class Tracker:
                                                    tp.second_pass_radius)
         elif est is not None and tp.research_after_miss:
             # Search again only where the prediction was off: the estimate moved the local map's projections by
-            # more than half the search radius (90th percentile), or the narrow search had already failed.
+            # more than research_shift_px (90th percentile), or the narrow search had already failed.
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
-                                                   tp.search_radius, None if search != "narrow" else T_pred)
+                                                   tp.search_radius, None if search != "narrow" else T_pred,
+                                                   tp.research_shift_px)
         if est is None or est.inliers.sum() < self.params.motion.min_inliers:
             self.n_lost += 1
             return TrackedFrame(index, T_pred, "lost", feats, depth, none, none, None, n_matches,
@@ -279,10 +280,11 @@ class Tracker:
     def _second_pass(
         self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
         local_map: LocalMap, timer: StageTimer, radius: float, T_pred: np.ndarray | None = None,
+        min_shift_px: float = 0.0,
     ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
         """ORB-SLAM's "track local map": with the refined pose, search the local map again within `radius` px
         (level 0) of the projections (more, and more exact, associations), then refine once more from that pose.
-        With the predicted pose T_pred, only if the estimate moved the projections by more than radius / 2 (90th
+        With the predicted pose T_pred, only if the estimate moved the projections by more than min_shift_px (90th
         percentile of the points in view)."""
         tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
         pts, local = local_map.points, local_map.ids
@@ -295,7 +297,7 @@ class Tracker:
                 uv_pred = self.camera.project(pts.pos[vis] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
             shift = np.linalg.norm(uv_pred - proj.uv[proj.in_view], axis=1)
             shift = shift[np.isfinite(shift)]
-            if len(shift) == 0 or np.percentile(shift, 90) <= 0.5 * radius:
+            if len(shift) == 0 or np.percentile(shift, 90) <= min_shift_px:
                 timer.lap("track")
                 return est, ids, fi
         rows, f2 = match_by_projection(proj.uv[proj.in_view], proj.octave[proj.in_view], pts.desc[vis],
