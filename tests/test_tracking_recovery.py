@@ -1,0 +1,53 @@
+"""Tracking when the constant-velocity model is wrong: a jump of several frames right after the first one (as on a
+clip played at a fraction of its frames, or after dropped frames), checked against the ground truth."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vslam.datasets import open_sequence
+from vslam.odometry import StereoOdometry
+from vslam.params import FrontendParams
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+S2 = DATA / "kitti_odometry" / "sequences" / "S2"
+S2_GT = DATA / "kitti_odometry" / "poses" / "S2.txt"
+RAW = DATA / "kitti_raw" / "2011_09_26" / "2011_09_26_drive_0001_sync"
+RAW_GT = DATA / "kitti_raw" / "ground_truth" / "2011_09_26_drive_0001_sync.txt"
+
+
+def _jump(seq_dir: Path, gt_file: Path, jump: int, params: FrontendParams):
+    """Track frame 0, then frame `jump` as the next frame (identity velocity): its result and position error (m)."""
+    seq = open_sequence(seq_dir)
+    gt = np.loadtxt(gt_file).reshape(-1, 3, 4)
+    vo = StereoOdometry(seq.camera, params)
+    try:
+        vo.process(0, seq[0].left, seq[0].right)
+        res = vo.process(1, seq[jump].left, seq[jump].right)
+    finally:
+        vo.close()
+    return res, float(np.linalg.norm(res.pose[:3, 3] - gt[jump][:, 3]))
+
+
+@pytest.mark.skipif(not S2.exists(), reason=f"shared KITTI odometry clip S2 absent ({S2})")
+def test_turning_jump_is_tracked_by_descriptor_fallback():
+    """S2 turns ~5 deg per frame: from a standing start the projections miss, RANSAC finds no pose on them, and the
+    descriptor-only match against the local map recovers the pose (it was reported lost before)."""
+    res, err = _jump(S2, S2_GT, 2, FrontendParams())
+    assert res.status == "ok"
+    assert err < 0.25  # GT step ~2 m and 10 deg
+
+
+@pytest.mark.skipif(not RAW.exists(), reason=f"shared KITTI raw clip absent ({RAW})")
+def test_fast_jump_is_searched_again_from_the_estimate():
+    """raw 0001 frames 0 -> 3 (4 m): the far points found by the wrong prediction leave the forward motion loose; a
+    second search from the estimate finds the near points and the position error drops to the few-cm level."""
+    p = FrontendParams()
+    res_on, err_on = _jump(RAW, RAW_GT, 3, p)
+    off = dataclasses.replace(p, tracking=dataclasses.replace(p.tracking, research_after_miss=False))
+    res_off, err_off = _jump(RAW, RAW_GT, 3, off)
+    assert res_on.status == res_off.status == "ok"
+    assert err_on < 0.08  # GT noise is ~3 cm per frame on this clip
+    assert err_on < 0.5 * err_off
