@@ -57,8 +57,8 @@ class TrackingParams:
     research_after_miss: bool = True  # when the motion model was off (the first frames, a turn, frames dropped),
     # search the local map again within search_radius of the projections from the estimated pose and refine once
     # more (the near points the wrong prediction missed) ...
-    research_shift_px: float = 6.0  # ... i.e. when the estimated camera centre moved the projections of the local
-    # map by more than this (90th percentile, level-0 px) from the predicted centre's, or the narrow search failed
+    research_shift_px: float = 6.0  # ... i.e. when the estimate moved the projections of the local map by more
+    # than this (90th percentile, level-0 px) from the predicted ones, or the narrow search had failed
 
 
 @dataclass

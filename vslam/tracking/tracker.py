@@ -193,8 +193,8 @@ class Tracker:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
                                                    tp.second_pass_radius)
         elif est is not None and tp.research_after_miss:
-            # Search again only where the prediction was off: the estimated camera centre moved the local map's
-            # projections by more than research_shift_px (90th percentile), or the narrow search had failed.
+            # Search again only where the prediction was off: the estimate moved the local map's projections by
+            # more than research_shift_px (90th percentile), or the narrow search had already failed.
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
                                                    tp.search_radius, None if search != "narrow" else T_pred,
                                                    tp.research_shift_px)
@@ -284,20 +284,15 @@ class Tracker:
     ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
         """ORB-SLAM's "track local map": with the refined pose, search the local map again within `radius` px
         (level 0) of the projections (more, and more exact, associations), then refine once more from that pose.
-        With the predicted pose T_pred, only if the estimate's camera centre moved the projections by more than
-        min_shift_px (90th percentile of the points in view) from where the predicted centre puts them."""
+        With the predicted pose T_pred, only if the estimate moved the projections by more than min_shift_px (90th
+        percentile of the points in view)."""
         tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
         pts, local = local_map.points, local_map.ids
         proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
         if T_pred is not None:
-            # The shift the predicted camera centre alone causes (the estimate's rotation kept): a wrong rotation
-            # shifts near and far points alike, which the search radius (or the wide search) already covers; a
-            # wrong translation shifts the near points most, and those are the ones the first search missed.
-            T_centre = est.pose.copy()
-            T_centre[:3, 3] = T_pred[:3, 3]
-            T_c_w = se3_inverse(T_centre)
+            T_c_w = se3_inverse(T_pred)
             with np.errstate(divide="ignore", invalid="ignore"):
                 uv_pred = self.camera.project(pts.pos[vis] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
             shift = np.linalg.norm(uv_pred - proj.uv[proj.in_view], axis=1)
