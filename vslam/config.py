@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vslam.dense.params import DenseParams
 from vslam.errors import VslamError
 from vslam.params import FrontendParams
 from vslam.loop.detector import LoopConfig
@@ -27,6 +28,8 @@ class RunParams:
     export_colmap: bool = True  # colmap/: COLMAP model of the keyframes and map points
     strict: bool = False  # stop at the first damaged frame (exit 2) instead of skipping it (--strict)
     max_skipped_share: float = 0.2  # stop (exit 2) once more than this share of the frames is skipped as damaged
+    report: bool = True  # report.html (summary, top view, per-frame plots; the evaluation with ground truth)
+    dense: bool = False  # mesh.ply and dense_points.ply from the keyframes at the end (--dense; settings: dense)
 
 
 @dataclass
@@ -57,6 +60,7 @@ class Config:
     frontend: FrontendParams = field(default_factory=FrontendParams)
     run: RunParams = field(default_factory=RunParams)
     loop: LoopClosingParams = field(default_factory=LoopClosingParams)
+    dense: DenseParams = field(default_factory=DenseParams)
 
 
 def config_to_dict(cfg: Any) -> dict:
@@ -169,6 +173,13 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "loop.map_min_observations": _AT_LEAST_ONE,
     "loop.events.consistent_detections": _AT_LEAST_ONE,
     "loop.events.reoptimize_chi2": _POSITIVE,
+    "dense.num_disparities": (16, None, False),
+    "dense.block_size": _AT_LEAST_ONE,
+    "dense.voxel_m": _POSITIVE,
+    "dense.trunc_voxels": _POSITIVE,
+    "dense.depth_max_m": _POSITIVE,
+    "dense.keyframe_stride": _AT_LEAST_ONE,
+    "dense.max_dense_points": _AT_LEAST_ONE,
 }
 _SIGNED = ("frontend.disparity_offset.initial_px",)
 

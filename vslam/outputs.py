@@ -31,7 +31,7 @@ from vslam.trajectory.io import write_trajectory
 # What a run writes into its folder (the report's plots too): an earlier run's results are recognised by these.
 RESULT_FILES = ("trajectory.kitti.txt", "trajectory.tum", "frames.csv", "config.yaml", "keyframes.g2o", "map.ply",
                 "timing.json", "summary.json", "metrics.json", "metrics_sim3.json", "report.md", "report.html",
-                *(f"{name}.png" for name in PLOTS))
+                "mesh.ply", "dense_points.ply", "dense.json", "mesh_view.png", *(f"{name}.png" for name in PLOTS))
 RESULT_DIRS = ("colmap",)
 PARTIAL = ".partial"  # infix of the temporary names outputs are written under before their rename
 
@@ -246,10 +246,12 @@ def resident_mb() -> float:
 class FrameLog:
     """frames.csv, a row per frame as it is processed (written at once): index, timestamp (s), status ('init', 'ok',
     'lost', or 'skipped' for a damaged frame), keyframe flag, keyframes in the map, matches and inliers, frame and
-    loop-closing ms, resident memory (MB)."""
+    loop-closing ms, resident memory (MB), then the ms of each timed stage (load wait, tracking's and local mapping's
+    stages; 0 for a skipped frame), which the run report stacks."""
 
+    STAGE_COLUMNS = tuple(f"{s}_ms" for s in ("load",) + STAGES)
     COLUMNS = ("frame", "timestamp", "status", "keyframe", "n_keyframes", "n_matches", "n_inliers", "frame_ms",
-               "loop_ms", "rss_mb")
+               "loop_ms", "rss_mb") + STAGE_COLUMNS
 
     def __init__(self, out_dir: Path):
         self.path = out_dir / "frames.csv"
@@ -265,12 +267,13 @@ class FrameLog:
         self._f.write(buf.getvalue())
 
     def append(self, frame: int, timestamp: float, status: str, keyframe: bool, n_keyframes: int, n_matches: int,
-               n_inliers: int, frame_ms: float, loop_ms: float) -> None:
-        """Write one frame's row."""
+               n_inliers: int, frame_ms: float, loop_ms: float, stage_ms: tuple[float, ...] = ()) -> None:
+        """Write one frame's row; `stage_ms` in STAGE_COLUMNS order (missing ones written as 0)."""
         if keyframe or frame % self._rss_every == 0:
             self._rss = resident_mb()
+        stages = tuple(stage_ms) + (0.0,) * (len(self.STAGE_COLUMNS) - len(stage_ms))
         self._row((frame, f"{timestamp:.6f}", status, int(keyframe), n_keyframes, n_matches, n_inliers,
-                   f"{frame_ms:.2f}", f"{loop_ms:.2f}", f"{self._rss:.1f}"))
+                   f"{frame_ms:.2f}", f"{loop_ms:.2f}", f"{self._rss:.1f}", *(f"{v:.2f}" for v in stages)))
 
     def close(self) -> None:
         """Close the file."""
@@ -278,11 +281,16 @@ class FrameLog:
 
 
 def read_frame_log(path: str | Path) -> dict[str, np.ndarray]:
-    """The columns of a frames.csv as arrays (numbers as float, status as str)."""
+    """The columns of a frames.csv as arrays (numbers as float, status as str); the stage columns only when the file
+    has them (runs before they were added lack them)."""
     with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
+        reader = csv.DictReader(f)
+        rows = list(reader)
+        header = reader.fieldnames or ()
     cols: dict[str, np.ndarray] = {}
     for name in FrameLog.COLUMNS:
+        if name not in header and name in FrameLog.STAGE_COLUMNS:
+            continue
         values = [r[name] for r in rows]
         cols[name] = np.array(values) if name == "status" else np.array(values, dtype=np.float64)
     return cols
@@ -368,15 +376,16 @@ class RunRecord:
         t0, load_ms = started
         frame_ms = (time.perf_counter() - t0) * 1e3
         self.writer.append(timestamp, pose)
+        skipped = res.status == "skipped"
+        stages = () if skipped else (load_ms,) + tuple(res.timings.get(s, 0.0) for s in STAGES)
         self.frame_log.append(res.index, timestamp, res.status, res.is_keyframe, n_keyframes, res.n_matches,
-                              res.n_inliers, frame_ms, loop_ms)
+                              res.n_inliers, frame_ms, loop_ms, stages)
         self.timestamps.append(timestamp)
         self.poses.append(pose)
-        if res.status != "skipped":
+        if not skipped:
             self.frame_ms.append(frame_ms)
-            self.stage_ms["load"].append(load_ms)
-            for s in STAGES:
-                self.stage_ms[s].append(res.timings.get(s, 0.0))
+            for s, ms in zip(TIMED_STAGES, stages):
+                self.stage_ms[s].append(ms)
         if res.status == "lost":
             self.lost.append(res.index)
             self.warnings.warn("lost-frame", f"vslam: frame {res.index}: only {res.n_inliers} inliers of "

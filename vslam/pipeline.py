@@ -102,6 +102,8 @@ class RunSummary:
     loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
     disparity_offset: dict = field(default_factory=dict)  # local mapping's disparity-offset state and windows
     memory: dict = field(default_factory=dict)  # MB held per structure at the end, and bytes per keyframe
+    sequence: dict = field(default_factory=dict)  # path, format, camera: what `vslam mesh` re-opens
+    keyframe_frames: list[int] = field(default_factory=list)  # frame index of each keyframe, in keyframe id order
 
 
 def keyframe_graph(log: KeyframeLog):
@@ -161,11 +163,12 @@ def too_many_skipped(n_skipped: int, n_frames: int, share: float) -> bool:
 
 
 def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, stop: StopRequest | None = None,
-                 overwrite: bool = True) -> RunSummary:
+                 overwrite: bool = True, recorder=None) -> RunSummary:
     """Run tracking and local mapping over `seq` with loop closure on its keyframes (unless run.loop_closure is
-    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config and metrics. Damaged frames are
-    skipped (see the module docstring); `stop` ends the run early on a signal (Interrupted raised after the outputs
-    are written); an output folder holding an earlier run's results is refused unless `overwrite`."""
+    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config, metrics and report.html (and the
+    dense mesh with run.dense). Damaged frames are skipped (see the module docstring); `stop` ends the run early on
+    a signal (Interrupted raised after the outputs are written); an output folder holding an earlier run's results
+    is refused unless `overwrite`; `recorder` (a `vslam.viz.rerun_log.RerunRecorder`, or None) logs every frame."""
     cfg = cfg or Config()
     check_config(cfg)
     out = prepare_output_dir(Path(out_dir), overwrite)
@@ -183,6 +186,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     t_start = time.perf_counter()
     interrupted = False
     stopped: VslamError | None = None
+    if recorder is not None:
+        recorder.start(seq.camera)
     try:
         for i, frame, started in frames:
             if stop is not None and stop.requested:
@@ -201,6 +206,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
                     pose = res.pose if closing is None else closing.process(res, mapping)
                 record.append(float(times[i]), res, pose, started, len(mapping.log.keyframes), 0.0,
                               0 if closing is None else len(closing.loops))
+                if recorder is not None:
+                    recorder.frame(i, float(times[i]), None, pose)
                 if too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
                     stopped = VslamError(
                         f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
@@ -217,6 +224,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
             loop_ms = closing.stats.keyframe_ms[-1] if closing is not None and res.is_keyframe else 0.0
             record.append(frame.timestamp, res, pose, started, len(mapping.log.keyframes), loop_ms,
                           0 if closing is None else len(closing.loops))
+            if recorder is not None:
+                recorder.frame(i, frame.timestamp, frame.left, pose, tracked, res, mapping, closing)
     except KeyboardInterrupt:
         # Keep what was done: the remaining outputs are written for the frames processed, then re-raised.
         interrupted = True
@@ -231,6 +240,16 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     summary.stopped = None if stopped is None else str(stopped)
     signum = stop.signum if stop is not None and stop.signum is not None else None
     write_json_atomic(summary.paths["summary"], _summary_json(summary, tracker.n_lost, interrupted, signum))
+    if recorder is not None:
+        _finish_recording(recorder, record, mapping, closing, summary, cfg)
+    if cfg.run.dense and not partial and summary.n_keyframes:
+        from vslam.dense.run_mesh import mesh_run
+
+        summary.paths.update(mesh_run(out, seq, cfg.dense, progress=cfg.run.progress))
+    if cfg.run.report and summary.n_frames:
+        from vslam.viz.run_report import write_run_report
+
+        summary.paths["report_html"] = write_run_report(out)
     if stopped is not None:
         raise stopped
     if interrupted:
@@ -286,11 +305,29 @@ def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closin
         loops=[] if closing is None else closing.loop_report(log),
         disparity_offset=mapping.offset.summary(),
         memory=memory_report(mapping.points, log, closing, kmap),
+        sequence=sequence_info(seq),
+        keyframe_frames=[int(kf.frame_index) for kf in log.keyframes],
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
         summary.metrics, summary.metrics_sim3 = write_metrics(seq.ground_truth, traj, out, paths)
     return summary
+
+
+def _finish_recording(recorder, record: RunRecord, mapping: LocalMapping, closing: LoopClosing | None,
+                      summary: RunSummary, cfg: Config) -> None:
+    """The recording's end: the final corrected trajectory and the loop edges with their final weights."""
+    kf_pos = np.array([(kf.pose if closing is None else closing.keyframe_pose(kf.id, kf.pose))[:3, 3]
+                       for kf in mapping.log.keyframes]).reshape(-1, 3)
+    poses = np.array(record.poses).reshape(-1, 4, 4)
+    recorder.finish(max(len(poses) - 1, 0), poses, kf_pos, summary.loops, cfg.loop.accept_weight)
+    recorder.close()
+
+
+def sequence_info(seq: Sequence) -> dict:
+    """What summary.json records of the input: absolute path, format, rectified camera (pixels, metres)."""
+    return {"path": None if seq.path is None else str(Path(seq.path).resolve()), "format": seq.format,
+            "camera": seq.camera.to_dict()}
 
 
 def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool, signum: int | None = None) -> dict:
@@ -312,6 +349,8 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool, signum: i
         "loops": summary.loops,
         "disparity_offset": summary.disparity_offset,
         "memory": summary.memory,
+        "sequence": summary.sequence,
+        "keyframe_frames": summary.keyframe_frames,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:

@@ -17,6 +17,8 @@ COMMANDS = {
     "eval": "evaluate",
     "optimize": "optimize",
     "calibrate": "calibrate",
+    "mesh": "mesh",
+    "report": "report",
 }
 
 

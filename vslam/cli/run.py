@@ -50,6 +50,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--max-skipped", metavar="SHARE", type=float, default=None,
                    help="largest share of the frames that may be skipped as damaged before the run stops "
                    "(0..1, default from the config: 0.2)")
+    p.add_argument("--dense", action="store_true",
+                   help="after the run, a dense mesh of the keyframes (as `vslam mesh OUT`): mesh.ply, "
+                   "dense_points.ply, mesh_view.png (settings: config section dense)")
+    p.add_argument("--no-report", action="store_true", help="no report.html")
+    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                   help="record the run for the Rerun viewer into FILE.rrd (needs the extra: pip install "
+                   "'vslam[viz]'): per frame the camera, the left image with its tracked features, the trajectory, "
+                   "map points, loop edges; the corrected trajectory at the end. Open it with `rerun FILE.rrd`")
+    p.add_argument("--rerun-spawn", action="store_true",
+                   help="stream the same recording to a Rerun viewer started for it (needs the [viz] extra)")
     return p
 
 
@@ -77,12 +87,21 @@ def main(args: argparse.Namespace) -> int:
     if args.max_skipped is not None:
         require(0 <= args.max_skipped <= 1, f"--max-skipped {args.max_skipped}: give a share between 0 and 1")
         overrides["run"]["max_skipped_share"] = args.max_skipped
+    if args.dense:
+        overrides["run"]["dense"] = True
+    if args.no_report:
+        overrides["run"]["report"] = False
+    recorder = None
+    if args.rerun is not None or args.rerun_spawn:
+        from vslam.viz.rerun_log import RerunRecorder
+
+        recorder = RerunRecorder.open(args.rerun, spawn=args.rerun_spawn)
     with StopRequest() as stop:
         # Every input is checked before the first frame: config, sequence (calibration, timestamps, ground truth,
         # image size), output folder.
         cfg = load_config(args.config, overrides)
         seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
-        s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
+        s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite, recorder=recorder)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
     if cfg.run.loop_closure:
@@ -101,6 +120,8 @@ def main(args: argparse.Namespace) -> int:
 
         print(f"APE translation RMSE: {ape_rmse(s.metrics):.4f} m (SE(3) aligned), "
               f"{ape_rmse(s.metrics_sim3):.4f} m (Sim(3) aligned)")
+    if args.rerun is not None:
+        print(f"Rerun recording: {args.rerun} (open it with: rerun {args.rerun})")
     print(f"results in {s.out_dir}/:")
     for name in sorted(s.paths):
         print(f"  {s.paths[name]}")

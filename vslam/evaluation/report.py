@@ -221,20 +221,25 @@ def _markdown(metrics: dict, images: dict[str, str], title: str) -> str:
     return "\n".join(out)
 
 
-def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
-    """report.html text with every plot embedded as a base64 PNG (one file, no external resources)."""
+PAGE_STYLE = ("body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
+              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}"
+              "th:first-child,td:first-child{text-align:left}img{max-width:100%;display:block;margin:1em 0}")
+
+
+def png_img(name: str, png: bytes) -> str:
+    """An <img> element embedding PNG bytes as base64 (no external resource)."""
+    b64 = base64.b64encode(png).decode("ascii")
+    return f'<img alt="{html.escape(name)}" src="data:image/png;base64,{b64}">'
+
+
+def html_sections(metrics: dict, pngs: dict[str, bytes], heading: str = "h2") -> list[str]:
+    """The evaluation's HTML body parts (context list, statistics, KITTI metric, embedded plots); `heading` is the
+    tag of its section titles, so a page that nests them one level down (the run report) can pass h3."""
     esc = html.escape
+    h = heading
     parts = [
-        "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>{esc(title)}</title>",
-        "<style>body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}"
-        "th:first-child,td:first-child{text-align:left}img{max-width:100%;display:block;margin:1em 0}</style>",
-        "</head><body>",
-        f"<h1>{esc(title)}</h1>",
         "<ul>" + "".join(f"<li>{esc(line)}</li>" for line in _context_lines(metrics)) + "</ul>",
-        "<h2>Statistics</h2><table><tr><th>metric</th>" + "".join(f"<th>{k}</th>" for k in STAT_NAMES) + "</tr>",
+        f"<{h}>Statistics</{h}><table><tr><th>metric</th>" + "".join(f"<th>{k}</th>" for k in STAT_NAMES) + "</tr>",
     ]
     for label, st in _stats_rows(metrics):
         parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{st[k]:.6g}</td>" for k in STAT_NAMES) + "</tr>")
@@ -242,7 +247,7 @@ def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
     if "kitti" in metrics:
         k = metrics["kitti"]
         parts.append(
-            f"<h2>KITTI odometry metric (devkit)</h2><p>Translation error <b>{k['t_err_percent']:.4f} %</b>, "
+            f"<{h}>KITTI odometry metric (devkit)</{h}><p>Translation error <b>{k['t_err_percent']:.4f} %</b>, "
             f"rotation error <b>{k['r_err_deg_per_100m']:.4f} deg/100 m</b>, averaged over {k['n_segments']} "
             "segments.</p><table><tr><th>segment length (m)</th><th>segments</th><th>translation (%)</th>"
             "<th>rotation (deg/100 m)</th></tr>"
@@ -253,10 +258,24 @@ def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
                 f"<td>{v['r_err_deg_per_100m']:.4f}</td></tr>"
             )
         parts.append("</table>")
-    parts.append("<h2>Plots</h2>")
+    parts.append(f"<{h}>Plots</{h}>")
     for name, png in pngs.items():
-        b64 = base64.b64encode(png).decode("ascii")
-        parts.append(f'<img alt="{esc(name)}" src="data:image/png;base64,{b64}">')
+        parts.append(png_img(name, png))
+    return parts
+
+
+def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
+    """report.html text with every plot embedded as a base64 PNG (one file, no external resources)."""
+    esc = html.escape
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{esc(title)}</title>",
+        f"<style>{PAGE_STYLE}</style>",
+        "</head><body>",
+        f"<h1>{esc(title)}</h1>",
+        *html_sections(metrics, pngs),
+    ]
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 
