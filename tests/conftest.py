@@ -45,3 +45,19 @@ def s2_run(tmp_path_factory):
     """(sequence, RunSummary) of `vslam run` with defaults on KITTI odometry S2 (51 frames), shared by the modules
     that check its accuracy and compare runs with it."""
     return run_quietly(data_path("kitti_odometry", "sequences", "S2"), tmp_path_factory.mktemp("s2"))
+
+
+@pytest.fixture(scope="session")
+def sample_run_40(tmp_path_factory):
+    """(sequence, RunSummary) of `vslam run` on the first 40 frames of the built-in sample, without evaluation (a
+    run as a user without ground truth gets it), shared by the report and dense-mesh tests."""
+    from vslam.config import Config
+    from vslam.datasets import open_sequence
+    from vslam.pipeline import run_pipeline
+
+    seq = open_sequence(ROOT / "sequences" / "sample")
+    cfg = Config()
+    cfg.run.progress = False
+    cfg.run.max_frames = 40
+    cfg.run.evaluate = False
+    return seq, run_pipeline(seq, tmp_path_factory.mktemp("sample40"), cfg)
