@@ -78,9 +78,20 @@ def mesh_views(vertices: np.ndarray, colours: np.ndarray, normals: np.ndarray, p
     col = shaded_colours(colours, normals, light)
     f = 0.75 * width
     centre = 0.5 * (pos.min(axis=0) + pos.max(axis=0))
-    radius = 0.5 * float(np.linalg.norm(pos.max(axis=0) - pos.min(axis=0))) + 15.0
-    eye = centre - fwd * radius * 1.1 - down * radius * 1.5
-    over = splat(vertices, col, look_at(eye, centre, down), 0.8 * f, width, height, voxel_m * 1.2)
+    # The overview looks across the trajectory's longest horizontal extent, from the side and above, so a straight
+    # drive fills the picture as well as a loop does.
+    flat = pos - centre
+    flat = flat - np.outer(flat @ down, down)
+    main = np.linalg.svd(flat, full_matrices=False)[2][0] if len(pos) > 1 and np.ptp(flat) > 1e-6 else fwd
+    main = main - (main @ down) * down
+    main /= max(np.linalg.norm(main), 1e-12)
+    side = np.cross(down, main)
+    half = 0.5 * float(np.ptp(flat @ main)) + 8.0
+    depth = 0.5 * float(np.ptp(flat @ side)) + 8.0
+    eye = centre - side * (depth + half * 0.6) - down * half * 0.9
+    dist = float(np.linalg.norm(eye - centre))
+    f_over = 0.45 * width * dist / half
+    over = splat(vertices, col, look_at(eye, centre, down), f_over, width, height, voxel_m * 1.2)
     p0 = pos[0]
     street = look_at(p0 - fwd * 6.0 - down * 3.0, p0 + fwd * 20.0 + down * 1.0, down)
     near = splat(vertices, col, street, f, width, height, voxel_m * 1.2)
@@ -95,7 +106,7 @@ def write_mesh_picture(path, vertices: np.ndarray, colours: np.ndarray, normals:
     over, near = mesh_views(vertices, colours, normals, poses, voxel_m)
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.9))
-    for ax, img, name in ((axes[0], over, "overview from above"), (axes[1], near, "behind the first keyframe")):
+    for ax, img, name in ((axes[0], over, "overview from the side, above"), (axes[1], near, "behind the first keyframe")):
         ax.imshow(img)
         ax.set_title(name, fontsize=10)
         ax.axis("off")

@@ -63,6 +63,13 @@ def plot_top_view(run: RunFiles, plt):
     skipped frames marked, start and end."""
     A = ground_axes(run.poses)
     xy = run.positions @ A.T
+    labels = ("right of the first camera (m)", "ahead of the first camera (m)")
+    ext = np.ptp(xy, axis=0) if len(xy) else np.ones(2)
+    if ext[1] > 1.6 * max(ext[0], 1e-9):
+        # A drive mostly straight ahead: turn the view a quarter (ahead to the right, left up), not mirrored.
+        A = np.stack([A[1], -A[0]])
+        xy = run.positions @ A.T
+        labels = ("ahead of the first camera (m)", "left of the first camera (m)")
     fig, ax = plt.subplots(figsize=(8, 6.5))
     (xl, yl) = _view_limits(xy)
     pts = run.map_points @ A.T if len(run.map_points) else np.zeros((0, 2))
@@ -71,7 +78,7 @@ def plot_top_view(run: RunFiles, plt):
     if len(pts) > MAX_MAP_POINTS:
         pts = pts[np.random.default_rng(0).choice(len(pts), MAX_MAP_POINTS, replace=False)]
     if len(pts):
-        ax.scatter(pts[:, 0], pts[:, 1], s=0.3, c="0.72", lw=0, rasterized=True, label=f"map points ({len(pts)})")
+        ax.scatter(pts[:, 0], pts[:, 1], s=1.0, c="0.6", lw=0, rasterized=True, label=f"map points ({len(pts)})")
     ax.plot(xy[:, 0], xy[:, 1], "-", color="#1f77b4", lw=1.3, label="trajectory")
     kf = run.keyframe_poses[:, :3, 3] @ A.T if len(run.keyframe_poses) else np.zeros((0, 2))
     if len(kf):
@@ -97,8 +104,8 @@ def plot_top_view(run: RunFiles, plt):
     ax.set_xlim(*xl)
     ax.set_ylim(*yl)
     ax.set_aspect("equal", adjustable="box")
-    ax.set_xlabel("right of the first camera (m)")
-    ax.set_ylabel("ahead of the first camera (m)")
+    ax.set_xlabel(labels[0])
+    ax.set_ylabel(labels[1])
     ax.set_title("Top view: trajectory, keyframes, loop edges, map points")
     ax.legend(loc="best", fontsize=8, markerscale=1.5)
     ax.grid(alpha=0.3)
@@ -118,9 +125,9 @@ def plot_per_frame(run: RunFiles, plt):
     ax.plot(x, f["n_inliers"], color="#1f77b4", lw=1.1, label="inliers")
     for name, colour in (("lost", "#d62728"), ("skipped", "#e377c2")):
         m = status == name
-        for k in np.flatnonzero(m):
-            ax.axvspan(x[k] - 0.5, x[k] + 0.5, color=colour, alpha=0.35, lw=0)
         if m.any():
+            ax.fill_between(x, 0, 1, where=m, step="mid", color=colour, alpha=0.35, lw=0,
+                            transform=ax.get_xaxis_transform())
             ax.plot([], [], "s", color=colour, alpha=0.5, label=f"{name} ({int(m.sum())})")
     ax.set_ylabel("map points")
     ax.set_title("Tracking: matched and inlier map points per frame")
