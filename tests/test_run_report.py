@@ -143,3 +143,27 @@ def test_browser_check_catches_a_broken_image(sample_run_40, tmp_path):
     probe, _ = browser_check(broken, tmp_path)
     assert probe["decoded"] == probe["images"] - 1
     assert probe["errors"]
+
+
+def test_report_shows_loops_kept_and_rejected_and_lost_frames(sample_run_40, tmp_path):
+    """Loops and a lost frame written into a copy of the run's files: the page reports them as the files say."""
+    from vslam.viz.run_report import write_run_report
+
+    run = tmp_path / "run"
+    shutil.copytree(sample_run_40[1].out_dir, run)
+    summary = json.loads((run / "summary.json").read_text())
+    kf = summary["keyframe_frames"]
+    summary["loops"] = [
+        {"kf_i": 0, "kf_j": len(kf) - 1, "frame_i": kf[0], "frame_j": kf[-1], "inliers": 300, "score": 0.9,
+         "weight": 0.97},
+        {"kf_i": 1, "kf_j": len(kf) - 2, "frame_i": kf[1], "frame_j": kf[-2], "inliers": 40, "score": 0.3,
+         "weight": 0.02},
+    ]
+    summary["n_loops"], summary["n_loops_accepted"] = 2, 1
+    summary["lost_frames"], summary["n_lost"] = [7, 8, 9, 20], 4
+    (run / "summary.json").write_text(json.dumps(summary))
+    page = write_run_report(run).read_text()
+    assert "2 loop edges closed, 1 kept by the robust kernel, 1 rejected" in page
+    assert page.count("<td>kept</td>") == 1 and page.count("<td>rejected</td>") == 1
+    assert "Tracking failed on 4 frames" in page
+    assert "<td>lost frames</td><td>4: 7-9, 20</td>" in page
