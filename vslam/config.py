@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from vslam.errors import VslamError
+from vslam.filter.params import FilterParams
 from vslam.params import FrontendParams
 from vslam.loop.detector import LoopConfig
 from vslam.loop.events import LoopEventParams
@@ -27,6 +28,7 @@ class RunParams:
     export_colmap: bool = True  # colmap/: COLMAP model of the keyframes and map points
     strict: bool = False  # stop at the first damaged frame (exit 2) instead of skipping it (--strict)
     max_skipped_share: float = 0.2  # stop (exit 2) once more than this share of the frames is skipped as damaged
+    estimator: str = "graph"  # 'graph': keyframe pose graph (loop closure); 'ekf': EKF-SLAM (section filter)
 
 
 @dataclass
@@ -57,6 +59,7 @@ class Config:
     frontend: FrontendParams = field(default_factory=FrontendParams)
     run: RunParams = field(default_factory=RunParams)
     loop: LoopClosingParams = field(default_factory=LoopClosingParams)
+    filter: FilterParams = field(default_factory=FilterParams)  # EKF-SLAM (run.estimator: ekf)
 
 
 def config_to_dict(cfg: Any) -> dict:
@@ -169,6 +172,17 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "loop.map_min_observations": _AT_LEAST_ONE,
     "loop.events.consistent_detections": _AT_LEAST_ONE,
     "loop.events.reoptimize_chi2": _POSITIVE,
+    "filter.max_landmarks": _AT_LEAST_ONE,
+    "filter.odometry_sigma_rot_deg": _POSITIVE,
+    "filter.odometry_sigma_trans_m": _POSITIVE,
+    "filter.cv_sigma_angular_acc": _POSITIVE,
+    "filter.cv_sigma_linear_acc": _POSITIVE,
+    "filter.cv_initial_sigma_speed": _POSITIVE,
+    "filter.cv_initial_sigma_rate": _POSITIVE,
+    "filter.measurement_sigma_scale": _POSITIVE,
+    "filter.gate_probability": (0.0, 1.0, True),
+    "filter.batch_landmarks": _AT_LEAST_ONE,
+    "filter.forget_after_frames": _AT_LEAST_ONE,
 }
 _SIGNED = ("frontend.disparity_offset.initial_px",)
 
@@ -196,6 +210,11 @@ def check_config(cfg: Config, source: str = "config") -> None:
             want = " and ".join(t for t in (lo_text, None if hi is None else f"at most {hi:g}") if t) or "finite"
             raise VslamError(f"{source}: setting '{name}' = {value!r} is out of range: it must be {want}; "
                              "fix the value (config.yaml of a run lists every setting with its default)")
+    if cfg.run.estimator not in ("graph", "ekf"):
+        raise VslamError(f"{source}: setting 'run.estimator' = {cfg.run.estimator!r}: choose 'graph' or 'ekf'")
+    if cfg.filter.motion not in ("odometry", "constant_velocity"):
+        raise VslamError(f"{source}: setting 'filter.motion' = {cfg.filter.motion!r}: choose 'odometry' or "
+                         "'constant_velocity'")
     fp = cfg.frontend.features
     if fp.fast_threshold_low > fp.fast_threshold:
         raise VslamError(f"{source}: setting 'frontend.features.fast_threshold_low' = {fp.fast_threshold_low} is "

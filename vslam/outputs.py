@@ -31,6 +31,7 @@ from vslam.trajectory.io import write_trajectory
 # What a run writes into its folder (the report's plots too): an earlier run's results are recognised by these.
 RESULT_FILES = ("trajectory.kitti.txt", "trajectory.tum", "frames.csv", "config.yaml", "keyframes.g2o", "map.ply",
                 "timing.json", "summary.json", "metrics.json", "metrics_sim3.json", "report.md", "report.html",
+                "pose_covariance.txt", "filter.csv", "nees.txt",  # --estimator ekf
                 *(f"{name}.png" for name in PLOTS))
 RESULT_DIRS = ("colmap",)
 PARTIAL = ".partial"  # infix of the temporary names outputs are written under before their rename
@@ -442,9 +443,11 @@ def export_map(kmap, log, pose_of, camera, out: Path, export_ply: bool, export_c
     return paths
 
 
-def write_metrics(gt: Trajectory, traj: Trajectory, out: Path, paths: dict[str, Path]) -> tuple[dict, dict]:
+def write_metrics(gt: Trajectory, traj: Trajectory, out: Path, paths: dict[str, Path],
+                  position_covariances: np.ndarray | None = None) -> tuple[dict, dict]:
     """metrics.json + report (SE(3) alignment) and metrics_sim3.json, against the first len(traj) gt poses;
-    returns both metric dicts and adds the files to `paths`."""
+    returns both metric dicts and adds the files to `paths`. `position_covariances` (N, 3, 3) m^2, world frame of
+    the estimate: 3-sigma ellipses on the report's top view (a filter's output)."""
     from vslam.evaluation import evaluate, write_results
 
     if len(gt) != len(traj) and len(traj) < len(gt) and np.allclose(gt.timestamps[: len(traj)], traj.timestamps):
@@ -456,7 +459,7 @@ def write_metrics(gt: Trajectory, traj: Trajectory, out: Path, paths: dict[str, 
     _remove(stage)
     try:
         stage.mkdir()
-        written = write_results(stage, gt, traj, metrics, title="vslam run")
+        written = write_results(stage, gt, traj, metrics, title="vslam run", position_covariances=position_covariances)
         for name, p in written.items():
             paths[name] = out / p.relative_to(stage)
             os.replace(p, paths[name])

@@ -102,6 +102,7 @@ class RunSummary:
     loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
     disparity_offset: dict = field(default_factory=dict)  # local mapping's disparity-offset state and windows
     memory: dict = field(default_factory=dict)  # MB held per structure at the end, and bytes per keyframe
+    filter: dict = field(default_factory=dict)  # --estimator ekf: the filter's settings, landmarks, NEES / NIS
 
 
 def keyframe_graph(log: KeyframeLog):

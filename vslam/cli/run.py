@@ -47,6 +47,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true",
                    help="stop at the first damaged frame (exit 2) instead of skipping it")
+    p.add_argument("--estimator", choices=("graph", "ekf"), default=None,
+                   help="graph: keyframe pose graph with loop closure (default); ekf: EKF-SLAM over the pose and "
+                   "at most --ekf-landmarks 3-D landmarks on the same front-end (no loop closure, no map export), "
+                   "which also writes pose_covariance.txt (per-frame 6x6 pose covariance), filter.csv (per frame: "
+                   "state size, updates, NIS) and, with ground truth, nees.txt and 3-sigma ellipses in the report")
+    p.add_argument("--ekf-landmarks", metavar="K", type=int, default=None,
+                   help="largest number of landmarks in the EKF state (default from the config: 300)")
+    p.add_argument("--ekf-motion", choices=("odometry", "constant_velocity"), default=None,
+                   help="EKF motion model: the front-end's frame-to-frame step as the control (default) or constant "
+                   "velocity")
     p.add_argument("--max-skipped", metavar="SHARE", type=float, default=None,
                    help="largest share of the frames that may be skipped as damaged before the run stops "
                    "(0..1, default from the config: 0.2)")
@@ -77,15 +87,34 @@ def main(args: argparse.Namespace) -> int:
     if args.max_skipped is not None:
         require(0 <= args.max_skipped <= 1, f"--max-skipped {args.max_skipped}: give a share between 0 and 1")
         overrides["run"]["max_skipped_share"] = args.max_skipped
+    if args.estimator is not None:
+        overrides["run"]["estimator"] = args.estimator
+    if args.ekf_landmarks is not None:
+        require(args.ekf_landmarks >= 1, f"--ekf-landmarks {args.ekf_landmarks}: give a positive number")
+        overrides.setdefault("filter", {})["max_landmarks"] = args.ekf_landmarks
+    if args.ekf_motion is not None:
+        overrides.setdefault("filter", {})["motion"] = args.ekf_motion
     with StopRequest() as stop:
         # Every input is checked before the first frame: config, sequence (calibration, timestamps, ground truth,
         # image size), output folder.
         cfg = load_config(args.config, overrides)
         seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
-        s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
+        if cfg.run.estimator == "ekf":
+            from vslam.ekf_pipeline import run_ekf_pipeline
+
+            s = run_ekf_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
+        else:
+            s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
-    if cfg.run.loop_closure:
+    if s.filter:
+        print(f"EKF: {s.filter['landmarks_end']} landmarks in the state at the end (K = {s.filter['max_landmarks']}),"
+              f" {s.filter['landmarks_marginalised']} marginalised")
+        if "nees" in s.filter:
+            ne = s.filter["nees"]
+            print(f"NEES vs ground truth: {100 * ne['two_sided']:.0f} % of frames inside the 95 % chi2(6) interval, "
+                  f"{100 * ne['below_upper']:.0f} % below its 95 % quantile (mean {ne['mean']:.2f}, ideal 6)")
+    elif cfg.run.loop_closure:
         print(f"{s.n_loops} loop edges, {s.n_loops_accepted} kept by the robust kernel")
     off = s.disparity_offset
     if off.get("sigma_px") is not None:

@@ -223,9 +223,11 @@ def _recompute(gt: Trajectory, est: Trajectory, metrics: dict) -> Evaluation:
 
 
 def write_results(
-    out_dir: str | Path, gt: Trajectory, est: Trajectory, metrics: dict, title: str = "Trajectory evaluation"
+    out_dir: str | Path, gt: Trajectory, est: Trajectory, metrics: dict, title: str = "Trajectory evaluation",
+    position_covariances: np.ndarray | None = None,
 ) -> dict[str, Path]:
-    """Write metrics.json, report.md (+ PNG plots) and a self-contained report.html into out_dir; returns the paths."""
+    """Write metrics.json, report.md (+ PNG plots) and a self-contained report.html into out_dir; returns the paths.
+    `position_covariances` (len(est), 3, 3) m^2 in the estimate's world: 3-sigma ellipses on the top view."""
     from vslam.evaluation.report import write_report  # matplotlib only when a report is written
 
     out = Path(out_dir)
@@ -235,5 +237,5 @@ def write_results(
     with open(paths["metrics"], "w") as f:
         json.dump(metrics, f, indent=2)
         f.write("\n")
-    paths.update(write_report(out, ev, metrics, title=title))
+    paths.update(write_report(out, ev, metrics, title=title, position_covariances=position_covariances))
     return paths

@@ -31,8 +31,9 @@ def _plane_axes(positions: np.ndarray) -> tuple[int, int]:
     return int(a), int(b)
 
 
-def plot_top_view(ev, plt):
-    """Top view: ground truth dashed, aligned estimate coloured by its APE (m)."""
+def plot_top_view(ev, plt, position_covariances: np.ndarray | None = None):
+    """Top view: ground truth dashed, aligned estimate coloured by its APE (m); with the estimate's position
+    covariances (N, 3, 3) m^2 (its world frame), their 3-sigma ellipses, aligned, at about 25 poses."""
     from matplotlib.collections import LineCollection
 
     a, b = _plane_axes(ev.gt.positions)
@@ -46,6 +47,8 @@ def plot_top_view(ev, plt):
     lc.set_array(0.5 * (ev.ape[:-1] + ev.ape[1:]))
     ax.add_collection(lc)
     ax.plot(e[0, 0], e[0, 1], "ks", ms=6, label="start")
+    if position_covariances is not None and len(position_covariances) == len(e):
+        _draw_ellipses(ax, e, position_covariances, ev.alignment, (a, b))
     fig.colorbar(lc, ax=ax, label="APE (m)")
     ax.set_xlabel(f"{names[a]} (m)")
     ax.set_ylabel(f"{names[b]} (m)")
@@ -55,6 +58,23 @@ def plot_top_view(ev, plt):
     ax.set_title(f"Top view, estimate aligned ({ev.alignment.method}), coloured by APE")
     ax.grid(alpha=0.3)
     return fig
+
+
+def _draw_ellipses(ax, e: np.ndarray, cov: np.ndarray, alignment, axes: tuple[int, int], n: int = 25) -> None:
+    """3-sigma ellipses of position covariances cov (N, 3, 3) m^2 (estimate's world) around the aligned positions
+    e (N, 2) in the plane of world axes `axes`, at about n evenly spaced poses."""
+    from matplotlib.patches import Ellipse
+
+    R, s = np.asarray(alignment.rotation), float(alignment.scale)
+    C = (s * s) * (R @ cov @ R.T)[:, axes][:, :, axes]
+    first = True
+    for k in np.unique(np.linspace(0, len(e) - 1, n).round().astype(int)):
+        w, V = np.linalg.eigh(C[k])
+        w = np.maximum(w, 0.0)
+        angle = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
+        ax.add_patch(Ellipse(tuple(e[k]), 2 * 3 * np.sqrt(w[1]), 2 * 3 * np.sqrt(w[0]), angle=angle, fill=False,
+                             color="tab:purple", lw=0.9, label="3-sigma position" if first else None))
+        first = False
 
 
 def _time_axis(ev) -> tuple[np.ndarray, str]:
@@ -122,11 +142,12 @@ def plot_kitti_errors(ev, plt):
     return fig
 
 
-def render_plots(ev) -> dict[str, bytes]:
-    """PNG bytes of every plot that applies to this evaluation, by name."""
+def render_plots(ev, position_covariances: np.ndarray | None = None) -> dict[str, bytes]:
+    """PNG bytes of every plot that applies to this evaluation, by name (3-sigma ellipses of the estimate's
+    position covariances (N, 3, 3) m^2 on the top view when given)."""
     plt = _pyplot()
     makers = {
-        "top_view": plot_top_view,
+        "top_view": lambda ev, plt: plot_top_view(ev, plt, position_covariances),
         "ape_over_time": plot_ape_over_time,
         "rpe_histogram": plot_rpe_histogram,
     }
@@ -261,10 +282,12 @@ def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-def write_report(out_dir: Path, ev, metrics: dict, title: str = "Trajectory evaluation") -> dict[str, Path]:
-    """Write the plot PNGs, report.md (linking them) and report.html (embedding them) into out_dir."""
+def write_report(out_dir: Path, ev, metrics: dict, title: str = "Trajectory evaluation",
+                 position_covariances: np.ndarray | None = None) -> dict[str, Path]:
+    """Write the plot PNGs, report.md (linking them) and report.html (embedding them) into out_dir; with
+    `position_covariances` (N, 3, 3) m^2 of the estimate, 3-sigma ellipses on the top view."""
     out_dir = Path(out_dir)
-    pngs = render_plots(ev)
+    pngs = render_plots(ev, position_covariances)
     paths: dict[str, Path] = {}
     for name, png in pngs.items():
         p = out_dir / f"{name}.png"

@@ -69,6 +69,9 @@ class LocalMapping:
         self.offset = DisparityOffset(camera, self.scales, self.params.disparity_offset, self.params.stereo,
                                       self.params.motion.pixel_sigma)
         self._world_correction: np.ndarray | None = None  # W the map moved by since the last local_map()
+        # The map-point renumbering of the last process() call's compaction (new id per old id, -1: dropped), or
+        # None: for consumers that hold map-point ids across frames (the EKF beside the graph).
+        self.last_remap: np.ndarray | None = None
 
     # ---------------------------------------------------------------- what tracking reads
     def local_map(self) -> LocalMap:
@@ -92,6 +95,7 @@ class LocalMapping:
         """Map bookkeeping of a tracked frame: pending bundle adjustment, keyframe decision and insertion, the next
         bundle adjustment, the disparity offset; returns the frame's outcome with its final pose."""
         timer = t.timer
+        self.last_remap = None
         res = FrameResult(t.index, t.pose, t.status, len(t.features), int(t.depth.valid.sum()), t.n_matches,
                           t.n_inliers, t.search, hessian=t.hessian)
         if t.status == "init":
@@ -144,7 +148,8 @@ class LocalMapping:
         kf = insert_keyframe(self.log, self.points, self.camera, self.params, self.scales, t.index, pose,
                              t.features, t.depth, t.inlier_ids, t.inlier_feat, t.hessian)
         if kf.id % 50 == 49:
-            self.offset.remap_points(compact_map(self.log, self.points, self.params, kf.id))
+            self.last_remap = compact_map(self.log, self.points, self.params, kf.id)
+            self.offset.remap_points(self.last_remap)
         self.frames_since_kf = 0
         return kf
 
