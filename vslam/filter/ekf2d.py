@@ -38,7 +38,7 @@ class LoopWorld:
     sigma_b: float
 
 
-def simulate_loop(n: int = 200, radius: float = 10.0, n_landmarks: int = 40, sensor_range: float = 4.0,
+def simulate_loop(n: int = 200, radius: float = 10.0, n_landmarks: int = 80, sensor_range: float = 4.0,
                   sigma_v: float = 0.02, sigma_w: float = np.radians(0.6), sigma_r: float = 0.1,
                   sigma_b: float = np.radians(2.0), seed: int = 0) -> LoopWorld:
     """One lap of a circle of `radius` m in n steps through landmarks scattered around it, seen within
@@ -234,7 +234,18 @@ def write_pictures(world: LoopWorld, run: Run2d, out: Path) -> dict[str, Path]:
     paths["covariance"] = out / "ekf2d_covariance.png"
     fig.savefig(paths["covariance"], dpi=80)
     plt.close(fig)
+    for p in paths.values():
+        _shrink_png(p)
     return paths
+
+
+def _shrink_png(path: Path) -> None:
+    """Re-save a PNG with a 64-colour palette (small enough to commit beside the README)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        small = im.convert("RGB").quantize(colors=64)
+    small.save(path, optimize=True)
 
 
 def loop_closure_step(world: LoopWorld, run: Run2d) -> int:
