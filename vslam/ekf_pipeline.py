@@ -36,24 +36,29 @@ FILTER_COLUMNS = ("frame", "timestamp", "state_dim", "landmarks", "known", "used
                   "nis", "nis_dof", "updates", "filter_ms")
 
 
-def _observations(ids: np.ndarray, uv: np.ndarray, u_right: np.ndarray, stereo: np.ndarray, octave: np.ndarray,
-                  scales: np.ndarray, pixel_sigma: float, disparity_sigma: float) -> StereoObservations:
-    """StereoObservations with the front-end's noise: pixel_sigma and disparity_sigma px times the octave's scale."""
+def _observations(ids: np.ndarray, uv: np.ndarray, u_right: np.ndarray, valid: np.ndarray, far: np.ndarray,
+                  octave: np.ndarray, scales: np.ndarray, pixel_sigma: float, disparity_sigma: float,
+                  far_factor: float) -> StereoObservations:
+    """StereoObservations with the front-end's noise: pixel_sigma and disparity_sigma px times the octave's scale,
+    the disparity sigma of far points (the front-end's far flag) times far_factor (0: far points without u_r)."""
     s = scales[np.asarray(octave, np.int64)]
+    far = np.asarray(far, bool)
+    stereo = np.asarray(valid, bool) & np.isfinite(u_right) & (~far if far_factor <= 0 else True)
     return StereoObservations(np.asarray(ids, np.int64), np.asarray(uv, np.float64),
-                              np.asarray(u_right, np.float64), pixel_sigma * s, disparity_sigma * s,
-                              np.asarray(stereo, bool) & np.isfinite(u_right))
+                              np.asarray(u_right, np.float64), pixel_sigma * s,
+                              disparity_sigma * s * np.where(far, max(far_factor, 1.0), 1.0), stereo)
 
 
 def frame_observations(tracked: TrackedFrame, mapping: LocalMapping, cfg: Config) -> StereoObservations:
     """The frame's measurements of map points: the tracked inliers (ids before this frame's compaction, if any),
-    stereo where the right match is valid and not far. A keyframe's new points join the filter when they are first
-    tracked, so only points the front-end could find again become landmarks."""
+    stereo where the right match is valid (far points with filter.far_disparity_factor times the disparity sigma,
+    as the windowed BA weighs them). A keyframe's new points join the filter when they are first tracked, so only
+    points the front-end could find again become landmarks."""
     fp = cfg.frontend
     sig, sig_d = fp.motion.pixel_sigma, fp.stereo.disparity_sigma_px
     f, d = tracked.inlier_feat, tracked.depth
-    return _observations(tracked.inlier_ids, tracked.features.uv[f], d.u_right[f], d.valid[f] & ~d.far[f],
-                         tracked.features.octave[f], mapping.scales, sig, sig_d)
+    return _observations(tracked.inlier_ids, tracked.features.uv[f], d.u_right[f], d.valid[f], d.far[f],
+                         tracked.features.octave[f], mapping.scales, sig, sig_d, cfg.filter.far_disparity_factor)
 
 
 class CovarianceLog:

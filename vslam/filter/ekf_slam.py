@@ -236,7 +236,11 @@ class EkfSlam:
         cand = np.flatnonzero(obs.stereo & (np.nan_to_num(disparity) >= p.min_init_disparity_px))
         if not len(cand):
             return 0
-        cand = cand[np.argsort(-disparity[cand], kind="stable")]  # nearest (largest disparity) first
+        if p.init_order == "central":
+            key = np.hypot(obs.uv[cand, 0] - self.camera.cx, obs.uv[cand, 1] - self.camera.cy)
+        else:
+            key = -disparity[cand]  # nearest (largest disparity) first
+        cand = cand[np.argsort(key, kind="stable")]
         free = p.max_landmarks - self.n_landmarks
         if len(cand) > free:
             unseen = self.frame - self.lm_seen

@@ -26,3 +26,9 @@ class FilterParams:
     batch_landmarks: int = 25  # landmarks per sequential Joseph update (each relinearised)
     forget_after_frames: int = 15  # a landmark unseen this many frames is marginalised out of the state
     min_init_disparity_px: float = 1.0  # new landmarks only from stereo observations with this disparity at least
+    far_disparity_factor: float = 0.0  # far points' (frontend.stereo.far_baselines) disparity sigma times this, as
+    # the windowed BA's map.ba_far_disparity_factor (4 there); 0: far points give (u_l, v) only (as in tracking) and
+    # never become landmarks. 4 on raw 0001: APE 0.215 -> 0.46 m (one stereo measurement puts a far point's depth
+    # in a Gaussian it does not have: the scale drifts)
+    init_order: str = "nearest"  # which candidates enter first: 'nearest' (largest disparity) or 'central' (closest
+    # to the principal point: in forward motion they stay in view longest)
