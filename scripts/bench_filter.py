@@ -207,6 +207,10 @@ def main() -> int:
         for c in cost:
             print(f"  K {c['K']:5d}  state {c['state_dim']:5d}  {c['ms_median']:8.2f} ms (min {c['ms_min']:.2f})")
         print(f"fitted exponent (K >= 200): {p:.2f}  (target 1.7-2.3: {'met' if 1.7 <= p <= 2.3 else 'not met'})")
+        mins = np.array([c["ms_min"] for c in cost])
+        slopes = np.diff(np.log(mins)) / np.diff(np.log(arr_k))
+        print("  slope between consecutive K: " + ", ".join(f"{int(a)}-{int(b)}: {s:.2f}" for a, b, s in
+                                                            zip(arr_k[:-1], arr_k[1:], slopes)))
         sample_rows = []
         for k in [int(k) for k in args.sample_ks.split(",") if k]:
             r = run_variant(CLIPS["sample"][0], None, out / f"sample_K{k}", "ekf", k)

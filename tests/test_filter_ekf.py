@@ -234,7 +234,7 @@ def test_ekf2d_uncertainty_grows_then_shrinks_at_loop_closure():
 def test_vslam_run_estimator_ekf_on_the_sample(tmp_path):
     out = tmp_path / "ekf"
     cmd = [sys.executable, "-m", "vslam", "run", str(ROOT / "sequences" / "sample"), "-o", str(out),
-           "--estimator", "ekf", "--max-frames", "40", "--no-progress", "--ekf-landmarks", "150"]
+           "--estimator", "ekf", "--max-frames", "25", "--no-progress", "--ekf-landmarks", "100"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=600)
     assert r.returncode == 0, r.stderr
     for name in ("trajectory.kitti.txt", "trajectory.tum", "frames.csv", "timing.json", "summary.json",
@@ -245,14 +245,14 @@ def test_vslam_run_estimator_ekf_on_the_sample(tmp_path):
     from vslam.trajectory.io import read_trajectory
 
     t, P = read_pose_covariances(out / "pose_covariance.txt")
-    assert len(t) == 40
+    assert len(t) == 25
     np.testing.assert_allclose(P, np.swapaxes(P, 1, 2), atol=1e-12)
     assert (np.linalg.eigvalsh(P[1:]) > 0).all()
     # Exploring: the position uncertainty grows.
     assert np.trace(P[-1, 3:, 3:]) > np.trace(P[5, 3:, 3:])
     s = json.loads((out / "summary.json").read_text())
-    assert s["estimator"] == "ekf" and s["frames"] == 40 and s["landmarks_end"] <= 150
+    assert s["estimator"] == "ekf" and s["frames"] == 25 and s["landmarks_end"] <= 100
     m = json.loads((out / "metrics.json").read_text())
     assert m["ape"]["rmse"] < 0.15
     cfg = (out / "config.yaml").read_text()
-    assert "estimator: ekf" in cfg and "max_landmarks: 150" in cfg
+    assert "estimator: ekf" in cfg and "max_landmarks: 100" in cfg

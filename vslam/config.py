@@ -215,6 +215,9 @@ def check_config(cfg: Config, source: str = "config") -> None:
     if cfg.filter.motion not in ("odometry", "constant_velocity"):
         raise VslamError(f"{source}: setting 'filter.motion' = {cfg.filter.motion!r}: choose 'odometry' or "
                          "'constant_velocity'")
+    if cfg.filter.init_order not in ("nearest", "central"):
+        raise VslamError(f"{source}: setting 'filter.init_order' = {cfg.filter.init_order!r}: choose 'nearest' or "
+                         "'central'")
     fp = cfg.frontend.features
     if fp.fast_threshold_low > fp.fast_threshold:
         raise VslamError(f"{source}: setting 'frontend.features.fast_threshold_low' = {fp.fast_threshold_low} is "
