@@ -6,7 +6,8 @@ landmarks, with their full covariance; prediction (constant velocity, or a frame
 control), Joseph-form stereo updates with a Mahalanobis gate, landmark initialisation from stereo and
 marginalisation of landmarks out of view for long (`ekf_slam.EkfSlam`); NEES / NIS (`consistency`); synthetic
 worlds with known noise (`synthetic`); the 2-D teaching filter (`ekf2d`: x, y, theta, range-bearing).
-May import: numpy, scipy, `vslam.geometry`. Must not know about images, features or the pipeline.
+May import: numpy, scipy, `vslam.geometry` (and, lazily, matplotlib and Pillow for the teaching pictures).
+Must not know about images, features or the pipeline.
 The one object that crosses into it: `StereoObservations` (per frame: map-point ids, rectified (u_l, v, u_r)
 pixels and their 1-sigma noise), built by the composition layer (`vslam/ekf_pipeline.py`) from the front-end.
 """
