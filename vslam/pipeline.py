@@ -104,6 +104,7 @@ class RunSummary:
     memory: dict = field(default_factory=dict)  # MB held per structure at the end, and bytes per keyframe
     sequence: dict = field(default_factory=dict)  # path, format, camera: what `vslam mesh` re-opens
     keyframe_frames: list[int] = field(default_factory=list)  # frame index of each keyframe, in keyframe id order
+    filter: dict = field(default_factory=dict)  # --estimator ekf: the filter's settings, landmarks, NEES / NIS
 
 
 def keyframe_graph(log: KeyframeLog):
