@@ -54,9 +54,10 @@ class TrackingParams:
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
     second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
-    research_after_miss: bool = True  # when the motion model was off (the first frames, a turn, frames dropped),
+    research_after_miss: bool = False  # when the motion model was off (the first frames, a turn, frames dropped),
     # search the local map again within search_radius of the projections from the estimated pose and refine once
-    # more (the near points the wrong prediction missed) ...
+    # more (the near points the wrong prediction missed) ... (suite 0.0909 -> 0.0887 m: raw 0001 every 3rd frame
+    # -3.8 %, seeds -6..-12 %, S2 +3.4 %; but the 10-lap raw 0001 run broke: a 14 m jump in lap 5, APE 6.96 m)
     research_shift_px: float = 6.0  # ... i.e. when the estimate moved the projections of the local map by more
     # than this (90th percentile, level-0 px) from the predicted ones, or the narrow search had failed
 
