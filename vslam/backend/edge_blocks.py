@@ -21,10 +21,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from vslam.backend.fast_se3 import se3_log_fast
+from vslam.backend.fast_se3 import se3_log_fast, se3_right_jacobian_inverse_closed_fast
 from vslam.backend.information import sqrt_information as _sqrt_information
 from vslam.backend.residuals import Group
-from vslam.geometry.jacobians import se3_right_jacobian_inverse_into
+from vslam.geometry.jacobians import _AD_BASIS, _SERIES_MAX_ANGLE, se3_right_jacobian_inverse_into
 
 CHUNK_EDGES = 1024  # edges per chunk of the linearisation (see EdgeBlocks.blocks)
 _ARENA_NAMES = frozenset(("Xi", "Xj", "D", "W", "J", "OJ"))  # work arrays sharing one arena (EdgeBlocks._buffer)
@@ -159,33 +159,43 @@ class EdgeBlocks:
         if self._minus_ad_z_inv is None:
             self._minus_ad_z_inv = -self.group.adjoint(self.Z_inv)
         W = self._buffer("W", (min(E, CHUNK_EDGES), 3 * self.k + 2, self.k))
-        for start, stop, reversed_ in ((0, self.num_forward, False), (self.num_forward, E, True)):
-            for c0 in range(start, stop, CHUNK_EDGES):
-                c1 = min(stop, c0 + CHUNK_EDGES)
-                self._chunk_blocks(e[c0:c1], omega[c0:c1], self._minus_ad_z_inv[c0:c1], W[: c1 - c0], reversed_)
-                yield c0, W[: c1 - c0]
+        # Chunks run over all edges: the one holding the first reversed edge has both kinds (`_chunk_blocks`
+        # handles them in one pass), so a small graph is one chunk, not one per orientation (smallGrid3D, 297
+        # edges: the Jacobians' ~60 numpy calls once instead of twice per linearisation).
+        for c0 in range(0, E, CHUNK_EDGES):
+            c1 = min(E, c0 + CHUNK_EDGES)
+            split = min(max(self.num_forward - c0, 0), c1 - c0)
+            self._chunk_blocks(e[c0:c1], omega[c0:c1], self._minus_ad_z_inv[c0:c1], W[: c1 - c0], split)
+            yield c0, W[: c1 - c0]
 
     def _chunk_blocks(
-        self, e: np.ndarray, omega: np.ndarray, minus_ad_z_inv: np.ndarray, W: np.ndarray,
-        reversed_: bool = False,
+        self, e: np.ndarray, omega: np.ndarray, minus_ad_z_inv: np.ndarray, W: np.ndarray, split: int | None = None,
     ) -> None:
-        """`blocks` of a chunk of edges: errors (C, k), information and -Ad(Z^-1) (C, k, k), into W (C, 3k + 2, k);
-        reversed_: the chunk's edges are used reversed (`orient`): J = [Jj | Ji], so the blocks below are those of
-        (j, i), i.e. the rows of H_ij interleaved with those of H_ii, g_j, g_i, then the rows of H_jj."""
+        """`blocks` of a chunk of edges: errors (C, k), information and -Ad(Z^-1) (C, k, k), into W (C, 3k + 2, k).
+        The chunk's first `split` edges (all when None) are used as given, J = [Ji | Jj]; the others reversed
+        (`orient`): J = [Jj | Ji], so that their blocks below are those of (j, i), i.e. the rows of H_ij interleaved
+        with those of H_ii, g_j, g_i, then the rows of H_jj. Only where Ji and Jj go differs: the Jacobians'
+        series runs once over the whole chunk."""
         C, k = len(e), self.k
+        s = C if split is None else split
         rows = min(self.E, CHUNK_EDGES)
         J = self._buffer("J", (rows, k, 2 * k + 1))[:C]  # [Ji | Jj | e], reversed: [Jj | Ji | e]
-        ji, jj = (slice(k, 2 * k), slice(0, k)) if reversed_ else (slice(0, k), slice(k, 2 * k))
+        first, second = slice(0, k), slice(k, 2 * k)
         OJ = self._buffer("OJ", (rows, k, 2 * k))[:C]
         Jl = OJ.reshape(-1)[: C * k * k].reshape(C, k, k)  # OJ's memory, free until Ji is computed
+        # Jj = Jr^-1(e) into the second slot of every edge, then moved to the first for the reversed ones.
         if self.group.dim == 3:
             # W is free until the products below: its memory doubles as the series' three work arrays.
             work = W.reshape(-1)[: 3 * C * 36].reshape(3, C, 6, 6)
-            se3_right_jacobian_inverse_into(e, work[0], work[1], work[2], J[:, :, jj], out_left=Jl)
+            _se3_jacobians_into(e, work, J[:, :, second], Jl)
         else:
-            J[:, :, jj] = self.group.jr_inverse(e)
+            J[:, :, second] = self.group.jr_inverse(e)
             Jl[:] = self.group.jr_inverse(-e)
-        np.matmul(Jl, minus_ad_z_inv, out=J[:, :, ji])
+        if s < C:
+            J[s:, :, first] = J[s:, :, second]
+            np.matmul(Jl[s:], minus_ad_z_inv[s:], out=J[s:, :, second])
+        if s > 0:
+            np.matmul(Jl[:s], minus_ad_z_inv[:s], out=J[:s, :, first])
         J[:, :, 2 * k] = e
         # [Jj | e]^T Ω [Ji | Jj] = [[H_ji, H_jj], [g_i^T, g_j^T]] and H_ii = Ji^T (Ω Ji): with Ji, four batched
         # products in all (numpy's per-matrix overhead, not the flops, dominates these 6x6 products).
@@ -193,6 +203,21 @@ class EdgeBlocks:
         top = W.reshape(C, -1)[:, : (2 * k + 2) * k].reshape(C, k + 1, 2 * k)  # a view: splits contiguous rows
         np.matmul(np.swapaxes(J[:, :, k:], 1, 2), OJ, out=top)
         np.matmul(np.swapaxes(J[:, :, :k], 1, 2), OJ[:, :, :k], out=W[:, 2 * k + 2:])
+
+
+def _se3_jacobians_into(xi: np.ndarray, work: np.ndarray, out: np.ndarray, out_left: np.ndarray) -> None:
+    """Jr^-1(xi) into out and Jl^-1(xi) = Jr^-1(xi) - ad(xi) into out_left (E, 6, 6) for errors xi (E, 6), work
+    (3, E, 6, 6): the series of `se3_right_jacobian_inverse_into`, or, for a batch of mostly large angles (which
+    that function would give to the closed form), `se3_right_jacobian_inverse_closed_fast` (smallGrid3D's 297
+    edges: 0.39 vs 0.52 ms)."""
+    theta2 = np.einsum("ij,ij->i", xi[:, :3], xi[:, :3])
+    if 2 * int(np.count_nonzero(theta2 >= _SERIES_MAX_ANGLE**2)) > len(xi):
+        out[...] = se3_right_jacobian_inverse_closed_fast(xi)
+        ad = work[0]
+        np.matmul(xi[:, None, :], _AD_BASIS, out=ad.reshape(len(xi), 1, 36))
+        np.subtract(out, ad, out=out_left)
+    else:
+        se3_right_jacobian_inverse_into(xi, work[0], work[1], work[2], out, out_left=out_left)
 
 
 def _relative_poses_into(
