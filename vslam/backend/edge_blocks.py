@@ -21,10 +21,14 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from vslam.backend.fast_se3 import se3_log_fast, se3_right_jacobian_inverse_closed_fast
+from vslam.backend.fast_se3 import (
+    se3_jacobians_inverse_series_into,
+    se3_log_fast,
+    se3_right_jacobian_inverse_closed_fast,
+)
 from vslam.backend.information import sqrt_information as _sqrt_information
 from vslam.backend.residuals import Group
-from vslam.geometry.jacobians import _AD_BASIS, _SERIES_MAX_ANGLE, se3_right_jacobian_inverse_into
+from vslam.geometry.jacobians import _AD_BASIS, _SERIES_MAX_ANGLE
 
 CHUNK_EDGES = 1024  # edges per chunk of the linearisation (see EdgeBlocks.blocks)
 _ARENA_NAMES = frozenset(("Xi", "Xj", "D", "W", "J", "OJ"))  # work arrays sharing one arena (EdgeBlocks._buffer)
@@ -207,17 +211,25 @@ class EdgeBlocks:
 
 def _se3_jacobians_into(xi: np.ndarray, work: np.ndarray, out: np.ndarray, out_left: np.ndarray) -> None:
     """Jr^-1(xi) into out and Jl^-1(xi) = Jr^-1(xi) - ad(xi) into out_left (E, 6, 6) for errors xi (E, 6), work
-    (3, E, 6, 6): the series of `se3_right_jacobian_inverse_into`, or, for a batch of mostly large angles (which
-    that function would give to the closed form), `se3_right_jacobian_inverse_closed_fast` (smallGrid3D's 297
-    edges: 0.39 vs 0.52 ms)."""
+    (3, E, 6, 6): the series entry by entry (`se3_jacobians_inverse_series_into`; parking-garage's 1024-edge chunk
+    0.42 vs 1.2 ms for `se3_right_jacobian_inverse_into`'s 6x6 products) for angles below 0.1 rad, the closed
+    form (`se3_right_jacobian_inverse_closed_fast`) above; a batch of mostly large angles (smallGrid3D's 297
+    edges) goes to the closed form whole (0.39 vs 0.52 ms for the geometry module's)."""
+    E = len(xi)
     theta2 = np.einsum("ij,ij->i", xi[:, :3], xi[:, :3])
-    if 2 * int(np.count_nonzero(theta2 >= _SERIES_MAX_ANGLE**2)) > len(xi):
+    large = theta2 >= _SERIES_MAX_ANGLE**2
+    num_large = int(np.count_nonzero(large))
+    if 2 * num_large > E:
         out[...] = se3_right_jacobian_inverse_closed_fast(xi)
         ad = work[0]
-        np.matmul(xi[:, None, :], _AD_BASIS, out=ad.reshape(len(xi), 1, 36))
+        np.matmul(xi[:, None, :], _AD_BASIS, out=ad.reshape(E, 1, 36))
         np.subtract(out, ad, out=out_left)
-    else:
-        se3_right_jacobian_inverse_into(xi, work[0], work[1], work[2], out, out_left=out_left)
+        return
+    se3_jacobians_inverse_series_into(xi, out, out_left)
+    if num_large:
+        big = se3_right_jacobian_inverse_closed_fast(xi[large])
+        out[large] = big
+        out_left[large] = big - (xi[large][:, None, :] @ _AD_BASIS).reshape(-1, 6, 6)
 
 
 def _relative_poses_into(

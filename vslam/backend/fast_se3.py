@@ -110,3 +110,47 @@ def se3_right_jacobian_inverse_closed_fast(xi: np.ndarray) -> np.ndarray:
     np.matmul(A, Q, out=out[:, 3:, :3])
     out[:, 3:, :3] = -(out[:, 3:, :3] @ A)
     return out
+
+
+def se3_jacobians_inverse_series_into(xi: np.ndarray, out: np.ndarray, out_left: np.ndarray) -> None:
+    """Jr^-1(xi) into out and Jl^-1(xi) = Jr^-1(xi) - ad(xi) into out_left (E, 6, 6) for tangent vectors xi (E, 6)
+    [omega (rad), v (m)] with rotation angles below 0.1 rad: the Bernoulli series of
+    `vslam.geometry.jacobians.se3_right_jacobian_inverse` (I + ad/2 + ad^2/12 - ad^4/720 + ad^6/30240, the same
+    truncation) evaluated entry by entry without a 6x6 product. ad^n = [[W^n, 0], [C_n, W^n]] (W = [w]x, V = [v]x,
+    C_n = Σ_k W^k V W^(n-1-k)), and W^3 = -t^2 W with W V W = -(w.v) W give W^4 = -t^2 W^2, W^6 = t^4 W^2,
+    C_2 = VW + WV = v w^T + w v^T - 2 (w.v) I, C_4 = -t^2 C_2 - 2 (w.v) W^2, C_6 = t^4 C_2 + 4 t^2 (w.v) W^2, so
+    Jr^-1 = [[I + W/2 + a W^2, 0], [V/2 + a C_2 + b (w.v) W^2, I + W/2 + a W^2]] with a = 1/12 + t^2/720 + t^4/30240,
+    b = 1/360 + t^2/7560 (W^2 = w w^T - t^2 I), and Jl^-1 the same with -W/2, -V/2: a symmetric part and a skew
+    one, computed on (E,) rows (contiguous, fast numpy loops) and transposed into place once each."""
+    E = len(xi)
+    cols = np.ascontiguousarray(xi.T)  # (6, E)
+    w, v = cols[:3], cols[3:]
+    theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
+    wv = w[0] * v[0] + w[1] * v[1] + w[2] * v[2]
+    a = 1.0 / 12.0 + theta2 * (1.0 / 720.0 + theta2 * (1.0 / 30240.0))
+    b = wv * (1.0 / 360.0 + theta2 * (1.0 / 7560.0))
+    sym = np.zeros((6, 6, E))
+    skew = np.zeros((6, 6, E))
+    diag_a = 1.0 - a * theta2
+    diag_b = -(2.0 * a * wv + b * theta2)
+    for r in range(3):
+        for c in range(r, 3):
+            ww = w[r] * w[c]
+            A = a * ww
+            B = a * (v[r] * w[c] + w[r] * v[c]) + b * ww
+            if r == c:
+                A += diag_a
+                B += diag_b
+            sym[r, c] = sym[c, r] = sym[r + 3, c + 3] = sym[c + 3, r + 3] = A
+            sym[r + 3, c] = sym[c + 3, r] = B
+    # Skew parts: W/2 in both diagonal blocks, V/2 in the lower-left one ([u]x: (0,1) = -u2, (0,2) = u1, (1,2) = -u0).
+    for r, c, k in ((0, 1, 2), (0, 2, 1), (1, 2, 0)):
+        sign = -0.5 if (r, c) != (0, 2) else 0.5
+        hw, hv = sign * w[k], sign * v[k]
+        skew[r, c] = skew[r + 3, c + 3] = hw
+        skew[c, r] = skew[c + 3, r + 3] = -hw
+        skew[r + 3, c] = hv
+        skew[c + 3, r] = -hv
+    out[...] = np.add(sym, skew, out=sym if out_left is None else None).transpose(2, 0, 1)
+    if out_left is not None:
+        out_left[...] = np.subtract(sym, skew, out=sym).transpose(2, 0, 1)
