@@ -3,7 +3,8 @@
 
 Same process, same start (the file's poses, first pose fixed: a prior in GTSAM), same stopping rule (relative or
 absolute cost decrease below 1e-5). Solve time = optimisation only (no file reading, no graph building), best of
---repeats. Prints both final costs, iterations, times and the ratio ours / GTSAM (< 1 means we are faster).
+--repeats. Prints both final costs, iterations, times and the ratio ours / GTSAM (< 1 means we are faster), and
+the ratio of CPU times (time.process_time, best of --repeats; less affected by a loaded machine than wall time).
 Timings on a shared machine are indicative; the ratio is measured in the same run.
 With --pieces, also where our time goes (best run): set-up (pattern, ordering, symbolic factorisation), then ms per
 call of the cost, the linearisation (Jacobians, blocks, assembly), the sparse solve and the retraction.
@@ -85,13 +86,14 @@ def bench_one(path: Path, repeats: int, pieces: bool = False) -> dict:
         g.add(gtsam.PriorFactorPose3(first, v.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)))
     else:
         g.add(gtsam.PriorFactorPose2(first, v.atPose2(first), gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)))
-    ours_t, theirs_t = [], []
+    ours_t, theirs_t, ours_cpu, theirs_cpu = [], [], [], []
     best_pieces: dict[str, list[float]] = {}
     for _ in range(repeats):
         timer = PieceTimer() if pieces else None
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ours = optimize(graph, solver="gn")  # includes building the sparse pattern and the ordering
         ours_t.append(time.perf_counter() - t0)
+        ours_cpu.append(time.process_time() - c0)
         if timer is not None:
             timer.restore()
             if ours_t[-1] == min(ours_t):
@@ -99,12 +101,15 @@ def bench_one(path: Path, repeats: int, pieces: bool = False) -> dict:
         params = gtsam.GaussNewtonParams()
         params.setRelativeErrorTol(1e-5)
         params.setAbsoluteErrorTol(1e-5)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         opt = gtsam.GaussNewtonOptimizer(g, v, params)
         res = opt.optimize()
         theirs_t.append(time.perf_counter() - t0)
+        theirs_cpu.append(time.process_time() - c0)
     return {
         "graph": path.stem,
+        "ours_cpu_s": min(ours_cpu),
+        "gtsam_cpu_s": min(theirs_cpu),
         "nodes": graph.num_nodes,
         "edges": graph.num_edges,
         "ours_cost": ours.final_cost,
@@ -209,17 +214,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     paths = [args.data / f"{n}.g2o" for n in args.graphs] if args.graphs else sorted(args.data.glob("*.g2o"))
     print("| graph | poses / edges | our final cost | GTSAM final cost | our iters | GTSAM iters | "
-          "ours (s) | GTSAM (s) | ratio ours/GTSAM |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "ours (s) | GTSAM (s) | ratio ours/GTSAM | CPU ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for p in paths:
         r = bench_one(p, args.repeats, args.pieces)
         rows.append(r)
         print(f"| {r['graph']} | {r['nodes']} / {r['edges']} | {r['ours_cost']:.9g} | {r['gtsam_cost']:.9g} | "
               f"{r['ours_iterations']} | {r['gtsam_iterations']} | {r['ours_s']:.3f} | {r['gtsam_s']:.3f} | "
-              f"{r['ours_s'] / r['gtsam_s']:.2f} |", flush=True)
+              f"{r['ours_s'] / r['gtsam_s']:.2f} | {r['ours_cpu_s'] / r['gtsam_cpu_s']:.2f} |", flush=True)
     print(f"\ngeometric mean of the ratios ours/GTSAM over {len(rows)} graphs: "
-          f"{geometric_mean([r['ours_s'] / r['gtsam_s'] for r in rows]):.2f}", flush=True)
+          f"{geometric_mean([r['ours_s'] / r['gtsam_s'] for r in rows]):.2f} (wall), "
+          f"{geometric_mean([r['ours_cpu_s'] / r['gtsam_cpu_s'] for r in rows]):.2f} (CPU)", flush=True)
     if not args.skip_generated:
         r = bench_office3d(args.repeats)
         print("\n| generated graph | poses / edges | our final cost | GTSAM final cost | our iters | GTSAM iters | "

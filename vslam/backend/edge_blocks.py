@@ -21,14 +21,9 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from vslam.backend.fast_se3 import (
-    se3_jacobians_inverse_series_into,
-    se3_log_fast,
-    se3_right_jacobian_inverse_closed_fast,
-)
+from vslam.backend.fast_se3 import se3_jacobians_inverse_into, se3_log_fast
 from vslam.backend.information import sqrt_information as _sqrt_information
 from vslam.backend.residuals import Group
-from vslam.geometry.jacobians import _AD_BASIS, _SERIES_MAX_ANGLE
 
 CHUNK_EDGES = 1024  # edges per chunk of the linearisation (see EdgeBlocks.blocks)
 _ARENA_NAMES = frozenset(("Xi", "Xj", "D", "W", "J", "OJ"))  # work arrays sharing one arena (EdgeBlocks._buffer)
@@ -189,9 +184,8 @@ class EdgeBlocks:
         Jl = OJ.reshape(-1)[: C * k * k].reshape(C, k, k)  # OJ's memory, free until Ji is computed
         # Jj = Jr^-1(e) into the second slot of every edge, then moved to the first for the reversed ones.
         if self.group.dim == 3:
-            # W is free until the products below: its memory doubles as the series' three work arrays.
-            work = W.reshape(-1)[: 3 * C * 36].reshape(3, C, 6, 6)
-            _se3_jacobians_into(e, work, J[:, :, second], Jl)
+            # W is free until the products below: its memory doubles as the Jacobians' work arrays.
+            se3_jacobians_inverse_into(e, J[:, :, second], Jl, work=W.reshape(-1)[: 2 * 36 * C].reshape(2, 6, 6, C))
         else:
             J[:, :, second] = self.group.jr_inverse(e)
             Jl[:] = self.group.jr_inverse(-e)
@@ -207,29 +201,6 @@ class EdgeBlocks:
         top = W.reshape(C, -1)[:, : (2 * k + 2) * k].reshape(C, k + 1, 2 * k)  # a view: splits contiguous rows
         np.matmul(np.swapaxes(J[:, :, k:], 1, 2), OJ, out=top)
         np.matmul(np.swapaxes(J[:, :, :k], 1, 2), OJ[:, :, :k], out=W[:, 2 * k + 2:])
-
-
-def _se3_jacobians_into(xi: np.ndarray, work: np.ndarray, out: np.ndarray, out_left: np.ndarray) -> None:
-    """Jr^-1(xi) into out and Jl^-1(xi) = Jr^-1(xi) - ad(xi) into out_left (E, 6, 6) for errors xi (E, 6), work
-    (3, E, 6, 6): the series entry by entry (`se3_jacobians_inverse_series_into`; parking-garage's 1024-edge chunk
-    0.42 vs 1.2 ms for `se3_right_jacobian_inverse_into`'s 6x6 products) for angles below 0.1 rad, the closed
-    form (`se3_right_jacobian_inverse_closed_fast`) above; a batch of mostly large angles (smallGrid3D's 297
-    edges) goes to the closed form whole (0.39 vs 0.52 ms for the geometry module's)."""
-    E = len(xi)
-    theta2 = np.einsum("ij,ij->i", xi[:, :3], xi[:, :3])
-    large = theta2 >= _SERIES_MAX_ANGLE**2
-    num_large = int(np.count_nonzero(large))
-    if 2 * num_large > E:
-        out[...] = se3_right_jacobian_inverse_closed_fast(xi)
-        ad = work[0]
-        np.matmul(xi[:, None, :], _AD_BASIS, out=ad.reshape(E, 1, 36))
-        np.subtract(out, ad, out=out_left)
-        return
-    se3_jacobians_inverse_series_into(xi, out, out_left)
-    if num_large:
-        big = se3_right_jacobian_inverse_closed_fast(xi[large])
-        out[large] = big
-        out_left[large] = big - (xi[large][:, None, :] @ _AD_BASIS).reshape(-1, 6, 6)
 
 
 def _relative_poses_into(

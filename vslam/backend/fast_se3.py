@@ -64,73 +64,48 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-# hat(u) = u @ _HAT_BASIS reshaped (3, 3): a stacked (1, 3) @ (3, 9) product instead of six slice writes.
-_HAT_BASIS = np.zeros((3, 9))
-for _r, _c, _sign, _comp in ((0, 1, -1, 2), (0, 2, 1, 1), (1, 0, 1, 2), (1, 2, -1, 0), (2, 0, -1, 1), (2, 1, 1, 0)):
-    _HAT_BASIS[_comp, _r * 3 + _c] = _sign
+_SERIES_MAX_THETA2 = 0.01  # (0.1 rad)^2: below, a(s) and a'(s) by their series (`se3_jacobians_inverse_into`)
 
 
-def se3_right_jacobian_inverse_closed_fast(xi: np.ndarray) -> np.ndarray:
-    """Inverse right Jacobians (E, 6, 6) of SE(3) tangent vectors xi (E, 6) [omega (rad), v (m)] by the closed
-    form, equal to `vslam.geometry.jacobians.se3_right_jacobian_inverse_closed_form` (same formulas and
-    series thresholds) in about a third of the numpy calls: Jr^-1(xi) = [[A, 0], [-A Q A, A]] with w = -omega,
-    v = -v, A = (1 - d t^2) I + d w w^T - [w]x / 2 and Barfoot's Q expanded into
-    Q = q0 I + c1 (v w^T + w v^T) - 2 c3 (w.v) w w^T + [0.5 v + (c2 - c1)(w.v) w + c2 w x (w x v)]x,
-    q0 = 2 (w.v)(c3 t^2 - c1). Used for batches of mostly large angles (smallGrid3D's edges)."""
-    E = len(xi)
-    w, v = -xi[:, :3], -xi[:, 3:]
-    theta2 = np.einsum("ij,ij->i", w, w)
-    tiny = theta2 < 1e-10  # so3 coefficients' threshold (d)
-    small = theta2 < 1e-6  # Q's threshold
-    theta = np.sqrt(np.where(tiny, 1.0, theta2))
-    ts = np.sqrt(np.where(small, 1.0, theta2))
-    s, c = np.sin(ts), np.cos(ts)
-    t2 = ts * ts
-    with np.errstate(divide="ignore", invalid="ignore"):
-        half = 0.5 * theta
-        d = np.where(tiny, 1.0 / 12.0 + theta2 / 720.0, (1.0 - half / np.tan(half)) / (theta * theta))
-    c1 = np.where(small, 1.0 / 6.0 - theta2 / 120.0, (ts - s) / (t2 * ts))
-    c2 = np.where(small, 1.0 / 24.0 - theta2 / 720.0, (t2 + 2.0 * c - 2.0) / (2.0 * t2 * t2))
-    c3 = np.where(small, 1.0 / 120.0 - theta2 / 2520.0, (2.0 * ts - 3.0 * s + ts * c) / (2.0 * t2 * t2 * ts))
-    wv = np.einsum("ij,ij->i", w, v)
-    ww = w[:, :, None] * w[:, None, :]
-    vw = v[:, :, None] * w[:, None, :]
-    u = 0.5 * v + ((c2 - c1) * wv)[:, None] * w + c2[:, None] * _cross(w, _cross(w, v))
-    # Hats of -w/2 (for A) and u (for Q) in one stacked product.
-    hats = (np.stack([-0.5 * w, u], axis=1) @ _HAT_BASIS).reshape(E, 2, 3, 3)
-    A = d[:, None, None] * ww + hats[:, 0]
-    diag = np.einsum("nii->ni", A)
-    diag += (1.0 - d * theta2)[:, None]
-    Q = c1[:, None, None] * (vw + np.swapaxes(vw, 1, 2)) - (2.0 * c3 * wv)[:, None, None] * ww + hats[:, 1]
-    diag = np.einsum("nii->ni", Q)
-    diag += (2.0 * wv * (c3 * theta2 - c1))[:, None]
-    out = np.zeros((E, 6, 6))
-    out[:, :3, :3] = A
-    out[:, 3:, 3:] = A
-    np.matmul(A, Q, out=out[:, 3:, :3])
-    out[:, 3:, :3] = -(out[:, 3:, :3] @ A)
-    return out
+def se3_jacobians_inverse_into(
+    xi: np.ndarray, out: np.ndarray, out_left: np.ndarray | None = None, work: np.ndarray | None = None
+) -> None:
+    """Inverse right Jacobians Jr^-1(xi) into out and inverse left ones Jl^-1(xi) = Jr^-1(-xi) into out_left
+    (E, 6, 6), for tangent vectors xi (E, 6) [omega (rad), v (m)] with rotation angles t < 2 pi, entry by entry and
+    without a 6x6 product.
 
-
-def se3_jacobians_inverse_series_into(xi: np.ndarray, out: np.ndarray, out_left: np.ndarray) -> None:
-    """Jr^-1(xi) into out and Jl^-1(xi) = Jr^-1(xi) - ad(xi) into out_left (E, 6, 6) for tangent vectors xi (E, 6)
-    [omega (rad), v (m)] with rotation angles below 0.1 rad: the Bernoulli series of
-    `vslam.geometry.jacobians.se3_right_jacobian_inverse` (I + ad/2 + ad^2/12 - ad^4/720 + ad^6/30240, the same
-    truncation) evaluated entry by entry without a 6x6 product. ad^n = [[W^n, 0], [C_n, W^n]] (W = [w]x, V = [v]x,
-    C_n = Σ_k W^k V W^(n-1-k)), and W^3 = -t^2 W with W V W = -(w.v) W give W^4 = -t^2 W^2, W^6 = t^4 W^2,
-    C_2 = VW + WV = v w^T + w v^T - 2 (w.v) I, C_4 = -t^2 C_2 - 2 (w.v) W^2, C_6 = t^4 C_2 + 4 t^2 (w.v) W^2, so
-    Jr^-1 = [[I + W/2 + a W^2, 0], [V/2 + a C_2 + b (w.v) W^2, I + W/2 + a W^2]] with a = 1/12 + t^2/720 + t^4/30240,
-    b = 1/360 + t^2/7560 (W^2 = w w^T - t^2 I), and Jl^-1 the same with -W/2, -V/2: a symmetric part and a skew
-    one, computed on (E,) rows (contiguous, fast numpy loops) and transposed into place once each."""
+    Jr^-1 = f(ad), f(x) = x / (1 - e^-x) = 1 + x/2 + Σ_m c_m x^(2m), c_m = B_2m / (2m)!. With W = [w]x, V = [v]x,
+    ad^n = [[W^n, 0], [C_n, W^n]], C_n = Σ_k W^k V W^(n-1-k); W^3 = -t^2 W and W V W = -(w.v) W give
+    W^2m = (-s)^(m-1) W^2 and C_2m = (-s)^(m-1) C_2 - 2 (m-1) (w.v) (-s)^(m-2) W^2 (s = t^2), so
+        Jr^-1 = [[I + W/2 + a W^2, 0], [V/2 + a C_2 + 2 a'(s) (w.v) W^2, I + W/2 + a W^2]],
+    W^2 = w w^T - s I, C_2 = v w^T + w v^T - 2 (w.v) I, a(s) = Σ c_m (-s)^(m-1) = (1 - (t/2) cot(t/2)) / s (the
+    SO(3) coefficient) and a'(s) = -1/t^4 + csc^2(t/2) / (8 t^2) + cot(t/2) / (4 t^3); below 0.1 rad their series
+    (1/12 + s/720 + s^2/30240 + s^3/1209600 and its derivative: the next terms are below 1e-17 relative).
+    Jl^-1 = Jr^-1 - ad: the same symmetric part with the skew one (W/2, V/2) negated. Computed on (E,) rows
+    (contiguous numpy loops), transposed into place once: parking-garage's 1024-edge chunk 0.42 ms against 1.2 ms
+    for the geometry module's series of 6x6 products, smallGrid3D's 297 large-angle edges ~0.15 vs 0.52 ms for its
+    closed form (which also loses ~3e-9 to cancellation at 1e-3 rad, this one nowhere). work: optional (2, 6, 6, E)
+    scratch (contents overwritten), not overlapping xi or the outputs."""
     E = len(xi)
     cols = np.ascontiguousarray(xi.T)  # (6, E)
     w, v = cols[:3], cols[3:]
     theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2]
     wv = w[0] * v[0] + w[1] * v[1] + w[2] * v[2]
-    a = 1.0 / 12.0 + theta2 * (1.0 / 720.0 + theta2 * (1.0 / 30240.0))
-    b = wv * (1.0 / 360.0 + theta2 * (1.0 / 7560.0))
-    sym = np.zeros((6, 6, E))
-    skew = np.zeros((6, 6, E))
+    a = 1.0 / 12.0 + theta2 * (1.0 / 720.0 + theta2 * (1.0 / 30240.0 + theta2 * (1.0 / 1209600.0)))
+    da = 1.0 / 720.0 + theta2 * (2.0 / 30240.0 + theta2 * (3.0 / 1209600.0))
+    large = theta2 >= _SERIES_MAX_THETA2
+    if large.any():
+        t2 = theta2[large]
+        t = np.sqrt(t2)
+        cot = 1.0 / np.tan(0.5 * t)
+        a[large] = (1.0 - 0.5 * t * cot) / t2
+        da[large] = -1.0 / (t2 * t2) + (1.0 + cot * cot) / (8.0 * t2) + cot / (4.0 * t2 * t)
+    b = 2.0 * da * wv
+    if work is None:
+        work = np.empty((2, 6, 6, E))
+    sym, skew = work[0], work[1]
+    sym[:3, 3:] = 0.0  # the only block of sym the loop below does not write
+    skew.fill(0.0)  # its diagonals and upper-right block stay zero
     diag_a = 1.0 - a * theta2
     diag_b = -(2.0 * a * wv + b * theta2)
     for r in range(3):
