@@ -152,6 +152,12 @@ def _flops(block_column_counts: np.ndarray, k: int) -> float:
     return float(np.sum(c * c))
 
 
+def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two 1-D arrays are views of exactly the same memory (start, length, stride)."""
+    return (a.__array_interface__["data"][0] == b.__array_interface__["data"][0] and a.shape == b.shape
+            and a.strides == b.strides)
+
+
 def resolve_linear_solver(linear_solver: str) -> str:
     """'cholmod' or 'superlu' for a requested 'auto', 'cholmod' or 'superlu'; raises if unknown or unavailable."""
     if linear_solver not in LINEAR_SOLVERS:
@@ -267,11 +273,15 @@ class NormalEquations:
         # Scalar position in the permuted system of each free node's k tangent coordinates.
         self._node_pos = new_pos[:, None] * k + r  # (num_blocks, k), block order = free node order
         self._factor = None
+        self._assembled_lower: sp.csc_matrix | None = None
         if self.linear_solver == "cholmod" and self.n > 0:
             # Symbolic analysis of the pattern alone, reused by every numeric factorisation.
             # The values are not read: the (still unused) assembly buffer serves, rather than nnz fresh ones.
             self._out = np.zeros((self._rows, k))
             pattern = self._lower(self._out[: self.nnz // k].reshape(-1))
+            # The assembly always writes H into this buffer: the same matrix object then serves every undamped
+            # factorisation (scipy's constructor checks cost ~0.1 ms per call, smallGrid3D's factor 1 ms).
+            self._assembled_lower = pattern
             with _serial_openmp():
                 self._factor = cholmod.analyze(pattern, mode="auto", ordering_method="natural")
 
@@ -335,7 +345,10 @@ class NormalEquations:
         if self._factor is not None:
             with _serial_openmp():
                 try:
-                    self._factor.cholesky_inplace(self._lower(data))
+                    H = self._assembled_lower
+                    if H is None or not _same_memory(H.data, data):
+                        H = self._lower(data)
+                    self._factor.cholesky_inplace(H)
                 except cholmod.CholmodError as exc:  # not positive definite
                     raise np.linalg.LinAlgError(str(exc)) from exc
                 x = self._factor.solve_A(-grad)
