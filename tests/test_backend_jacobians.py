@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vslam.backend.edge_blocks import EdgeBlocks
-from vslam.backend.fast_se3 import se3_exp_fast, se3_log_fast
+from vslam.backend.fast_se3 import se3_exp_fast, se3_jacobians_inverse_into, se3_log_fast
 from vslam.backend.residuals import Group, between_errors, between_errors_and_jacobians
 from vslam.geometry.jacobians import (
     se2_right_jacobian,
@@ -123,6 +123,25 @@ def test_se3_jr_inverse_matches_bernoulli_series(angle: float) -> None:
     np.testing.assert_allclose(J, _jr_inverse_reference(xi), rtol=0, atol=1e-10)
     mixed = np.vstack([xi, xi * 1e-3, xi * 30.0 / max(angle, 1.0)])
     np.testing.assert_allclose(se3_right_jacobian_inverse(mixed)[:50], J, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-6, 1e-3, 0.0099, 0.03, 0.0999, 0.1001, 0.5, 2.0, 3.1])
+def test_blockwise_se3_jacobians_match_bernoulli_series(angle: float) -> None:
+    # The linearisation's entry-by-entry Jr^-1 and Jl^-1 (series coefficients below 0.1 rad, their closed form
+    # above) against the long-double matrix series, written into strided views as `EdgeBlocks` does.
+    rng = np.random.default_rng(17)
+    w = rng.normal(size=(40, 3))
+    w *= angle / np.maximum(np.linalg.norm(w, axis=1, keepdims=True), 1e-300)
+    xi = np.hstack([w, rng.normal(size=(40, 3)) * 10.0])
+    xi = np.vstack([xi, xi * 1e-3])  # one batch mixing both branches
+    J = np.full((len(xi), 6, 13), np.nan)
+    left = np.full((len(xi), 6, 6), np.nan)
+    se3_jacobians_inverse_into(xi, J[:, :, 6:12], left, work=np.full((2, 6, 6, len(xi)), np.nan))
+    # Near pi the 40-term series itself is off by ~1e-10: there the geometry module's closed form is the oracle.
+    oracle = se3_right_jacobian_inverse if angle > 2.5 else _jr_inverse_reference
+    np.testing.assert_allclose(J[:, :, 6:12], oracle(xi), rtol=0, atol=1e-11)
+    np.testing.assert_allclose(left, oracle(-xi), rtol=0, atol=1e-11)
+    assert np.isnan(J[:, :, :6]).all() and np.isnan(J[:, :, 12]).all()  # nothing outside the view is written
 
 
 def test_fast_se3_exp_log_and_relative_poses_equal_the_plain_maps() -> None:
