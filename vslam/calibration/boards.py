@@ -3,18 +3,18 @@
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from vslam.calibration.corner_refinement import choose_refinement
 from vslam.errors import VslamError
 
 # Sub-pixel refinement stops after 100 iterations or a 1e-4 px step.
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
-# cornerSubPix half-window as a fraction of the smallest corner spacing in the image: a window about one square
-# wide gave the lowest reprojection error on the reference chessboard set (0.25-0.35 leaves blurred corners
-# badly refined, a window larger than a square pulls corners towards the neighbouring ones).
+# Probing board sizes only (find_chessboard(fast=True)): a fixed cornerSubPix half-window of half the smallest
+# corner spacing. Calibration itself chooses the window per view (corner_refinement.choose_refinement).
 _SUBPIX_WINDOW_FRACTION = 0.5
 _SUBPIX_WINDOW_MAX = 15
 # A ChArUco view needs this many corners to constrain a homography-based initial pose well.
@@ -84,10 +84,12 @@ class Board:
 
 @dataclass
 class Detection:
-    """Board corners found in one image: pixel positions (N, 2) float32 and their corner ids (N,) into object_points."""
+    """Board corners found in one image: pixel positions (N, 2) float32 and their corner ids (N,) into object_points,
+    with the record of how they were refined (corner_refinement.choose_refinement's; empty when not chosen)."""
 
     corners: np.ndarray
     ids: np.ndarray
+    refinement: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -109,42 +111,75 @@ def _subpix_half_window(corners: np.ndarray, size: tuple[int, int]) -> int:
     return int(np.clip(round(_SUBPIX_WINDOW_FRACTION * min(dx, dy)), 2, _SUBPIX_WINDOW_MAX))
 
 
-def find_chessboard(grey: np.ndarray, size: tuple[int, int], fast: bool = False) -> np.ndarray | None:
-    """Sub-pixel inner corners (N, 2) float32 of a `size`=(cols, rows) chessboard in a uint8 grey image, or None."""
+def refine_chessboard(grey: np.ndarray, corners: np.ndarray, size: tuple[int, int],
+                      sb: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    """Sub-pixel corners (N, 2) float32 from the detector's (N, 2) in a uint8 grey image, and what was chosen:
+    the cornerSubPix window (or the sector detector's corners `sb`, same order) whose corners fit the board best."""
+    c, r = size
+    grid = np.mgrid[0:c, 0:r].T.reshape(-1, 2).astype(np.float64)
+    return choose_refinement(grey, corners, grid, {"sb": sb} if sb is not None else None)
+
+
+def find_chessboard(grey: np.ndarray, size: tuple[int, int], fast: bool = False,
+                    info: dict | None = None) -> np.ndarray | None:
+    """Sub-pixel inner corners (N, 2) float32 of a `size`=(cols, rows) chessboard in a uint8 grey image, or None.
+
+    The quad detector and the sector detector both look; the corners are refined by the candidate that fits the
+    board best (corner_refinement), and the choice is stored in `info` when given. `fast`: quad detector only,
+    fast check, one fixed window (for probing board sizes).
+    """
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    ok, corners = cv2.findChessboardCorners(grey, size, flags=flags | (cv2.CALIB_CB_FAST_CHECK if fast else 0))
-    if ok:
-        w = _subpix_half_window(corners, size)
-        corners = cv2.cornerSubPix(grey, corners, (w, w), (-1, -1), _SUBPIX_CRITERIA)
-        return corners.reshape(-1, 2)
+    ok, quad = cv2.findChessboardCorners(grey, size, flags=flags | (cv2.CALIB_CB_FAST_CHECK if fast else 0))
     if fast:
-        return None
-    # The sector-based detector finds boards the quad detector misses (blur, strong perspective); its corners are
-    # already sub-pixel accurate.
-    ok, corners = cv2.findChessboardCornersSB(
+        if not ok:
+            return None
+        w = _subpix_half_window(quad, size)
+        return cv2.cornerSubPix(grey, quad, (w, w), (-1, -1), _SUBPIX_CRITERIA).reshape(-1, 2)
+    quad = quad.reshape(-1, 2) if ok else None
+    # The sector-based detector finds boards the quad detector misses (blur, strong perspective), and its corners
+    # are the better ones on small blurred squares.
+    ok, sb = cv2.findChessboardCornersSB(
         grey, size, flags=cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     )
-    return corners.reshape(-1, 2).astype(np.float32) if ok else None
+    sb = sb.reshape(-1, 2).astype(np.float32) if ok else None
+    if quad is None and sb is None:
+        return None
+    # The sector detector's corners are the better start for cornerSubPix (the quad detector's can be pixels off
+    # on blurred boards) and keep every candidate in one corner order.
+    corners, chosen = refine_chessboard(grey, sb if sb is not None else quad, size, sb)
+    chosen["detector"] = "findChessboardCornersSB" if sb is not None else "findChessboardCorners"
+    if info is not None:
+        info.update(chosen)
+    return corners
 
 
-def find_charuco(grey: np.ndarray, board: Board) -> Detection | None:
-    """ChArUco corners and ids found in a uint8 grey image (refined by OpenCV), or None when too few are seen."""
+def find_charuco(grey: np.ndarray, board: Board, refine: bool = True) -> Detection | None:
+    """ChArUco corners and ids found in a uint8 grey image, or None when too few are seen; refined by the
+    candidate that fits the board best (the detector's own corners or a cornerSubPix window) unless not `refine`."""
     cb = board.charuco_board()
     corners, ids, _, _ = cv2.aruco.CharucoDetector(cb).detectBoard(grey)
     # Corners along one line give no homography: calibrateCamera would fail on such a view.
     if ids is None or len(ids) < MIN_CHARUCO_CORNERS or cb.checkCharucoCornersCollinear(ids):
         return None
-    return Detection(np.asarray(corners, np.float32).reshape(-1, 2), np.asarray(ids, np.int32).ravel())
+    corners = np.asarray(corners, np.float32).reshape(-1, 2)
+    ids = np.asarray(ids, np.int32).ravel()
+    if not refine:
+        return Detection(corners, ids)
+    xy = board.object_points()[ids, :2].astype(np.float64)
+    refined, info = choose_refinement(grey, corners, xy, {"charuco": corners})
+    info["detector"] = "CharucoDetector"
+    return Detection(refined, ids, info)
 
 
 def detect_board(grey: np.ndarray, board: Board) -> Detection | None:
     """The board's corners in a uint8 grey image (sub-pixel, with ids), or None if the board is not found."""
     if board.charuco:
         return find_charuco(grey, board)
-    corners = find_chessboard(grey, board.inner_size)
+    info: dict = {}
+    corners = find_chessboard(grey, board.inner_size, info=info)
     if corners is None:
         return None
-    return Detection(corners, np.arange(len(corners), dtype=np.int32))
+    return Detection(corners, np.arange(len(corners), dtype=np.int32), info)
 
 
 def candidate_sizes(board: Board) -> list[tuple[int, int]]:
@@ -164,7 +199,8 @@ def probe_board_size(grey: np.ndarray, board: Board) -> tuple[int, int] | None:
     candidates = candidate_sizes(board)
     if board.charuco:
         # Markers decode whatever the size; the corner interpolation only works at the right size.
-        return next((c for c in candidates if find_charuco(grey, board.with_size(*c)) is not None), None)
+        return next((c for c in candidates if find_charuco(grey, board.with_size(*c), refine=False) is not None),
+                    None)
     # The sector detector fails fast (about 0.07 s at 640x512), the quad detector finds more boards but fails slowly
     # (about 0.3 s): try all sizes with the first before the second.
     for cols, rows in candidates:
@@ -202,5 +238,5 @@ def align_corner_order(left: Detection, right: Detection, board: Board) -> Detec
     dl = left.corners[-1] - left.corners[0]
     dr = right.corners[-1] - right.corners[0]
     if float(dl @ dr) < 0:
-        return Detection(right.corners[::-1].copy(), right.ids)
+        return Detection(right.corners[::-1].copy(), right.ids, right.refinement)
     return right

@@ -1,0 +1,107 @@
+"""Sub-pixel corner refinement chosen per view by how well the refined corners fit a planar board.
+
+One cornerSubPix window does not suit every camera, focus and board size (a window tuned on one set pulls blurred
+or small squares wrong on another), and no fixed rule from the square size alone holds. So each view is refined
+several ways (cornerSubPix with half windows from 2 px up to 0.8 of the smallest corner spacing, the sector
+detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
+best: a homography from the board plane plus a smooth (polynomial, image-position) correction that absorbs the
+lens distortion; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
+Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
+cornerSubPix window's true error within ~30 %; the sector detector's corners come out smoother than they are
+accurate (true error 1.4-2.2x its residual), so it is kept only when its residual is below the best window's by
+SB_PENALTY.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
+# Largest half window as a fraction of the smallest corner spacing (a window reaching past the neighbouring
+# corners of a tilted board is pulled by them).
+MAX_WINDOW_FRACTION = 0.8
+# The sector detector's corners are kept only when their fit residual times this is below the best window's.
+SB_PENALTY = 1.6
+# A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
+BAD_FIT_PX = 0.3
+
+
+def _poly_terms(q: np.ndarray, degree: int) -> np.ndarray:
+    """Monomials of 2-D points (N, 2) up to `degree`, as columns (N, T)."""
+    cols = [np.ones(len(q))]
+    for d in range(1, degree + 1):
+        cols += [q[:, 0] ** (d - i) * q[:, 1] ** i for i in range(d + 1)]
+    return np.column_stack(cols)
+
+
+def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray) -> float:
+    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about a homography of the board points
+    (N, 2, metres or squares) plus a polynomial correction in image position (cubic from 40 corners, else
+    quadratic from 20, else none); inf when too few corners."""
+    n = len(corners)
+    if n < 8:
+        return float("inf")
+    px = np.asarray(corners, np.float64).reshape(-1, 2)
+    H, _ = cv2.findHomography(np.asarray(board_xy, np.float64).reshape(-1, 2), px, 0)
+    if H is None:
+        return float("inf")
+    pred = cv2.perspectiveTransform(np.asarray(board_xy, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
+    r = px - pred
+    degree = 3 if n >= 40 else 2 if n >= 20 else 0
+    q = (pred - pred.mean(axis=0)) / max(float(pred.std()), 1e-9)
+    A = _poly_terms(q, degree)
+    coef, *_ = np.linalg.lstsq(A, r, rcond=None)
+    res = r - A @ coef
+    dof = 2 * n - 2 * A.shape[1] - 8
+    return float(np.sqrt((res**2).sum() / max(dof, 1)))
+
+
+def smallest_spacing(corners: np.ndarray, board_xy: np.ndarray) -> float:
+    """Smallest pixel distance (px) between corners that are grid neighbours on the board."""
+    xy = np.asarray(board_xy, np.float64)
+    d_board = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    step = np.min(d_board[d_board > 0])
+    nb = np.abs(d_board - step) < 1e-6 * step
+    d_px = np.linalg.norm(corners[:, None].astype(np.float64) - corners[None], axis=2)
+    return float(d_px[nb].min())
+
+
+def subpix(grey: np.ndarray, corners: np.ndarray, half: int) -> np.ndarray:
+    """cv2.cornerSubPix with a (2 half + 1)^2 window on (N, 2) corners; (N, 2) float32."""
+    c = np.ascontiguousarray(corners, np.float32).reshape(-1, 1, 2).copy()
+    return cv2.cornerSubPix(grey, c, (half, half), (-1, -1), _CRITERIA).reshape(-1, 2)
+
+
+def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarray,
+                      others: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """The best-fitting refinement of one view's corners: (N, 2) float32 and a record of the choice.
+
+    `initial` (N, 2) are the detector's corners, `board_xy` (N, 2) their board coordinates, `others` further
+    candidates with the same corner order ('sb': the sector detector's, 'charuco': the ChArUco detector's).
+    The record: method, half_window_px (None when not cornerSubPix), fit_rms_px, square_px (smallest spacing),
+    and every candidate's fit residual.
+    """
+    spacing = smallest_spacing(initial, board_xy)
+    limit = max(2, int(MAX_WINDOW_FRACTION * spacing))
+    cands: dict[str, np.ndarray] = {f"w{w}": subpix(grey, initial, w) for w in HALF_WINDOWS if w <= limit}
+    fits = {k: board_fit_rms(c, board_xy) for k, c in cands.items()}
+    for k, c in (others or {}).items():
+        fits[k] = board_fit_rms(c, board_xy)
+        cands[k] = np.asarray(c, np.float32).reshape(-1, 2)
+    windows = [k for k in fits if k.startswith("w")]
+    best = min(windows, key=fits.__getitem__)
+    if "charuco" in fits and fits["charuco"] <= fits[best]:
+        best = "charuco"
+    if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best]:
+        best = "sb"
+    info = {
+        "method": "cornerSubPix" if best.startswith("w") else {"sb": "findChessboardCornersSB",
+                                                                 "charuco": "CharucoDetector"}[best],
+        "half_window_px": int(best[1:]) if best.startswith("w") else None,
+        "fit_rms_px": round(fits[best], 4),
+        "square_px": round(spacing, 2),
+        "candidates_fit_rms_px": {k: round(v, 4) for k, v in fits.items()},
+    }
+    return cands[best], info
