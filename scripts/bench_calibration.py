@@ -69,10 +69,11 @@ class Condition:
         return f"{self.kind} sq{self.square_px:g} blur{self.blur_px:g} noise{self.noise_grey:g}{j}"
 
 
-def default_grid(quick: bool = False) -> list[Condition]:
+def default_grid(quick: bool = False, blurs: list[float] | None = None,
+                 squares: list[float] | None = None) -> list[Condition]:
     """The benchmark's conditions: blur x square size x noise for the chessboard, JPEG levels, ChArUco cells."""
-    blurs, squares, noises = ((0.0, 1.0, 2.5), (12, 25, 50, 90), (0.0, 4.0)) if not quick else \
-        ((0.0, 2.5), (12, 50), (3.0,))
+    b0, s0, noises = ((0.0, 2.5), (12, 25, 50, 90), (0.0, 4.0)) if not quick else ((0.0, 2.5), (12, 50), (3.0,))
+    blurs, squares = blurs or b0, squares or s0
     grid = [Condition("chess", s, b, n) for s, b, n in itertools.product(squares, blurs, noises)]
     grid += [Condition("chess", 25, 1.0, 2.0, q) for q in ((90, 60) if not quick else (60,))]
     grid += [Condition("charuco", s, 1.0, 2.0) for s in ((25, 50) if not quick else (50,))]
@@ -200,14 +201,16 @@ def _fmt(x: float, nd: int = 3) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--views", type=int, default=12, help="stereo views per condition (default 12)")
+    ap.add_argument("--views", type=int, default=8, help="stereo views per condition (default 8)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true", help="a small grid (a minute)")
+    ap.add_argument("--quick", action="store_true", help="a small grid of 6 conditions")
+    ap.add_argument("--blur", type=float, nargs="+", help="chessboard blur sigmas (px) instead of the default grid's")
+    ap.add_argument("--squares", type=float, nargs="+", help="square sizes (px) instead of the default grid's")
     ap.add_argument("--real", type=Path, help="also calibrate this real 9x6 chessboard folder with every method")
     ap.add_argument("--json", type=Path, help="write every number to this JSON file")
     args = ap.parse_args(argv)
 
-    grid = default_grid(args.quick)
+    grid = default_grid(args.quick, args.blur, args.squares)
     cache: dict = {}
     results = []
     t0 = time.time()

@@ -86,3 +86,75 @@ def test_board_does_not_fit_raises() -> None:
                                                                       "T")), (320, 240))
     with pytest.raises(RuntimeError, match="could place only"):
         sample_board_poses(Board(9, 6, 0.1), rig, 3, 90, np.random.default_rng(0), max_tries=200)
+
+
+# ---------------------------------------------------------------- per-view corner refinement against the truth
+
+def _errors(corners: np.ndarray, truth: np.ndarray) -> float:
+    """Mean corner error (px) allowing the chessboard's reversed listing."""
+    c = np.asarray(corners, np.float64)
+    return min(np.linalg.norm(c - truth, axis=1).mean(), np.linalg.norm(c[::-1] - truth, axis=1).mean())
+
+
+@pytest.mark.parametrize("square_px, blur", [(12, 2.5), (50, 2.5), (25, 0.0)])
+def test_chosen_refinement_beats_opencv_fixed_choices(square_px: float, blur: float) -> None:
+    """vslam's per-view choice is at least as accurate (mean over views, against the exact truth) as the best of
+    cornerSubPix 5x5, 11x11 and findChessboardCornersSB, on small blurred, large blurred and sharp boards."""
+    from vslam.calibration.boards import find_chessboard
+    from vslam.calibration.corner_refinement import subpix
+    from vslam.simulation.boards_render import image_size_for_square_px
+
+    size = image_size_for_square_px(square_px)
+    rig = default_rig(size)
+    board = board_for_square_px(square_px, size)
+    views = render_board_set(board, rig, 3, square_px, Optics(blur, 3.0, 0.25), seed=0)
+    errs: dict[str, list[float]] = {"vslam": [], "sp5": [], "sp11": [], "sb": []}
+    for v in views:
+        img, truth = v.left, v.corners_left
+        info: dict = {}
+        mine = find_chessboard(img, board.inner_size, info=info)
+        if mine is None:  # neither detector finds some very small blurred boards
+            continue
+        assert info["fit_rms_px"] < 0.3
+        errs["vslam"].append(_errors(mine, truth))
+        ok, quad = cv2.findChessboardCorners(img, board.inner_size,
+                                             flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        for name, half in (("sp5", 5), ("sp11", 11)):
+            errs[name].append(_errors(subpix(img, quad.reshape(-1, 2), half), truth) if ok else np.inf)
+        ok, sb = cv2.findChessboardCornersSB(img, board.inner_size, flags=cv2.CALIB_CB_EXHAUSTIVE
+                                             | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+        errs["sb"].append(_errors(sb.reshape(-1, 2), truth) if ok else np.inf)
+    assert len(errs["vslam"]) >= 2
+    mean = {k: float(np.mean(v)) for k, v in errs.items()}
+    assert mean["vslam"] <= min(mean["sp5"], mean["sp11"], mean["sb"]) * 1.05, mean
+    assert mean["vslam"] < 0.12
+
+
+def test_view_checks_against_rendered_truth() -> None:
+    """Tilt from the calibrated camera equals the rendered board's tilt; coverage and bad-refinement flags react."""
+    from vslam.calibration.boards import Detection, detect_board
+    from vslam.calibration.view_checks import badly_refined, image_coverage, view_tilts_deg, view_warnings
+
+    rig = default_rig()
+    board = board_for_square_px(35, rig.image_size)
+    views = render_board_set(board, rig, 3, 35, Optics(0.8, 2.0), seed=4)
+    dets = [detect_board(v.left, board) for v in views]
+    tilts = view_tilts_deg(board, dets, rig.K_left, rig.D_left)
+    for t, v in zip(tilts, views):
+        assert t == pytest.approx(np.degrees(np.arccos(abs(v.R_cb[2, 2]))), abs=0.5)
+    cover = image_coverage(dets, rig.image_size)
+    assert 0.1 < cover < 0.9
+    full = Detection(np.array([[0, 0], [799, 0], [799, 599], [0, 599]], np.float32), np.arange(4))
+    assert image_coverage([full], rig.image_size) == pytest.approx(1.0)
+    # A view whose corners are jittered by 0.5 px no longer fits a planar board: flagged.
+    jittered = [Detection(d.corners, d.ids, dict(d.refinement)) for d in dets]
+    rng = np.random.default_rng(0)
+    noisy = jittered[1].corners + rng.normal(0, 0.5, jittered[1].corners.shape).astype(np.float32)
+    from vslam.calibration.corner_refinement import board_fit_rms
+
+    grid = np.mgrid[0:board.inner_size[0], 0:board.inner_size[1]].T.reshape(-1, 2)
+    jittered[1].refinement["fit_rms_px"] = board_fit_rms(noisy, grid)
+    assert badly_refined(["a", "b", "c"], jittered) == ["b"]
+    assert badly_refined(["a", "b", "c"], dets) == []
+    warn = view_warnings("left", 0.2, [5.0, 8.0, 20.0], ["b"])
+    assert len(warn) == 3 and "20%" in warn[0] and "tilt" in warn[1] and "b" in warn[2]

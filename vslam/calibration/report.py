@@ -8,10 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vslam.calibration.boards import Board
+from vslam.calibration.boards import Board, Detection
 from vslam.datasets.calib_yaml import StereoCalibration
 from vslam.calibration.images import display_names
 from vslam.calibration.stereo import OUTLIER_RULE, StereoResult, outlier_threshold
+from vslam.calibration.view_checks import badly_refined, image_coverage, view_tilts_deg, view_warnings
 
 
 def _r(x: float, nd: int = 4) -> float:
@@ -29,9 +30,11 @@ def _per_camera(names: list[str], views: list[int], errors: np.ndarray) -> tuple
 
 def build_report(
     result: StereoResult, board: Board, pairs: list[tuple[Path, Path]], detected_left: list[bool],
-    detected_right: list[bool], refine_intrinsics: bool,
+    detected_right: list[bool], refine_intrinsics: bool, left: list[Detection | None] | None = None,
+    right: list[Detection | None] | None = None,
 ) -> dict:
-    """The report.json content: counts, RMS (px), baseline (m), rectified epipolar errors (px), per-view errors."""
+    """The report.json content: counts, RMS (px), baseline (m), rectified epipolar errors (px), per-view errors;
+    with the detections also each view's corner refinement, tilt, the boards' image coverage and their warnings."""
     calib = result.calibration
     lnames, rnames = display_names(pairs)
     per_l, flag_l, thr_l = _per_camera(lnames, result.left_views, result.left.per_view_px)
@@ -63,6 +66,25 @@ def build_report(
         )
     if abs(calib.P2[1, 3]) > abs(calib.P2[0, 3]):
         warnings.append("the rig is vertical (baseline mostly along y): rectified epipolar lines are columns")
+    views: dict = {}
+    if left is not None and right is not None:
+        for side, names, dets, K, D in (("left", lnames, left, calib.K1, calib.D1),
+                                        ("right", rnames, right, calib.K2, calib.D2)):
+            cover = image_coverage(dets, calib.image_size)
+            tilts = view_tilts_deg(board, dets, K, D)
+            bad = badly_refined(names, dets)
+            warnings += view_warnings(side, cover, tilts, bad)
+            views[side] = {
+                "image_coverage": _r(cover, 3),
+                "views_tilted_15deg_or_more": int(sum(t is not None and t >= 15.0 for t in tilts)),
+                "badly_refined": bad,
+                "per_view": {
+                    n: {**{k: v for k, v in d.refinement.items() if k != "candidates_fit_rms_px"},
+                        "tilt_deg": None if t is None else _r(t, 2),
+                        "candidates_fit_rms_px": d.refinement.get("candidates_fit_rms_px", {})}
+                    for n, d, t in zip(names, dets, tilts) if d is not None
+                },
+            }
     return {
         "board": board.describe(),
         "square_m": board.square_m,
@@ -99,6 +121,10 @@ def build_report(
         "per_view_left_px": per_l,
         "per_view_right_px": per_r,
         "per_pair": per_pair,
+        "corner_refinement": "per view, the candidate whose corners fit the board best: cornerSubPix half "
+        "windows 2 px .. 0.8 of the smallest corner spacing, the sector detector's (kept if 1.6x better) or the "
+        "ChArUco detector's corners; fit = homography + smooth distortion correction, residual RMS px",
+        "views": views,
         "warnings": warnings,
     }
 

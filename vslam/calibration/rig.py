@@ -110,7 +110,7 @@ def calibrate_rig(
     result = calibrate_stereo(board, det.left, det.right, det.image_size, refine_intrinsics=refine_intrinsics,
                               drop_worst=drop_worst, min_pairs=min_pairs)
     report = build_report(result, board, det.pairs, [d is not None for d in det.left],
-                          [d is not None for d in det.right], refine_intrinsics)
+                          [d is not None for d in det.right], refine_intrinsics, det.left, det.right)
     calib = result.calibration
     calib.extra = {
         "rms_left_px": report["rms_left_px"],
