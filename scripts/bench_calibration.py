@@ -49,13 +49,17 @@ _QUAD_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 _SB_FLAGS = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
 CHESS_METHODS = ("vslam", "sp5", "sp11", "sb")
 CHARUCO_METHODS = ("vslam", "charuco", "sp5", "sp11")
-OPENCV = {"chess": ("sp5", "sp11", "sb"), "charuco": ("charuco", "sp5", "sp11")}
+OPENCV = {"chess": ("sp5", "sp11", "sb"), "public": ("sp5", "sp11", "sb"), "charuco": ("charuco", "sp5", "sp11")}
 VIGNETTING = 0.25
 
 
 @dataclass(frozen=True)
 class Condition:
-    """One cell of the grid: board kind, square size px, blur sigma px, noise sigma grey levels, JPEG quality."""
+    """One cell of the grid: board kind, square size px, blur sigma px, noise sigma grey levels, JPEG quality.
+
+    kind 'public' is a set like OpenCV's 13-pair stereo sample: 640x480, a 9x6 chessboard of 30 mm squares with
+    squares about 30 px wide, a 0.10 m baseline (3.33 squares), 13 pairs.
+    """
 
     kind: str
     square_px: float
@@ -77,6 +81,7 @@ def default_grid(quick: bool = False, blurs: list[float] | None = None,
     grid = [Condition("chess", s, b, n) for s, b, n in itertools.product(squares, blurs, noises)]
     grid += [Condition("chess", 25, 1.0, 2.0, q) for q in ((90, 60) if not quick else (60,))]
     grid += [Condition("charuco", s, 1.0, 2.0) for s in ((25, 50) if not quick else (50,))]
+    grid += [Condition("public", 30, 1.0, 2.0, 85)]
     return grid
 
 
@@ -126,7 +131,8 @@ def calibration_errors(board: Board, rig, left: list, right: list) -> dict[str, 
     try:
         res = calibrate_stereo(board, left, right, rig.image_size, min_pairs=5)
     except VslamError:
-        return {k: float("nan") for k in ("fx_pct", "cx_px", "k1", "baseline_pct", "rot_deg")}
+        return {k: float("nan") for k in ("fx_pct", "cx_px", "k1", "baseline_pct", "rot_deg", "stereo_rms_px",
+                                          "baseline_squares", "rect_dy_px")}
     c = res.calibration
     fx = max(abs(c.K1[0, 0] / rig.K_left[0, 0] - 1), abs(c.K2[0, 0] / rig.K_right[0, 0] - 1)) * 100
     cx = max(abs(c.K1[0, 2] - rig.K_left[0, 2]), abs(c.K2[0, 2] - rig.K_right[0, 2]))
@@ -134,15 +140,20 @@ def calibration_errors(board: Board, rig, left: list, right: list) -> dict[str, 
     base = abs(c.baseline_m / rig.baseline_m - 1) * 100
     dR = c.R @ rig.R.T
     rot = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
-    return {"fx_pct": fx, "cx_px": cx, "k1": k1, "baseline_pct": base, "rot_deg": rot}
+    return {"fx_pct": fx, "cx_px": cx, "k1": k1, "baseline_pct": base, "rot_deg": rot, "stereo_rms_px": c.rms_px,
+            "baseline_squares": c.baseline_m / board.square_m,
+            "rect_dy_px": float(np.mean(np.abs(res.rectified_errors_all_px)))}
 
 
 def run_condition(cond: Condition, views_cache: dict, n_views: int, seed: int) -> dict[str, dict]:
     """Render (clean renders cached per board and square size), detect with every method, calibrate; per method
     {found, corner_mean_px, corner_p95_px, fx_pct, cx_px, k1, baseline_pct, rot_deg}."""
-    size = image_size_for_square_px(cond.square_px)
+    if cond.kind == "public":
+        size, board, n_views = (640, 480), Board(9, 6, 0.03), 13
+    else:
+        size = image_size_for_square_px(cond.square_px)
+        board = board_for_square_px(cond.square_px, size, charuco=cond.kind == "charuco")
     rig = default_rig(size)
-    board = board_for_square_px(cond.square_px, size, charuco=cond.kind == "charuco")
     key = (cond.kind, cond.square_px)
     if key not in views_cache:
         views_cache[key] = render_board_set(board, rig, n_views, cond.square_px, Optics(), seed=seed)
@@ -215,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     t0 = time.time()
     hdr = f"{'method':8s} {'found':>7s} {'mean px':>8s} {'p95 px':>8s} {'fx %':>7s} {'cx px':>7s} {'k1':>7s} " \
-          f"{'base %':>7s} {'rot deg':>8s}"
+          f"{'base %':>7s} {'rot deg':>8s} {'RMS px':>7s} {'|dy| px':>7s} {'B sq':>6s}"
     wins = {"corner": 0, "fx": 0, "baseline": 0}
     for cond in grid:
         res = run_condition(cond, cache, args.views, args.seed)
@@ -224,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
         for m, r in res.items():
             print(f"{m:8s} {r['found']:3d}/{r['images']:<3d} {_fmt(r['corner_mean_px']):>8s} "
                   f"{_fmt(r['corner_p95_px']):>8s} {_fmt(r['fx_pct']):>7s} {_fmt(r['cx_px'], 2):>7s} "
-                  f"{_fmt(r['k1'], 4):>7s} {_fmt(r['baseline_pct']):>7s} {_fmt(r['rot_deg'], 4):>8s}")
+                  f"{_fmt(r['k1'], 4):>7s} {_fmt(r['baseline_pct']):>7s} {_fmt(r['rot_deg'], 4):>8s} "
+                  f"{_fmt(r['stereo_rms_px']):>7s} {_fmt(r['rect_dy_px']):>7s} {_fmt(r['baseline_squares']):>6s}")
         ref = OPENCV[cond.kind]
         verdict = []
         for key, name in (("corner_mean_px", "corner"), ("fx_pct", "fx"), ("baseline_pct", "baseline")):

@@ -272,7 +272,10 @@ def test_synthetic_charuco_rig(charuco_rig, tmp_path: Path) -> None:
     assert np.linalg.norm(calib.T - T_lr) < 1.5e-3
     assert _angle_deg(calib.R @ R_lr.T) < 0.2
     assert calib.K1[0, 0] == pytest.approx(K[0, 0], rel=5e-3)
-    assert calib.rectified_baseline_m > 0 and not rep["warnings"]
+    assert calib.rectified_baseline_m > 0
+    # Its boards stay within the middle of the image (44 % of it), which the coverage check reports; nothing else.
+    assert all("cover only" in w for w in rep["warnings"])
+    assert all(rep["views"][s]["image_coverage"] < 0.5 for s in ("left", "right")) == (len(rep["warnings"]) == 2)
     assert rep["rectified_vertical_error_mean_px"] < 0.25
 
 
