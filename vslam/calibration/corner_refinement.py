@@ -2,7 +2,8 @@
 
 One cornerSubPix window does not suit every camera, focus and board size (a window tuned on one set pulls blurred
 or small squares wrong on another), and no fixed rule from the square size alone holds. So each view is refined
-several ways (cornerSubPix with half windows from 2 px up to 0.8 of the smallest corner spacing, the sector
+several ways (cornerSubPix with half windows from 1.5x the measured edge width (at least 2 px) up to 0.8 of the
+smallest corner spacing, the sector
 detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
 best: a homography from the board plane plus a smooth (polynomial, image-position) correction that absorbs the
 lens distortion; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
@@ -22,6 +23,8 @@ HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
 # Largest half window as a fraction of the smallest corner spacing (a window reaching past the neighbouring
 # corners of a tilted board is pulled by them).
 MAX_WINDOW_FRACTION = 0.8
+# Smallest half window per px of measured edge width (edge_blur_px).
+MIN_WINDOW_PER_BLUR = 1.5
 # The sector detector's corners are kept only when their fit residual times this is below the best window's.
 SB_PENALTY = 1.6
 # A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
@@ -58,14 +61,42 @@ def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray) -> float:
     return float(np.sqrt((res**2).sum() / max(dof, 1)))
 
 
-def smallest_spacing(corners: np.ndarray, board_xy: np.ndarray) -> float:
-    """Smallest pixel distance (px) between corners that are grid neighbours on the board."""
+def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
+    """Index pairs (M, 2), i < j, of corners that are grid neighbours on the board (one square apart)."""
     xy = np.asarray(board_xy, np.float64)
     d_board = np.linalg.norm(xy[:, None] - xy[None], axis=2)
     step = np.min(d_board[d_board > 0])
-    nb = np.abs(d_board - step) < 1e-6 * step
-    d_px = np.linalg.norm(corners[:, None].astype(np.float64) - corners[None], axis=2)
-    return float(d_px[nb].min())
+    return np.argwhere(np.triu(np.abs(d_board - step) < 1e-6 * step, 1))
+
+
+def smallest_spacing(corners: np.ndarray, board_xy: np.ndarray) -> float:
+    """Smallest pixel distance (px) between corners that are grid neighbours on the board."""
+    ij = _neighbour_pairs(board_xy)
+    c = np.asarray(corners, np.float64)
+    return float(np.linalg.norm(c[ij[:, 0]] - c[ij[:, 1]], axis=1).min())
+
+
+def edge_blur_px(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, max_edges: int = 200) -> float:
+    """Median edge width (px) of a view as a Gaussian sigma: across the square edge between neighbouring corners,
+    contrast / (sqrt(2 pi) max gradient) of the grey profile at the edge's middle (a sharp edge reads ~0.5)."""
+    ij = _neighbour_pairs(board_xy)[:max_edges]
+    c = np.asarray(corners, np.float64)
+    a, b = c[ij[:, 0]], c[ij[:, 1]]
+    length = np.linalg.norm(b - a, axis=1)
+    mid = 0.5 * (a + b)
+    normal = np.column_stack([-(b - a)[:, 1], (b - a)[:, 0]]) / length[:, None]
+    half = np.maximum(2.0, 0.35 * length)  # the profile stays inside the two squares the edge separates
+    t = np.linspace(-1.0, 1.0, 41)
+    pts = mid[:, None, :] + (half[:, None] * t[None, :])[..., None] * normal[:, None, :]
+    prof = cv2.remap(grey.astype(np.float32), pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    step_px = half * (t[1] - t[0])
+    contrast = np.abs(prof[:, -6:].mean(axis=1) - prof[:, :6].mean(axis=1))
+    grad = np.abs(np.diff(prof, axis=1)).max(axis=1) / step_px
+    ok = (contrast > 10) & (grad > 0)
+    if not ok.any():
+        return float("nan")
+    return float(np.median(contrast[ok] / (np.sqrt(2 * np.pi) * grad[ok])))
 
 
 def subpix(grey: np.ndarray, corners: np.ndarray, half: int) -> np.ndarray:
@@ -81,11 +112,16 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
     `initial` (N, 2) are the detector's corners, `board_xy` (N, 2) their board coordinates, `others` further
     candidates with the same corner order ('sb': the sector detector's, 'charuco': the ChArUco detector's).
     The record: method, half_window_px (None when not cornerSubPix), fit_rms_px, square_px (smallest spacing),
-    and every candidate's fit residual.
+    edge_blur_px (the measured edge width, for the report), and every candidate's fit residual.
     """
     spacing = smallest_spacing(initial, board_xy)
+    blur = edge_blur_px(grey, initial, board_xy)
     limit = max(2, int(MAX_WINDOW_FRACTION * spacing))
-    cands: dict[str, np.ndarray] = {f"w{w}": subpix(grey, initial, w) for w in HALF_WINDOWS if w <= limit}
+    # A window narrower than the blurred edge barely moves the corners from where they started, so its fit only
+    # repeats the starting corners' (the sector detector's, too smooth to judge by their fit).
+    low = MIN_WINDOW_PER_BLUR * blur if np.isfinite(blur) else 0.0
+    sizes = [w for w in HALF_WINDOWS if low <= w <= limit] or [max(w for w in HALF_WINDOWS if w <= limit)]
+    cands: dict[str, np.ndarray] = {f"w{w}": subpix(grey, initial, w) for w in sizes}
     fits = {k: board_fit_rms(c, board_xy) for k, c in cands.items()}
     for k, c in (others or {}).items():
         fits[k] = board_fit_rms(c, board_xy)
@@ -102,6 +138,7 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
         "half_window_px": int(best[1:]) if best.startswith("w") else None,
         "fit_rms_px": round(fits[best], 4),
         "square_px": round(spacing, 2),
+        "edge_blur_px": round(blur, 2),
         "candidates_fit_rms_px": {k: round(v, 4) for k, v in fits.items()},
     }
     return cands[best], info
