@@ -5,8 +5,8 @@ or small squares wrong on another), and no fixed rule from the square size alone
 several ways (cornerSubPix with half windows from 1.5x the measured edge width (at least 2 px) up to 0.8 of the
 smallest corner spacing, the sector
 detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
-best: a homography from the board plane plus a smooth (polynomial, image-position) correction that absorbs the
-lens distortion; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
+best: a homography from the board plane followed by radial distortion (k1, k2 about the image centre), fitted per
+view and candidate; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
 Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
 cornerSubPix window's true error within ~30 %; the sector detector's corners come out smoother than they are
 accurate (true error 1.4-2.2x its residual), so it is kept only when its residual is below the best window's by
@@ -31,34 +31,46 @@ SB_PENALTY = 1.6
 BAD_FIT_PX = 0.3
 
 
-def _poly_terms(q: np.ndarray, degree: int) -> np.ndarray:
-    """Monomials of 2-D points (N, 2) up to `degree`, as columns (N, T)."""
-    cols = [np.ones(len(q))]
-    for d in range(1, degree + 1):
-        cols += [q[:, 0] ** (d - i) * q[:, 1] ** i for i in range(d + 1)]
-    return np.column_stack(cols)
+def _radial_fit_residuals(params: np.ndarray, board_xy: np.ndarray, px: np.ndarray, centre: np.ndarray,
+                          scale: float) -> np.ndarray:
+    """Residuals (2N,) px of pixels against a homography of the board followed by radial distortion k1, k2 about
+    `centre` (radius in units of `scale` px); params = 8 homography entries (h33 = 1), k1, k2."""
+    H = np.append(params[:8], 1.0).reshape(3, 3)
+    q = np.column_stack([board_xy, np.ones(len(board_xy))]) @ H.T
+    q = q[:, :2] / q[:, 2:3]
+    d = (q - centre) / scale
+    r2 = (d**2).sum(axis=1, keepdims=True)
+    pred = centre + (q - centre) * (1 + params[8] * r2 + params[9] * r2**2)
+    return (px - pred).ravel()
 
 
-def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray) -> float:
-    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about a homography of the board points
-    (N, 2, metres or squares) plus a polynomial correction in image position (cubic from 40 corners, else
-    quadratic from 20, else none); inf when too few corners."""
+def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
+    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about the best planar-board model: a
+    homography of the board points (N, 2, metres or squares) followed by radial distortion k1, k2 about the image
+    centre (`image_size` (w, h); default: the corners' centre), fitted by least squares; inf for < 8 corners."""
+    from scipy.optimize import least_squares
+
     n = len(corners)
     if n < 8:
         return float("inf")
     px = np.asarray(corners, np.float64).reshape(-1, 2)
-    H, _ = cv2.findHomography(np.asarray(board_xy, np.float64).reshape(-1, 2), px, 0)
-    if H is None:
+    xy = np.asarray(board_xy, np.float64).reshape(-1, 2)
+    # Board coordinates scaled to about unit size keep the homography's entries comparable.
+    xy = (xy - xy.mean(axis=0)) / max(float(xy.std()), 1e-12)
+    H, _ = cv2.findHomography(xy, px, 0)
+    if H is None or abs(H[2, 2]) < 1e-12:
         return float("inf")
-    pred = cv2.perspectiveTransform(np.asarray(board_xy, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
-    r = px - pred
-    degree = 3 if n >= 40 else 2 if n >= 20 else 0
-    q = (pred - pred.mean(axis=0)) / max(float(pred.std()), 1e-9)
-    A = _poly_terms(q, degree)
-    coef, *_ = np.linalg.lstsq(A, r, rcond=None)
-    res = r - A @ coef
-    dof = 2 * n - 2 * A.shape[1] - 8
-    return float(np.sqrt((res**2).sum() / max(dof, 1)))
+    H = H / H[2, 2]
+    if image_size is None:
+        centre = px.mean(axis=0)
+        scale = float(np.linalg.norm(px.max(axis=0) - px.min(axis=0))) / 2
+    else:
+        centre = (np.asarray(image_size, np.float64) - 1) / 2
+        scale = float(np.linalg.norm(image_size)) / 2
+    x0 = np.concatenate([H.ravel()[:8], [0.0, 0.0]])
+    sol = least_squares(_radial_fit_residuals, x0, args=(xy, px, centre, scale), method="lm", x_scale="jac")
+    dof = 2 * n - 10
+    return float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
 
 
 def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
@@ -122,9 +134,10 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
     low = MIN_WINDOW_PER_BLUR * blur if np.isfinite(blur) else 0.0
     sizes = [w for w in HALF_WINDOWS if low <= w <= limit] or [max(w for w in HALF_WINDOWS if w <= limit)]
     cands: dict[str, np.ndarray] = {f"w{w}": subpix(grey, initial, w) for w in sizes}
-    fits = {k: board_fit_rms(c, board_xy) for k, c in cands.items()}
+    size = (grey.shape[1], grey.shape[0])
+    fits = {k: board_fit_rms(c, board_xy, size) for k, c in cands.items()}
     for k, c in (others or {}).items():
-        fits[k] = board_fit_rms(c, board_xy)
+        fits[k] = board_fit_rms(c, board_xy, size)
         cands[k] = np.asarray(c, np.float32).reshape(-1, 2)
     windows = [k for k in fits if k.startswith("w")]
     best = min(windows, key=fits.__getitem__)
