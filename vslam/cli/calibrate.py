@@ -14,7 +14,8 @@ outputs in OUT/:
                       R1 R2 P1 P2 Q (cv2.stereoRectify, alpha=0), image size, RMS; the folder loader reads it
   calib.txt           KITTI-style P0:/P1: of the rectified cameras (P1[0,3] = -fx * baseline)
   report.json         pairs detected/used, RMS per camera and stereo, baseline, rectified vertical error,
-                      per-view errors and flagged outlier views
+                      per-view errors and flagged outlier views, the corner refinement chosen per view
+                      (window, method, board-fit residual), board tilts and image coverage, warnings
   rectified_pair.png  a rectified pair side by side with horizontal lines: features must sit on the same line
 
 examples:
