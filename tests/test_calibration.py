@@ -136,6 +136,18 @@ def test_report_outputs(chess_run: Path, report: dict) -> None:
     assert all(e > outlier_threshold(errs) - 1e-4 for e in errs[[p["outlier"] for p in report["per_pair"]]])
     img = cv2.imread(str(chess_run / "rectified_pair.png"))
     assert img is not None and img.shape == (512, 1280, 3)
+    # Every view records its chosen refinement, whose residual is the smallest of its cornerSubPix candidates.
+    for side in ("left", "right"):
+        per_view = report["views"][side]["per_view"]
+        assert len(per_view) == 25
+        for v in per_view.values():
+            windows = {k: f for k, f in v["candidates_fit_rms_px"].items() if k.startswith("w")}
+            assert v["method"] in ("cornerSubPix", "findChessboardCornersSB")
+            if v["method"] == "cornerSubPix":
+                assert v["fit_rms_px"] == min(windows.values()) and f"w{v['half_window_px']}" in windows
+            assert 0 <= v["tilt_deg"] < 80 and v["fit_rms_px"] < 0.3
+        assert 0.3 < report["views"][side]["image_coverage"] <= 1.0
+        assert report["views"][side]["badly_refined"] == []
 
 
 def test_rectified_vertical_error_is_measured(chess_detections) -> None:
@@ -260,7 +272,10 @@ def test_synthetic_charuco_rig(charuco_rig, tmp_path: Path) -> None:
     assert np.linalg.norm(calib.T - T_lr) < 1.5e-3
     assert _angle_deg(calib.R @ R_lr.T) < 0.2
     assert calib.K1[0, 0] == pytest.approx(K[0, 0], rel=5e-3)
-    assert calib.rectified_baseline_m > 0 and not rep["warnings"]
+    assert calib.rectified_baseline_m > 0
+    # Its boards stay within the middle of the image (44 % of it), which the coverage check reports; nothing else.
+    assert all("cover only" in w for w in rep["warnings"])
+    assert all(rep["views"][s]["image_coverage"] < 0.5 for s in ("left", "right")) == (len(rep["warnings"]) == 2)
     assert rep["rectified_vertical_error_mean_px"] < 0.25
 
 

@@ -1,0 +1,157 @@
+"""Sub-pixel corner refinement chosen per view by how well the refined corners fit a planar board.
+
+One cornerSubPix window does not suit every camera, focus and board size (a window tuned on one set pulls blurred
+or small squares wrong on another), and no fixed rule from the square size alone holds. So each view is refined
+several ways (cornerSubPix with half windows from 1.5x the measured edge width (at least 2 px) up to 0.8 of the
+smallest corner spacing, the sector
+detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
+best: a homography from the board plane followed by radial distortion (k1, k2 about the image centre), fitted per
+view and candidate; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
+Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
+cornerSubPix window's true error within ~30 %; the sector detector's corners come out smoother than they are
+accurate (true error 1.4-2.2x its residual), so it is kept only when its residual is below the best window's by
+SB_PENALTY.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
+# Largest half window as a fraction of the smallest corner spacing (a window reaching past the neighbouring
+# corners of a tilted board is pulled by them).
+MAX_WINDOW_FRACTION = 0.8
+# Smallest half window per px of measured edge width (edge_blur_px).
+MIN_WINDOW_PER_BLUR = 1.5
+# The sector detector's corners are kept only when their fit residual times this is below the best window's.
+SB_PENALTY = 1.6
+# A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
+BAD_FIT_PX = 0.3
+
+
+def _radial_fit_residuals(params: np.ndarray, board_xy: np.ndarray, px: np.ndarray, centre: np.ndarray,
+                          scale: float) -> np.ndarray:
+    """Residuals (2N,) px of pixels against a homography of the board followed by radial distortion k1, k2 about
+    `centre` (radius in units of `scale` px); params = 8 homography entries (h33 = 1), k1, k2."""
+    H = np.append(params[:8], 1.0).reshape(3, 3)
+    q = np.column_stack([board_xy, np.ones(len(board_xy))]) @ H.T
+    q = q[:, :2] / q[:, 2:3]
+    d = (q - centre) / scale
+    r2 = (d**2).sum(axis=1, keepdims=True)
+    pred = centre + (q - centre) * (1 + params[8] * r2 + params[9] * r2**2)
+    return (px - pred).ravel()
+
+
+def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
+    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about the best planar-board model: a
+    homography of the board points (N, 2, metres or squares) followed by radial distortion k1, k2 about the image
+    centre (`image_size` (w, h); default: the corners' centre), fitted by least squares; inf for < 8 corners."""
+    from scipy.optimize import least_squares
+
+    n = len(corners)
+    if n < 8:
+        return float("inf")
+    px = np.asarray(corners, np.float64).reshape(-1, 2)
+    xy = np.asarray(board_xy, np.float64).reshape(-1, 2)
+    # Board coordinates scaled to about unit size keep the homography's entries comparable.
+    xy = (xy - xy.mean(axis=0)) / max(float(xy.std()), 1e-12)
+    H, _ = cv2.findHomography(xy, px, 0)
+    if H is None or abs(H[2, 2]) < 1e-12:
+        return float("inf")
+    H = H / H[2, 2]
+    if image_size is None:
+        centre = px.mean(axis=0)
+        scale = float(np.linalg.norm(px.max(axis=0) - px.min(axis=0))) / 2
+    else:
+        centre = (np.asarray(image_size, np.float64) - 1) / 2
+        scale = float(np.linalg.norm(image_size)) / 2
+    x0 = np.concatenate([H.ravel()[:8], [0.0, 0.0]])
+    sol = least_squares(_radial_fit_residuals, x0, args=(xy, px, centre, scale), method="lm", x_scale="jac")
+    dof = 2 * n - 10
+    return float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
+
+
+def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
+    """Index pairs (M, 2), i < j, of corners that are grid neighbours on the board (one square apart)."""
+    xy = np.asarray(board_xy, np.float64)
+    d_board = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    step = np.min(d_board[d_board > 0])
+    return np.argwhere(np.triu(np.abs(d_board - step) < 1e-6 * step, 1))
+
+
+def smallest_spacing(corners: np.ndarray, board_xy: np.ndarray) -> float:
+    """Smallest pixel distance (px) between corners that are grid neighbours on the board."""
+    ij = _neighbour_pairs(board_xy)
+    c = np.asarray(corners, np.float64)
+    return float(np.linalg.norm(c[ij[:, 0]] - c[ij[:, 1]], axis=1).min())
+
+
+def edge_blur_px(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, max_edges: int = 200) -> float:
+    """Median edge width (px) of a view as a Gaussian sigma: across the square edge between neighbouring corners,
+    contrast / (sqrt(2 pi) max gradient) of the grey profile at the edge's middle (a sharp edge reads ~0.5)."""
+    ij = _neighbour_pairs(board_xy)[:max_edges]
+    c = np.asarray(corners, np.float64)
+    a, b = c[ij[:, 0]], c[ij[:, 1]]
+    length = np.linalg.norm(b - a, axis=1)
+    mid = 0.5 * (a + b)
+    normal = np.column_stack([-(b - a)[:, 1], (b - a)[:, 0]]) / length[:, None]
+    half = np.maximum(2.0, 0.35 * length)  # the profile stays inside the two squares the edge separates
+    t = np.linspace(-1.0, 1.0, 41)
+    pts = mid[:, None, :] + (half[:, None] * t[None, :])[..., None] * normal[:, None, :]
+    prof = cv2.remap(grey.astype(np.float32), pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    step_px = half * (t[1] - t[0])
+    contrast = np.abs(prof[:, -6:].mean(axis=1) - prof[:, :6].mean(axis=1))
+    grad = np.abs(np.diff(prof, axis=1)).max(axis=1) / step_px
+    ok = (contrast > 10) & (grad > 0)
+    if not ok.any():
+        return float("nan")
+    return float(np.median(contrast[ok] / (np.sqrt(2 * np.pi) * grad[ok])))
+
+
+def subpix(grey: np.ndarray, corners: np.ndarray, half: int) -> np.ndarray:
+    """cv2.cornerSubPix with a (2 half + 1)^2 window on (N, 2) corners; (N, 2) float32."""
+    c = np.ascontiguousarray(corners, np.float32).reshape(-1, 1, 2).copy()
+    return cv2.cornerSubPix(grey, c, (half, half), (-1, -1), _CRITERIA).reshape(-1, 2)
+
+
+def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarray,
+                      others: dict[str, np.ndarray] | None = None) -> tuple[np.ndarray, dict]:
+    """The best-fitting refinement of one view's corners: (N, 2) float32 and a record of the choice.
+
+    `initial` (N, 2) are the detector's corners, `board_xy` (N, 2) their board coordinates, `others` further
+    candidates with the same corner order ('sb': the sector detector's, 'charuco': the ChArUco detector's).
+    The record: method, half_window_px (None when not cornerSubPix), fit_rms_px, square_px (smallest spacing),
+    edge_blur_px (the measured edge width, for the report), and every candidate's fit residual.
+    """
+    spacing = smallest_spacing(initial, board_xy)
+    blur = edge_blur_px(grey, initial, board_xy)
+    limit = max(2, int(MAX_WINDOW_FRACTION * spacing))
+    # A window narrower than the blurred edge barely moves the corners from where they started, so its fit only
+    # repeats the starting corners' (the sector detector's, too smooth to judge by their fit).
+    low = MIN_WINDOW_PER_BLUR * blur if np.isfinite(blur) else 0.0
+    sizes = [w for w in HALF_WINDOWS if low <= w <= limit] or [max(w for w in HALF_WINDOWS if w <= limit)]
+    cands: dict[str, np.ndarray] = {f"w{w}": subpix(grey, initial, w) for w in sizes}
+    size = (grey.shape[1], grey.shape[0])
+    fits = {k: board_fit_rms(c, board_xy, size) for k, c in cands.items()}
+    for k, c in (others or {}).items():
+        fits[k] = board_fit_rms(c, board_xy, size)
+        cands[k] = np.asarray(c, np.float32).reshape(-1, 2)
+    windows = [k for k in fits if k.startswith("w")]
+    best = min(windows, key=fits.__getitem__)
+    if "charuco" in fits and fits["charuco"] <= fits[best]:
+        best = "charuco"
+    if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best]:
+        best = "sb"
+    info = {
+        "method": "cornerSubPix" if best.startswith("w") else {"sb": "findChessboardCornersSB",
+                                                                 "charuco": "CharucoDetector"}[best],
+        "half_window_px": int(best[1:]) if best.startswith("w") else None,
+        "fit_rms_px": round(fits[best], 4),
+        "square_px": round(spacing, 2),
+        "edge_blur_px": round(blur, 2),
+        "candidates_fit_rms_px": {k: round(v, 4) for k, v in fits.items()},
+    }
+    return cands[best], info
