@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vslam.config import Config, check_config, dump_config
+from vslam.config import Config
 from vslam.datasets.base import DamagedFrame, Sequence
 from vslam.errors import VslamError
 from vslam.filter import EkfSlam, FrameUpdate, StereoObservations
@@ -24,11 +24,12 @@ from vslam.filter.consistency import nees, share_inside
 from vslam.geometry.se3 import se3_inverse
 from vslam.mapping.local_mapping import LocalMapping
 from vslam.outputs import (
-    RunRecord, StreamedFile, atomic_output, prepare_output_dir, timing_summary, write_json_atomic, write_metrics,
+    RunRecord, StreamedFile, timing_summary, write_json_atomic, write_metrics,
 )
-from vslam.pipeline import Interrupted, RunSummary, StopRequest, coasted_frame, prefetched, too_many_skipped, \
-    _summary_json
-from vslam.tracking.tracker import Tracker, TrackedFrame
+from vslam.pipeline import (
+    Interrupted, RunSummary, StopRequest, _summary_json, coasted_frame, prefetched, start_run, too_many_skipped,
+)
+from vslam.tracking.tracker import TrackedFrame
 
 __all__ = ["run_ekf_pipeline", "frame_observations", "CovarianceLog"]
 
@@ -92,15 +93,7 @@ def run_ekf_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = No
     timing, config, summary, metrics with the report (ground truth), pose_covariance.txt and filter.csv. Damaged
     frames are skipped (the filter predicts through them); `stop` ends the run early (Interrupted raised after the
     outputs are written)."""
-    cfg = cfg or Config()
-    check_config(cfg)
-    out = prepare_output_dir(Path(out_dir), overwrite)
-    with atomic_output(out / "config.yaml") as tmp:
-        dump_config(cfg, tmp)
-    n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
-    times = seq.timestamps()
-    tracker = Tracker(seq.camera, cfg.frontend)
-    mapping = LocalMapping(seq.camera, cfg.frontend)
+    cfg, out, n, times, tracker, mapping = start_run(seq, out_dir, cfg, overwrite)
     ekf: EkfSlam | None = None
     record = RunRecord(out, n, cfg.run.progress)
     covs = CovarianceLog(out)

@@ -166,6 +166,19 @@ def too_many_skipped(n_skipped: int, n_frames: int, share: float) -> bool:
     return n_skipped > share * n_frames
 
 
+def start_run(seq: Sequence, out_dir: str | Path, cfg: Config | None, overwrite: bool
+              ) -> tuple[Config, Path, int, np.ndarray, Tracker, LocalMapping]:
+    """What every estimator's run starts with: the checked config (written to config.yaml), the prepared output
+    folder, the number of frames to run, their timestamps (s), and the front-end's tracker and local mapping."""
+    cfg = cfg or Config()
+    check_config(cfg)
+    out = prepare_output_dir(Path(out_dir), overwrite)
+    with atomic_output(out / "config.yaml") as tmp:
+        dump_config(cfg, tmp)
+    n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
+    return cfg, out, n, seq.timestamps(), Tracker(seq.camera, cfg.frontend), LocalMapping(seq.camera, cfg.frontend)
+
+
 def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, stop: StopRequest | None = None,
                  overwrite: bool = True, recorder=None) -> RunSummary:
     """Run tracking and local mapping over `seq` with loop closure on its keyframes (unless run.loop_closure is
@@ -173,15 +186,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     dense mesh with run.dense). Damaged frames are skipped (see the module docstring); `stop` ends the run early on
     a signal (Interrupted raised after the outputs are written); an output folder holding an earlier run's results
     is refused unless `overwrite`; `recorder` (a `vslam.viz.rerun_log.RerunRecorder`, or None) logs every frame."""
-    cfg = cfg or Config()
-    check_config(cfg)
-    out = prepare_output_dir(Path(out_dir), overwrite)
-    with atomic_output(out / "config.yaml") as tmp:
-        dump_config(cfg, tmp)
-    n = len(seq) if cfg.run.max_frames <= 0 else min(len(seq), cfg.run.max_frames)
-    times = seq.timestamps()
-    tracker = Tracker(seq.camera, cfg.frontend)
-    mapping = LocalMapping(seq.camera, cfg.frontend)
+    cfg, out, n, times, tracker, mapping = start_run(seq, out_dir, cfg, overwrite)
     closing = make_loop_closing(cfg, seq.camera)
     kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     record = RunRecord(out, n, cfg.run.progress)
