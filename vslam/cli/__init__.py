@@ -17,6 +17,8 @@ COMMANDS = {
     "eval": "evaluate",
     "optimize": "optimize",
     "calibrate": "calibrate",
+    "batch": "batch",
+    "leaderboard": "leaderboard",
 }
 
 

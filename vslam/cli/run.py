@@ -53,36 +53,66 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return p
 
 
+def run_overrides(max_frames: int | None = None, no_loop: bool = False, no_progress: bool = False,
+                  seed: int | None = None, strict: bool = False, max_skipped: float | None = None) -> dict:
+    """The config overrides (nested dict) of `vslam run`'s options; VslamError for an out-of-range value."""
+    overrides: dict = {"run": {}, "frontend": {}}
+    if max_frames is not None:
+        require(max_frames >= 1, f"--max-frames {max_frames}: give a positive number of frames")
+        overrides["run"]["max_frames"] = max_frames
+    if no_loop:
+        overrides["run"]["loop_closure"] = False
+    if no_progress:
+        overrides["run"]["progress"] = False
+    if seed is not None:
+        overrides["frontend"]["seed"] = seed
+    if strict:
+        overrides["run"]["strict"] = True
+    if max_skipped is not None:
+        require(0 <= max_skipped <= 1, f"--max-skipped {max_skipped}: give a share between 0 and 1")
+        overrides["run"]["max_skipped_share"] = max_skipped
+    return overrides
+
+
+def run_sequence(sequence: str, output: str, config: str | None = None, overrides: list[dict] | None = None,
+                 fmt: str | None = None, gt: str | None = None, overwrite: bool = False, stop=None):
+    """What `vslam run` does: the config (defaults, the YAML file `config`, then each nested dict of `overrides`
+    in turn), the sequence, then the pipeline into `output`. Every input is checked
+    before the first frame. `stop` (a pipeline.StopRequest or any object with `requested` and `signum`) ends the
+    run at the next frame (outputs written, Interrupted raised). Returns (the Config used, the RunSummary)."""
+    from vslam.config import load_config
+    from vslam.datasets import open_sequence
+    from vslam.pipeline import run_pipeline
+
+    merged: dict = {}
+    for o in overrides or []:
+        _merge(merged, o)
+    cfg = load_config(config, merged)
+    seq = open_sequence(sequence, fmt=fmt, gt=gt)
+    return cfg, run_pipeline(seq, output, cfg, stop=stop, overwrite=overwrite)
+
+
+def _merge(into: dict, more: dict) -> None:
+    """Merge nested dict `more` into `into` (later values win, sub-dicts merged)."""
+    for k, v in more.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
+
+
 def main(args: argparse.Namespace) -> int:
     """Run the pipeline and print where the results are."""
     # Before numpy loads. The front-end's linear algebra is many small products: BLAS worker threads only spin
     # (measured: about twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time).
     single_threaded_blas()
-    from vslam.config import load_config
-    from vslam.datasets import open_sequence
-    from vslam.pipeline import StopRequest, run_pipeline
+    from vslam.pipeline import StopRequest
 
-    overrides: dict = {"run": {}, "frontend": {}}
-    if args.max_frames is not None:
-        require(args.max_frames >= 1, f"--max-frames {args.max_frames}: give a positive number of frames")
-        overrides["run"]["max_frames"] = args.max_frames
-    if args.no_loop:
-        overrides["run"]["loop_closure"] = False
-    if args.no_progress:
-        overrides["run"]["progress"] = False
-    if args.seed is not None:
-        overrides["frontend"]["seed"] = args.seed
-    if args.strict:
-        overrides["run"]["strict"] = True
-    if args.max_skipped is not None:
-        require(0 <= args.max_skipped <= 1, f"--max-skipped {args.max_skipped}: give a share between 0 and 1")
-        overrides["run"]["max_skipped_share"] = args.max_skipped
+    overrides = run_overrides(args.max_frames, args.no_loop, args.no_progress, args.seed, args.strict,
+                              args.max_skipped)
     with StopRequest() as stop:
-        # Every input is checked before the first frame: config, sequence (calibration, timestamps, ground truth,
-        # image size), output folder.
-        cfg = load_config(args.config, overrides)
-        seq = open_sequence(args.sequence, fmt=args.format, gt=args.gt)
-        s = run_pipeline(seq, args.output, cfg, stop=stop, overwrite=args.overwrite)
+        cfg, s = run_sequence(args.sequence, args.output, args.config, [overrides], args.format, args.gt,
+                         args.overwrite, stop)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
     if cfg.run.loop_closure:
