@@ -77,7 +77,8 @@ def start_client(workers: int | None, scheduler: str | None):
     n = local_workers(workers)
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if _main_thread() else None
     try:
-        with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.worker.daemon": False}):
+        with dask.config.set({"distributed.scheduler.allowed-failures": 0, "distributed.worker.daemon": False,
+                              "distributed.scheduler.worker-saturation": 1.0}):
             cluster = distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                                                dashboard_address=None, memory_limit=0, silence_logs=50)
     finally:
@@ -138,7 +139,7 @@ def run_batch(plan: Plan, out: str | Path, workers: int | None = None, scheduler
     out.mkdir(parents=True, exist_ok=True)
     state = state_dir(out)
     state.mkdir(exist_ok=True)
-    for f in [state / STOP_FILE, *state.glob("timeout-*.txt")]:
+    for f in [state / STOP_FILE, *state.glob("timeout-*.txt"), *state.glob("row-*.json")]:
         f.unlink(missing_ok=True)
     jobs = plan.jobs
     rows: dict[str, dict] = {}
@@ -166,14 +167,15 @@ def run_batch(plan: Plan, out: str | Path, workers: int | None = None, scheduler
     try:
         token = f"{os.getpid()}-{time.time_ns()}"
         for j in todo:
-            f = client.submit(job_fn, j, str(out), single_core, resume or overwrite, key=f"vslam-{token}-{j.key}",
-                              pure=False, retries=0)
+            f = client.submit(job_fn, j, str(out), single_core, resume or overwrite, token,
+                              key=f"vslam-{token}-{j.key}", pure=False, retries=0)
             by_key[f.key] = j
             futures.append(f)
         try:
             for f in distributed.as_completed(futures):
                 j = by_key[f.key]
                 rows[j.key] = _row_of(f, j, out)
+                f.release()  # the result no longer lives on a worker (a dead worker's results are recomputed)
                 write_jobs_file(out, plan, rows)
                 if bar is not None:
                     bar.update(1)

@@ -17,6 +17,7 @@ from vslam.batch.plan import Job
 
 STOP_FILE = "stop"  # in OUT/.batch/: its existence asks every running job to stop at its next frame
 TIMEOUT_MARK = "timeout-{}.txt"  # in OUT/.batch/: written by the watchdog before it ends a hung worker
+ROW_FILE = "row-{}.json"  # in OUT/.batch/: a finished job's status row and the batch it belongs to
 
 
 def state_dir(out: str | Path) -> Path:
@@ -27,6 +28,23 @@ def state_dir(out: str | Path) -> Path:
 def mark_name(job: Job) -> str:
     """The watchdog's mark file name of `job` (its key with '/' replaced)."""
     return TIMEOUT_MARK.format(job.key.replace("/", "__"))
+
+
+def row_path(out: str | Path, job: Job) -> Path:
+    """Where a finished job leaves its status row (OUT/.batch/row-<config>__<sequence>.json)."""
+    return state_dir(out) / ROW_FILE.format(job.key.replace("/", "__"))
+
+
+def _row_of_batch(out: Path, job: Job, batch_id: str) -> dict | None:
+    """The row this job already left in batch `batch_id` (Dask re-runs a task whose result was held by a worker
+    that died: the job is not run twice), or None."""
+    import json
+
+    try:
+        d = json.loads(row_path(out, job).read_text())
+    except (OSError, ValueError):
+        return None
+    return d.get("row") if isinstance(d, dict) and d.get("batch") == batch_id else None
 
 
 def grace_seconds(timeout_s: float) -> float:
@@ -85,15 +103,20 @@ def job_overrides(job: Job, single_core: bool) -> list[dict]:
     return [job.config.overrides, extra]
 
 
-def run_job(job: Job, out_root: str, single_core: bool = True, overwrite: bool = False) -> dict:
+def run_job(job: Job, out_root: str, single_core: bool = True, overwrite: bool = False, batch_id: str = "") -> dict:
     """Run one job into OUT/<config>/<sequence>/ and return its status row (key, config, sequence, status, message,
-    seconds); never raises for what the run does (a dead worker is the engine's to report)."""
+    seconds), also left in OUT/.batch/ for batch `batch_id` (a second call of the same batch returns it without
+    running again); never raises for what the run does (a dead worker is the engine's to report)."""
     from vslam.blas_threads import single_threaded_blas
 
     single_threaded_blas()  # only effective in a worker that has not loaded numpy yet (LocalCluster sets it anyway)
     from vslam.cli.run import run_sequence
 
     out = Path(out_root)
+    if batch_id:
+        done = _row_of_batch(out, job, batch_id)
+        if done is not None:
+            return done
     t0 = time.perf_counter()
     deadline = None if job.timeout_s is None else t0 + job.timeout_s
     stop = JobStop(state_dir(out) / STOP_FILE, deadline)
@@ -116,4 +139,8 @@ def run_job(job: Job, out_root: str, single_core: bool = True, overwrite: bool =
         if dog is not None:
             dog.cancel()
     row["seconds"] = round(time.perf_counter() - t0, 3)
+    if batch_id:
+        from vslam.outputs import write_json_atomic
+
+        write_json_atomic(row_path(out, job), {"batch": batch_id, "row": row})
     return row
