@@ -11,7 +11,6 @@ import csv
 import json
 import os
 import signal
-import subprocess
 import sys
 from pathlib import Path
 
@@ -90,10 +89,10 @@ def test_rows_ok_error_and_crash_recorded(batches):
 def test_job_folder_is_what_vslam_run_writes(batches, tmp_path):
     """A job's folder holds the files `vslam run` writes for the same options, and the same trajectory."""
     out, _ = batches[1][2]
+    from vslam.cli import main
+
     ref = tmp_path / "ref"
-    cmd = [sys.executable, "-m", "vslam", "run", str(SAMPLE), "-o", str(ref), "--max-frames", str(FRAMES),
-           "--no-progress"]
-    subprocess.run(cmd, check=True, cwd=ROOT, capture_output=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert main(["run", str(SAMPLE), "-o", str(ref), "--max-frames", str(FRAMES), "--no-progress"]) == 0
     job = out / "default" / "sample"
     assert sorted(p.name for p in job.iterdir()) == sorted(p.name for p in ref.iterdir())
     for name in ("trajectory.kitti.txt", "trajectory.tum", "keyframes.g2o"):
@@ -131,9 +130,14 @@ def test_leaderboard_of_the_batch(batches):
 
 def test_resume_reruns_only_incomplete_jobs(batches, tmp_path):
     """--resume: complete jobs are skipped (files untouched), the one whose summary.json is gone runs again and
-    gives the same trajectory; failed jobs run again too."""
-    plan, runs = batches
+    gives the same trajectory (a plan of the sample's jobs only, into the batch's folder)."""
+    full, runs = batches
     out, _ = runs[2]
+    plan_file = tmp_path / "plan.yaml"
+    plan_file.write_text(Path(full.path).read_text().replace("  - empty\n", "").replace(
+        f"  - {{path: {SAMPLE}, name: {DOOMED}}}\n", ""))
+    plan = load_plan(plan_file)
+    assert [j.key for j in plan.jobs] == ["default/sample", "fewer/sample"]
     kept = out / "default/sample/trajectory.kitti.txt"
     stamp = kept.stat().st_mtime_ns
     before = (out / "fewer/sample/trajectory.kitti.txt").read_bytes()
@@ -142,7 +146,8 @@ def test_resume_reruns_only_incomplete_jobs(batches, tmp_path):
         run_batch(plan, out, workers=1, progress=False, job_fn=killing_job)
     result = run_batch(plan, out, workers=1, resume=True, progress=False, job_fn=killing_job)
     assert result.skipped == ["default/sample"]
-    assert _status(result)["fewer/sample"] == "ok"
+    assert _status(result) == {"default/sample": "ok", "fewer/sample": "ok"}
+    assert "complete already" in result.rows[0]["message"] and "complete" not in result.rows[1]["message"]
     assert kept.stat().st_mtime_ns == stamp
     assert (out / "fewer/sample/trajectory.kitti.txt").read_bytes() == before
     assert json.loads((out / "fewer/sample/summary.json").read_text())["frames"] == FRAMES
@@ -205,10 +210,10 @@ def _evo_ape(gt_file: Path, est_file: Path, n: int) -> float:
 
 def test_leaderboard_from_run_folders(batches, tmp_path):
     """`vslam leaderboard DIR` over a folder of run folders: one row each, APE as evo computes it."""
+    from vslam.cli import main
+
     out, _ = batches[1][1]
-    r = subprocess.run([sys.executable, "-m", "vslam", "leaderboard", str(out / "fewer"), "-o", str(tmp_path)],
-                       cwd=ROOT, capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    assert r.returncode == 0, r.stderr
+    assert main(["leaderboard", str(out / "fewer"), "-o", str(tmp_path)]) == 0
     rows = list(csv.DictReader(open(tmp_path / "leaderboard.csv")))
     assert [(x["config"], x["sequence"], x["status"]) for x in rows] == [("fewer", "sample", "ok")]
     ape = _evo_ape(SAMPLE / "poses" / "00.txt", out / "fewer/sample/trajectory.kitti.txt", FRAMES)

@@ -187,9 +187,9 @@ def run_batch(plan: Plan, out: str | Path, workers: int | None = None, scheduler
     finally:
         if bar is not None:
             bar.close()
-        client.close()
+        client.close(timeout=30)
         if cluster is not None:
-            cluster.close()
+            cluster.close(timeout=30)
     result = BatchResult([rows[j.key] for j in jobs if j.key in rows], skipped, interrupted,
                          time.perf_counter() - t0)
     if interrupted:
