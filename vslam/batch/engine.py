@@ -115,7 +115,7 @@ def write_jobs_file(out: Path, plan: Plan, rows: dict[str, dict]) -> Path:
         r = rows.get(j.key) or {"key": j.key, "config": j.config.name, "sequence": j.sequence.name,
                                 "status": "pending", "message": ""}
         listed.append(dict(r, peers=dict(j.sequence.peers), sequence_path=j.sequence.path, gt=j.sequence.gt,
-                           format=j.sequence.format, max_frames=j.config.overrides.get("run", {}).get("max_frames")))
+                           format=j.sequence.format, max_frames=j.config.max_frames))
     return write_json_atomic(out / JOBS_FILE, {"plan": str(Path(plan.path).resolve()), "jobs": listed})
 
 

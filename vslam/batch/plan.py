@@ -21,6 +21,7 @@ configuration per combination, named `<name>-<setting>=<value>` (the last part o
 
 from __future__ import annotations
 
+import dataclasses
 import glob
 import itertools
 import re
@@ -54,6 +55,7 @@ class ConfigSpec:
     name: str
     config: str | None = None
     overrides: dict = field(default_factory=dict, hash=False)
+    max_frames: int = 0  # run.max_frames of the loaded configuration (0: all); the peers' rows use the same frames
 
 
 @dataclass(frozen=True)
@@ -244,9 +246,10 @@ def load_plan(path: str | Path) -> Plan:
     base = p.resolve().parent
     plan = Plan(p, _sequences(seqs, base, p), _configs(cfgs, common, base, p),
                 None if timeout is None else float(timeout))
-    for c in plan.configs:
+    for i, c in enumerate(plan.configs):
         try:
-            load_config(c.config, c.overrides)  # a bad setting fails the plan now, not every job
+            cfg = load_config(c.config, c.overrides)  # a bad setting fails the plan now, not every job
         except VslamError as exc:
             raise VslamError(f"{p}: configuration '{c.name}': {exc}") from None
+        plan.configs[i] = dataclasses.replace(c, max_frames=int(cfg.run.max_frames))
     return plan
