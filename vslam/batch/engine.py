@@ -219,28 +219,31 @@ def _row_of(f, job: Job, out: Path) -> dict:
 
 
 def _stop_running(client, futures, by_key: dict, rows: dict, out: Path, plan: Plan, bar) -> None:
-    """After Ctrl-C: the stop file asks running jobs to stop at their next frame; queued ones are cancelled; the
-    running ones are awaited (up to STOP_WAIT_S, a second Ctrl-C stops waiting) and their rows kept."""
+    """After Ctrl-C: the stop file asks running jobs to stop at their next frame (a job that starts after it does
+    not run); the jobs no worker holds are cancelled; the rest are awaited (up to STOP_WAIT_S, a second Ctrl-C
+    stops waiting) and the rows of those that ran are kept."""
     distributed = import_distributed()
     (state_dir(out) / STOP_FILE).touch()
     pending = [f for f in futures if not f.done()]
-    processing = set()
+    held: set = set()
     try:
         for keys in client.processing().values():
-            processing.update(keys)
+            held.update(keys)
     except Exception:  # noqa: BLE001 - the scheduler may be going down: cancel everything
         pass
-    queued = [f for f in pending if f.key not in processing]
-    client.cancel(queued)
-    running = [f for f in pending if f.key in processing]
-    msg = f"vslam batch: stopping: {len(running)} running job(s) finish their current frame, {len(queued)} cancelled"
+    client.cancel([f for f in pending if f.key not in held])
+    waiting = [f for f in pending if f.key in held]
+    msg = f"vslam batch: stopping: running jobs finish their current frame and write their outputs, " \
+          f"{len(pending) - len(waiting)} queued job(s) cancelled"
     (bar.write if bar is not None else print)(msg, file=sys.stderr)
     try:
-        done, _ = distributed.wait(running, timeout=STOP_WAIT_S)
+        done, _ = distributed.wait(waiting, timeout=STOP_WAIT_S)
     except (KeyboardInterrupt, distributed.TimeoutError, TimeoutError):
-        done = [f for f in running if f.done()]
+        done = [f for f in waiting if f.done()]
     for f in done:
         j = by_key[f.key]
         if f.status != "cancelled":
-            rows[j.key] = _row_of(f, j, out)
+            row = _row_of(f, j, out)
+            if row["status"] != "cancelled":
+                rows[j.key] = row
     write_jobs_file(out, plan, rows)

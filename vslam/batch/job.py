@@ -117,6 +117,9 @@ def run_job(job: Job, out_root: str, single_core: bool = True, overwrite: bool =
         done = _row_of_batch(out, job, batch_id)
         if done is not None:
             return done
+    if (state_dir(out) / STOP_FILE).exists():  # the batch was stopped before this job started: not run
+        return {"key": job.key, "config": job.config.name, "sequence": job.sequence.name, "status": "cancelled",
+                "message": "not run: the batch was stopped before it started"}
     t0 = time.perf_counter()
     deadline = None if job.timeout_s is None else t0 + job.timeout_s
     stop = JobStop(state_dir(out) / STOP_FILE, deadline)
