@@ -239,3 +239,26 @@ def test_peer_rows_match_the_reference_numbers(tmp_path):
     assert rows["ORB-SLAM3"]["ape_se3_m"] == pytest.approx(0.897, abs=6e-4)
     assert rows["ORB-SLAM3"]["ape_sim3_m"] == pytest.approx(0.067, abs=6e-4)
     assert rows["LIBVISO2"]["frames"] == 51 and (tmp_path / "peers/LIBVISO2/S2/report.html").is_file()
+
+
+def test_watchdog_ends_a_hung_worker_and_marks_the_timeout(tmp_path):
+    """A run stuck inside a frame past its time-out and grace: the watchdog writes the job's time-out mark and
+    ends the process (here a stand-in for a worker), which the engine then reports as the job's time-out."""
+    import subprocess
+
+    from vslam.batch.engine import _lost_worker_row
+    from vslam.batch.job import state_dir
+
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(f"sequences: [{SAMPLE}]\nconfigs: {{default: {{}}}}\ntimeout: 1\n")
+    state_dir(tmp_path / "out").mkdir(parents=True)
+    code = ("import time, sys; from vslam.batch.plan import load_plan; from vslam.batch.job import _watchdog; "
+            f"job = load_plan({str(plan)!r}).jobs[0]; _watchdog(job, __import__('pathlib').Path({str(tmp_path / 'out')!r}), "
+            "time.perf_counter() + 0.2); time.sleep(30); sys.exit(0)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=25)
+    assert r.returncode == 70
+    job = load_plan(plan).jobs[0]
+    row = _lost_worker_row(job, tmp_path / "out", RuntimeError("worker died"))
+    assert row["status"] == "timeout" and "grace" in row["message"]
+    (state_dir(tmp_path / "out") / "timeout-default__sample.txt").unlink()
+    assert _lost_worker_row(job, tmp_path / "out", RuntimeError("worker died"))["status"] == "crashed"
