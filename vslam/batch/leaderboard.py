@@ -106,11 +106,15 @@ def rows_from_dir(d: Path) -> list[dict]:
             summary = _read_json(s) or {}
             status = "interrupted" if summary.get("interrupted") else ("error" if summary.get("stopped") else "ok")
             rows.append(_row(config, sequence, "vslam", f, status, summary.get("stopped") or ""))
+    order = {s: i for i, s in enumerate(dict.fromkeys(r["sequence"] for r in rows))}
+    peer_rows = []
     for p in sorted(peers_root.glob(f"*/*/{PEER_FILE}")) if peers_root.is_dir() else []:
         info = _read_json(p) or {}
-        rows.append(_row(info.get("peer", p.parent.parent.name), info.get("sequence", p.parent.name), "peer",
-                         p.parent, info.get("status", "ok"), info.get("message", "")))
-    return rows
+        peer_rows.append(_row(info.get("peer", p.parent.parent.name), info.get("sequence", p.parent.name), "peer",
+                              p.parent, info.get("status", "ok"), info.get("message", "")))
+    # Peers after the runs, each peer's sequences in the runs' order.
+    peer_rows.sort(key=lambda r: (r["config"], order.get(r["sequence"], len(order)), r["sequence"]))
+    return rows + peer_rows
 
 
 def collect_rows(dirs: list[Path]) -> list[dict]:
