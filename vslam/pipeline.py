@@ -13,7 +13,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +32,7 @@ from vslam.outputs import (
     timing_summary, write_json_atomic, write_metrics,
 )
 from vslam.trajectory.core import Trajectory
-from vslam.tracking.tracker import MotionUpdate, Tracker
+from vslam.tracking.tracker import MotionUpdate, PendingFeatures, Tracker
 
 __all__ = ["RunSummary", "run_pipeline", "make_loop_closing", "keyframe_graph", "ape_rmse", "TIMED_STAGES",
            "StopRequest", "Interrupted"]
@@ -102,6 +102,9 @@ class RunSummary:
     loops: list[dict] = field(default_factory=list)  # per loop edge: keyframes, frames, inliers, score, weight
     disparity_offset: dict = field(default_factory=dict)  # local mapping's disparity-offset state and windows
     memory: dict = field(default_factory=dict)  # MB held per structure at the end, and bytes per keyframe
+    sequence: dict = field(default_factory=dict)  # path, format, camera: what `vslam mesh` re-opens
+    keyframe_frames: list[int] = field(default_factory=list)  # frame index of each keyframe, in keyframe id order
+    filter: dict = field(default_factory=dict)  # --estimator ekf: the filter's settings, landmarks, NEES / NIS
 
 
 def keyframe_graph(log: KeyframeLog):
@@ -125,26 +128,29 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
                        lp.max_iterations, lp.accept_weight, lp.events, lp.background, lp.correct_map)
 
 
-def prefetched(seq: Sequence, n: int) -> Iterator[tuple[int, StereoFrame | DamagedFrame, tuple[float, float]]]:
-    """Frames 0..n-1 of `seq` with (perf_counter at the frame's start, ms waited for it): the next stereo pair is
-    read and decoded in a loader thread while this one is processed (image decoding releases the GIL). A frame whose
-    images are damaged comes as the loader's DamagedFrame instead of a StereoFrame."""
-    def load(i: int) -> StereoFrame | DamagedFrame:
+def prefetched(seq: Sequence, n: int, extract_ahead: Callable[[np.ndarray, np.ndarray], PendingFeatures]
+               ) -> Iterator[tuple[int, StereoFrame | DamagedFrame, PendingFeatures | None, tuple[float, float]]]:
+    """Frames 0..n-1 of `seq` with their features' extraction and (perf_counter at the frame's start, ms waited for
+    it): the next stereo pair is read and decoded in a loader thread while this one is processed (image decoding
+    releases the GIL), and the loader starts its feature extraction (`extract_ahead`) as soon as it is decoded. A
+    frame whose images are damaged comes as the loader's DamagedFrame instead of a StereoFrame, with no features."""
+    def load(i: int) -> tuple[StereoFrame | DamagedFrame, PendingFeatures | None]:
         try:
-            return seq[i]
+            frame = seq[i]
         except DamagedFrame as exc:
-            return exc
+            return exc, None
+        return frame, extract_ahead(frame.left, frame.right)
 
     loader = ThreadPoolExecutor(max_workers=1)
+    next_frame = loader.submit(load, 0) if n else None
     try:
-        next_frame = loader.submit(load, 0) if n else None
         for i in range(n):
             t0 = time.perf_counter()
-            frame = next_frame.result()
+            frame, pending = next_frame.result()
             next_frame = loader.submit(load, i + 1) if i + 1 < n else None
-            yield i, frame, (t0, (time.perf_counter() - t0) * 1e3)
+            yield i, frame, pending, (t0, (time.perf_counter() - t0) * 1e3)
     finally:
-        loader.shutdown(wait=True, cancel_futures=True)
+        loader.shutdown(wait=True, cancel_futures=True)  # the tracker's close() drops extractions not started
 
 
 def coasted_frame(index: int, tracker: Tracker) -> FrameResult:
@@ -161,11 +167,12 @@ def too_many_skipped(n_skipped: int, n_frames: int, share: float) -> bool:
 
 
 def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, stop: StopRequest | None = None,
-                 overwrite: bool = True) -> RunSummary:
+                 overwrite: bool = True, recorder=None) -> RunSummary:
     """Run tracking and local mapping over `seq` with loop closure on its keyframes (unless run.loop_closure is
-    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config and metrics. Damaged frames are
-    skipped (see the module docstring); `stop` ends the run early on a signal (Interrupted raised after the outputs
-    are written); an output folder holding an earlier run's results is refused unless `overwrite`."""
+    off), writing trajectories, keyframe graph, map (PLY, COLMAP), timing, config, metrics and report.html (and the
+    dense mesh with run.dense). Damaged frames are skipped (see the module docstring); `stop` ends the run early on
+    a signal (Interrupted raised after the outputs are written); an output folder holding an earlier run's results
+    is refused unless `overwrite`; `recorder` (a `vslam.viz.rerun_log.RerunRecorder`, or None) logs every frame."""
     cfg = cfg or Config()
     check_config(cfg)
     out = prepare_output_dir(Path(out_dir), overwrite)
@@ -178,13 +185,15 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     closing = make_loop_closing(cfg, seq.camera)
     kmap = KeyframeMap(cfg.loop.map_min_observations) if cfg.run.export_map or cfg.run.export_colmap else None
     record = RunRecord(out, n, cfg.run.progress)
-    frames = prefetched(seq, n)
+    frames = prefetched(seq, n, tracker.extract_ahead)
     unmapped: list[int] = []  # frames skipped before the first keyframe: not in loop closing's frame list
     t_start = time.perf_counter()
     interrupted = False
     stopped: VslamError | None = None
+    if recorder is not None:
+        recorder.start(seq.camera)
     try:
-        for i, frame, started in frames:
+        for i, frame, pending, started in frames:
             if stop is not None and stop.requested:
                 interrupted = True
                 break
@@ -201,6 +210,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
                     pose = res.pose if closing is None else closing.process(res, mapping)
                 record.append(float(times[i]), res, pose, started, len(mapping.log.keyframes), 0.0,
                               0 if closing is None else len(closing.loops))
+                if recorder is not None:
+                    recorder.frame(i, float(times[i]), None, pose)
                 if too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
                     stopped = VslamError(
                         f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
@@ -208,7 +219,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
                         "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
                     break
                 continue
-            tracked = tracker.track(i, frame.left, frame.right, mapping.local_map())
+            tracked = tracker.track(i, frame.left, frame.right, mapping.local_map(), pending)
             res = mapping.process(tracked)
             tracker.follow(res.motion)
             if kmap is not None and res.is_keyframe:
@@ -217,6 +228,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
             loop_ms = closing.stats.keyframe_ms[-1] if closing is not None and res.is_keyframe else 0.0
             record.append(frame.timestamp, res, pose, started, len(mapping.log.keyframes), loop_ms,
                           0 if closing is None else len(closing.loops))
+            if recorder is not None:
+                recorder.frame(i, frame.timestamp, frame.left, pose, tracked, res, mapping, closing)
     except KeyboardInterrupt:
         # Keep what was done: the remaining outputs are written for the frames processed, then re-raised.
         interrupted = True
@@ -231,6 +244,16 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     summary.stopped = None if stopped is None else str(stopped)
     signum = stop.signum if stop is not None and stop.signum is not None else None
     write_json_atomic(summary.paths["summary"], _summary_json(summary, tracker.n_lost, interrupted, signum))
+    if recorder is not None:
+        _finish_recording(recorder, record, mapping, closing, summary, cfg)
+    if cfg.run.dense and not partial and summary.n_keyframes:
+        from vslam.dense.run_mesh import mesh_run
+
+        summary.paths.update(mesh_run(out, seq, cfg.dense, progress=cfg.run.progress))
+    if cfg.run.report and summary.n_frames:
+        from vslam.viz.run_report import write_run_report
+
+        summary.paths["report_html"] = write_run_report(out)
     if stopped is not None:
         raise stopped
     if interrupted:
@@ -286,11 +309,29 @@ def _finish(seq: Sequence, out: Path, cfg: Config, mapping: LocalMapping, closin
         loops=[] if closing is None else closing.loop_report(log),
         disparity_offset=mapping.offset.summary(),
         memory=memory_report(mapping.points, log, closing, kmap),
+        sequence=sequence_info(seq),
+        keyframe_frames=[int(kf.frame_index) for kf in log.keyframes],
     )
     paths["summary"] = out / "summary.json"
     if seq.ground_truth is not None and cfg.run.evaluate and n >= 3:
         summary.metrics, summary.metrics_sim3 = write_metrics(seq.ground_truth, traj, out, paths)
     return summary
+
+
+def _finish_recording(recorder, record: RunRecord, mapping: LocalMapping, closing: LoopClosing | None,
+                      summary: RunSummary, cfg: Config) -> None:
+    """The recording's end: the final corrected trajectory and the loop edges with their final weights."""
+    kf_pos = np.array([(kf.pose if closing is None else closing.keyframe_pose(kf.id, kf.pose))[:3, 3]
+                       for kf in mapping.log.keyframes]).reshape(-1, 3)
+    poses = np.array(record.poses).reshape(-1, 4, 4)
+    recorder.finish(max(len(poses) - 1, 0), poses, kf_pos, summary.loops, cfg.loop.accept_weight)
+    recorder.close()
+
+
+def sequence_info(seq: Sequence) -> dict:
+    """What summary.json records of the input: absolute path, format, rectified camera (pixels, metres)."""
+    return {"path": None if seq.path is None else str(Path(seq.path).resolve()), "format": seq.format,
+            "camera": seq.camera.to_dict()}
 
 
 def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool, signum: int | None = None) -> dict:
@@ -312,6 +353,8 @@ def _summary_json(summary: RunSummary, n_lost: int, interrupted: bool, signum: i
         "loops": summary.loops,
         "disparity_offset": summary.disparity_offset,
         "memory": summary.memory,
+        "sequence": summary.sequence,
+        "keyframe_frames": summary.keyframe_frames,
     }
     for key, m in (("ape_se3_rmse_m", summary.metrics), ("ape_sim3_rmse_m", summary.metrics_sim3)):
         if m is not None:

@@ -22,8 +22,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "poses, odometry edges with information from the refinement Hessian x loop.odometry_information_scale, "
         "loop edges), map.ply (map points in the world frame), colmap/ (COLMAP model of the keyframes), "
         "timing.json (median/mean ms per frame and per stage), config.yaml (the full configuration used), "
-        "summary.json (frames, keyframes, frames reported lost, frames skipped, loops), and, when ground truth "
-        "exists, metrics.json, metrics_sim3.json and a report from the evaluator. "
+        "summary.json (frames, keyframes, frames reported lost, frames skipped, loops, the sequence's path and camera), "
+        "report.html (every run: summary, top view with keyframes, loop edges and lost frames, per-frame plots; "
+        "`vslam report OUT` rebuilds it), and, when ground truth exists, metrics.json, metrics_sim3.json and the "
+        "evaluator's section in the report. --dense adds a dense mesh (as `vslam mesh OUT`), --rerun a recording "
+        "for the Rerun viewer. "
         "Damaged frames (unreadable, truncated or wrong-size images, a left image without its right one) are "
         "skipped with a warning (pose from the constant-velocity model, listed in summary.json and frames.csv) "
         "unless --strict; more than --max-skipped of the frames skipped stops the run (exit 2). Ctrl-C or SIGTERM "
@@ -47,15 +50,35 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--strict", action="store_true",
                    help="stop at the first damaged frame (exit 2) instead of skipping it")
+    p.add_argument("--estimator", choices=("graph", "ekf"), default=None,
+                   help="graph: keyframe pose graph with loop closure (default); ekf: EKF-SLAM over the pose and "
+                   "at most --ekf-landmarks 3-D landmarks on the same front-end (no loop closure, no map export), "
+                   "which also writes pose_covariance.txt (per-frame 6x6 pose covariance), filter.csv (per frame: "
+                   "state size, updates, NIS) and, with ground truth, nees.txt and 3-sigma ellipses in the report")
+    p.add_argument("--ekf-landmarks", metavar="K", type=int, default=None,
+                   help="largest number of landmarks in the EKF state (default from the config: 300)")
+    p.add_argument("--ekf-motion", choices=("odometry", "constant_velocity"), default=None,
+                   help="EKF motion model: the front-end's frame-to-frame step as the control (default) or constant "
+                   "velocity")
     p.add_argument("--max-skipped", metavar="SHARE", type=float, default=None,
                    help="largest share of the frames that may be skipped as damaged before the run stops "
                    "(0..1, default from the config: 0.2)")
+    p.add_argument("--dense", action="store_true",
+                   help="after the run, a dense mesh of the keyframes (as `vslam mesh OUT`): mesh.ply, "
+                   "dense_points.ply, mesh_view.png (settings: config section dense)")
+    p.add_argument("--no-report", action="store_true", help="no report.html")
+    p.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                   help="record the run for the Rerun viewer into FILE.rrd (needs the extra: pip install "
+                   "'vslam[viz]'): per frame the camera, the left image with its tracked features, the trajectory, "
+                   "map points, loop edges; the corrected trajectory at the end. Open it with `rerun FILE.rrd`")
+    p.add_argument("--rerun-spawn", action="store_true",
+                   help="stream the same recording to a Rerun viewer started for it (needs the [viz] extra)")
     return p
 
 
 def run_overrides(max_frames: int | None = None, no_loop: bool = False, no_progress: bool = False,
                   seed: int | None = None, strict: bool = False, max_skipped: float | None = None) -> dict:
-    """The config overrides (nested dict) of `vslam run`'s options; VslamError for an out-of-range value."""
+    """The config overrides (nested dict) of `vslam run`'s common options; VslamError for an out-of-range value."""
     overrides: dict = {"run": {}, "frontend": {}}
     if max_frames is not None:
         require(max_frames >= 1, f"--max-frames {max_frames}: give a positive number of frames")
@@ -75,11 +98,12 @@ def run_overrides(max_frames: int | None = None, no_loop: bool = False, no_progr
 
 
 def run_sequence(sequence: str, output: str, config: str | None = None, overrides: list[dict] | None = None,
-                 fmt: str | None = None, gt: str | None = None, overwrite: bool = False, stop=None):
+                 fmt: str | None = None, gt: str | None = None, overwrite: bool = False, stop=None, recorder=None):
     """What `vslam run` does: the config (defaults, the YAML file `config`, then each nested dict of `overrides`
-    in turn), the sequence, then the pipeline into `output`. Every input is checked
+    in turn), the sequence, then the pipeline of run.estimator (graph or ekf) into `output`. Every input is checked
     before the first frame. `stop` (a pipeline.StopRequest or any object with `requested` and `signum`) ends the
-    run at the next frame (outputs written, Interrupted raised). Returns (the Config used, the RunSummary)."""
+    run at the next frame (outputs written, Interrupted raised); `recorder`: a Rerun recorder (graph only).
+    Returns (the Config used, the RunSummary)."""
     from vslam.config import load_config
     from vslam.datasets import open_sequence
     from vslam.pipeline import run_pipeline
@@ -89,7 +113,11 @@ def run_sequence(sequence: str, output: str, config: str | None = None, override
         _merge(merged, o)
     cfg = load_config(config, merged)
     seq = open_sequence(sequence, fmt=fmt, gt=gt)
-    return cfg, run_pipeline(seq, output, cfg, stop=stop, overwrite=overwrite)
+    if cfg.run.estimator == "ekf":
+        from vslam.ekf_pipeline import run_ekf_pipeline
+
+        return cfg, run_ekf_pipeline(seq, output, cfg, stop=stop, overwrite=overwrite)
+    return cfg, run_pipeline(seq, output, cfg, stop=stop, overwrite=overwrite, recorder=recorder)
 
 
 def _merge(into: dict, more: dict) -> None:
@@ -110,12 +138,37 @@ def main(args: argparse.Namespace) -> int:
 
     overrides = run_overrides(args.max_frames, args.no_loop, args.no_progress, args.seed, args.strict,
                               args.max_skipped)
+    if args.dense:
+        overrides["run"]["dense"] = True
+    if args.no_report:
+        overrides["run"]["report"] = False
+    recorder = None
+    if args.rerun is not None or args.rerun_spawn:
+        from vslam.viz.rerun_log import RerunRecorder
+
+        recorder = RerunRecorder.open(args.rerun, spawn=args.rerun_spawn)
+    if args.estimator is not None:
+        overrides["run"]["estimator"] = args.estimator
+    if args.ekf_landmarks is not None:
+        require(args.ekf_landmarks >= 1, f"--ekf-landmarks {args.ekf_landmarks}: give a positive number")
+        overrides.setdefault("filter", {})["max_landmarks"] = args.ekf_landmarks
+    if args.ekf_motion is not None:
+        overrides.setdefault("filter", {})["motion"] = args.ekf_motion
     with StopRequest() as stop:
+        # Every input is checked before the first frame: config, sequence (calibration, timestamps, ground truth,
+        # image size), output folder.
         cfg, s = run_sequence(args.sequence, args.output, args.config, [overrides], args.format, args.gt,
-                         args.overwrite, stop)
+                              args.overwrite, stop, recorder)
     print(f"{s.n_frames} frames, {s.n_keyframes} keyframes, {len(s.lost_frames)} reported lost, "
           f"{s.median_ms:.1f} ms/frame median ({s.fps:.1f} fps overall)")
-    if cfg.run.loop_closure:
+    if s.filter:
+        print(f"EKF: {s.filter['landmarks_end']} landmarks in the state at the end (K = {s.filter['max_landmarks']}),"
+              f" {s.filter['landmarks_marginalised']} marginalised")
+        if "nees" in s.filter:
+            ne = s.filter["nees"]
+            print(f"NEES vs ground truth: {100 * ne['two_sided']:.0f} % of frames inside the 95 % chi2(6) interval, "
+                  f"{100 * ne['below_upper']:.0f} % below its 95 % quantile (mean {ne['mean']:.2f}, ideal 6)")
+    elif cfg.run.loop_closure:
         print(f"{s.n_loops} loop edges, {s.n_loops_accepted} kept by the robust kernel")
     off = s.disparity_offset
     if off.get("sigma_px") is not None:
@@ -131,6 +184,8 @@ def main(args: argparse.Namespace) -> int:
 
         print(f"APE translation RMSE: {ape_rmse(s.metrics):.4f} m (SE(3) aligned), "
               f"{ape_rmse(s.metrics_sim3):.4f} m (Sim(3) aligned)")
+    if args.rerun is not None:
+        print(f"Rerun recording: {args.rerun} (open it with: rerun {args.rerun})")
     print(f"results in {s.out_dir}/:")
     for name in sorted(s.paths):
         print(f"  {s.paths[name]}")

@@ -10,6 +10,7 @@ import numpy as np
 
 from vslam.errors import VslamError
 from vslam.evaluation.alignment import ALIGNMENTS, Alignment, align_trajectory
+from vslam.evaluation.gt_noise import scatter_or_none
 from vslam.evaluation.kitti_metric import LENGTHS_M, KittiSegments, kitti_metric, trajectory_distances
 from vslam.evaluation.metrics import (
     DELTA_UNITS,
@@ -75,6 +76,10 @@ class Evaluation:
             "ground_truth": float(self.gt.path_lengths()[-1]),
             "estimate_aligned": float(self.est_aligned.path_lengths()[-1]),
         }
+        # The reference's own per-frame scatter about a smooth motion: about the APE RMSE of a perfect estimate.
+        scatter = scatter_or_none(self.gt.timestamps, self.gt.poses[:, :3, 3])
+        if scatter is not None:
+            out["ground_truth_scatter_m"] = scatter
         out["settings"] = dict(self.settings)
         if self.notes:
             out["notes"] = list(self.notes)
@@ -223,9 +228,11 @@ def _recompute(gt: Trajectory, est: Trajectory, metrics: dict) -> Evaluation:
 
 
 def write_results(
-    out_dir: str | Path, gt: Trajectory, est: Trajectory, metrics: dict, title: str = "Trajectory evaluation"
+    out_dir: str | Path, gt: Trajectory, est: Trajectory, metrics: dict, title: str = "Trajectory evaluation",
+    position_covariances: np.ndarray | None = None,
 ) -> dict[str, Path]:
-    """Write metrics.json, report.md (+ PNG plots) and a self-contained report.html into out_dir; returns the paths."""
+    """Write metrics.json, report.md (+ PNG plots) and a self-contained report.html into out_dir; returns the paths.
+    `position_covariances` (len(est), 3, 3) m^2 in the estimate's world: 3-sigma ellipses on the top view."""
     from vslam.evaluation.report import write_report  # matplotlib only when a report is written
 
     out = Path(out_dir)
@@ -235,5 +242,5 @@ def write_results(
     with open(paths["metrics"], "w") as f:
         json.dump(metrics, f, indent=2)
         f.write("\n")
-    paths.update(write_report(out, ev, metrics, title=title))
+    paths.update(write_report(out, ev, metrics, title=title, position_covariances=position_covariances))
     return paths

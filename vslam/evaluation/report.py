@@ -31,8 +31,9 @@ def _plane_axes(positions: np.ndarray) -> tuple[int, int]:
     return int(a), int(b)
 
 
-def plot_top_view(ev, plt):
-    """Top view: ground truth dashed, aligned estimate coloured by its APE (m)."""
+def plot_top_view(ev, plt, position_covariances: np.ndarray | None = None):
+    """Top view: ground truth dashed, aligned estimate coloured by its APE (m); with the estimate's position
+    covariances (N, 3, 3) m^2 (its world frame), their 3-sigma ellipses, aligned, at about 25 poses."""
     from matplotlib.collections import LineCollection
 
     a, b = _plane_axes(ev.gt.positions)
@@ -46,6 +47,8 @@ def plot_top_view(ev, plt):
     lc.set_array(0.5 * (ev.ape[:-1] + ev.ape[1:]))
     ax.add_collection(lc)
     ax.plot(e[0, 0], e[0, 1], "ks", ms=6, label="start")
+    if position_covariances is not None and len(position_covariances) == len(e):
+        _draw_ellipses(ax, e, position_covariances, ev.alignment, (a, b))
     fig.colorbar(lc, ax=ax, label="APE (m)")
     ax.set_xlabel(f"{names[a]} (m)")
     ax.set_ylabel(f"{names[b]} (m)")
@@ -55,6 +58,23 @@ def plot_top_view(ev, plt):
     ax.set_title(f"Top view, estimate aligned ({ev.alignment.method}), coloured by APE")
     ax.grid(alpha=0.3)
     return fig
+
+
+def _draw_ellipses(ax, e: np.ndarray, cov: np.ndarray, alignment, axes: tuple[int, int], n: int = 25) -> None:
+    """3-sigma ellipses of position covariances cov (N, 3, 3) m^2 (estimate's world) around the aligned positions
+    e (N, 2) in the plane of world axes `axes`, at about n evenly spaced poses."""
+    from matplotlib.patches import Ellipse
+
+    R, s = np.asarray(alignment.rotation), float(alignment.scale)
+    C = (s * s) * (R @ cov @ R.T)[:, axes][:, :, axes]
+    first = True
+    for k in np.unique(np.linspace(0, len(e) - 1, n).round().astype(int)):
+        w, V = np.linalg.eigh(C[k])
+        w = np.maximum(w, 0.0)
+        angle = np.degrees(np.arctan2(V[1, 1], V[0, 1]))
+        ax.add_patch(Ellipse(tuple(e[k]), 2 * 3 * np.sqrt(w[1]), 2 * 3 * np.sqrt(w[0]), angle=angle, fill=False,
+                             color="tab:purple", lw=0.9, label="3-sigma position" if first else None))
+        first = False
 
 
 def _time_axis(ev) -> tuple[np.ndarray, str]:
@@ -122,11 +142,12 @@ def plot_kitti_errors(ev, plt):
     return fig
 
 
-def render_plots(ev) -> dict[str, bytes]:
-    """PNG bytes of every plot that applies to this evaluation, by name."""
+def render_plots(ev, position_covariances: np.ndarray | None = None) -> dict[str, bytes]:
+    """PNG bytes of every plot that applies to this evaluation, by name (3-sigma ellipses of the estimate's
+    position covariances (N, 3, 3) m^2 on the top view when given)."""
     plt = _pyplot()
     makers = {
-        "top_view": plot_top_view,
+        "top_view": lambda ev, plt: plot_top_view(ev, plt, position_covariances),
         "ape_over_time": plot_ape_over_time,
         "rpe_histogram": plot_rpe_histogram,
     }
@@ -166,6 +187,9 @@ def _context_lines(metrics: dict) -> list[str]:
     ]
     if "path_length_m" in metrics:
         lines.append(f"ground-truth path length: {metrics['path_length_m']['ground_truth']:.1f} m")
+    if "ground_truth_scatter_m" in metrics:
+        lines.append(f"ground truth's own per-frame scatter about a smooth motion: "
+                     f"{metrics['ground_truth_scatter_m']:.4f} m (about the APE RMSE of a perfect estimate)")
     lines.extend(metrics.get("notes", []))
     return lines
 
@@ -221,20 +245,25 @@ def _markdown(metrics: dict, images: dict[str, str], title: str) -> str:
     return "\n".join(out)
 
 
-def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
-    """report.html text with every plot embedded as a base64 PNG (one file, no external resources)."""
+PAGE_STYLE = ("body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
+              "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}"
+              "th:first-child,td:first-child{text-align:left}img{max-width:100%;display:block;margin:1em 0}")
+
+
+def png_img(name: str, png: bytes) -> str:
+    """An <img> element embedding PNG bytes as base64 (no external resource)."""
+    b64 = base64.b64encode(png).decode("ascii")
+    return f'<img alt="{html.escape(name)}" src="data:image/png;base64,{b64}">'
+
+
+def html_sections(metrics: dict, pngs: dict[str, bytes], heading: str = "h2") -> list[str]:
+    """The evaluation's HTML body parts (context list, statistics, KITTI metric, embedded plots); `heading` is the
+    tag of its section titles, so a page that nests them one level down (the run report) can pass h3."""
     esc = html.escape
+    h = heading
     parts = [
-        "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8">',
-        f"<title>{esc(title)}</title>",
-        "<style>body{font-family:sans-serif;max-width:1000px;margin:2em auto;color:#222}"
-        "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:right}"
-        "th:first-child,td:first-child{text-align:left}img{max-width:100%;display:block;margin:1em 0}</style>",
-        "</head><body>",
-        f"<h1>{esc(title)}</h1>",
         "<ul>" + "".join(f"<li>{esc(line)}</li>" for line in _context_lines(metrics)) + "</ul>",
-        "<h2>Statistics</h2><table><tr><th>metric</th>" + "".join(f"<th>{k}</th>" for k in STAT_NAMES) + "</tr>",
+        f"<{h}>Statistics</{h}><table><tr><th>metric</th>" + "".join(f"<th>{k}</th>" for k in STAT_NAMES) + "</tr>",
     ]
     for label, st in _stats_rows(metrics):
         parts.append(f"<tr><td>{esc(label)}</td>" + "".join(f"<td>{st[k]:.6g}</td>" for k in STAT_NAMES) + "</tr>")
@@ -242,7 +271,7 @@ def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
     if "kitti" in metrics:
         k = metrics["kitti"]
         parts.append(
-            f"<h2>KITTI odometry metric (devkit)</h2><p>Translation error <b>{k['t_err_percent']:.4f} %</b>, "
+            f"<{h}>KITTI odometry metric (devkit)</{h}><p>Translation error <b>{k['t_err_percent']:.4f} %</b>, "
             f"rotation error <b>{k['r_err_deg_per_100m']:.4f} deg/100 m</b>, averaged over {k['n_segments']} "
             "segments.</p><table><tr><th>segment length (m)</th><th>segments</th><th>translation (%)</th>"
             "<th>rotation (deg/100 m)</th></tr>"
@@ -253,18 +282,34 @@ def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
                 f"<td>{v['r_err_deg_per_100m']:.4f}</td></tr>"
             )
         parts.append("</table>")
-    parts.append("<h2>Plots</h2>")
+    parts.append(f"<{h}>Plots</{h}>")
     for name, png in pngs.items():
-        b64 = base64.b64encode(png).decode("ascii")
-        parts.append(f'<img alt="{esc(name)}" src="data:image/png;base64,{b64}">')
+        parts.append(png_img(name, png))
+    return parts
+
+
+def _html(metrics: dict, pngs: dict[str, bytes], title: str) -> str:
+    """report.html text with every plot embedded as a base64 PNG (one file, no external resources)."""
+    esc = html.escape
+    parts = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        f"<title>{esc(title)}</title>",
+        f"<style>{PAGE_STYLE}</style>",
+        "</head><body>",
+        f"<h1>{esc(title)}</h1>",
+        *html_sections(metrics, pngs),
+    ]
     parts.append("</body></html>")
     return "\n".join(parts) + "\n"
 
 
-def write_report(out_dir: Path, ev, metrics: dict, title: str = "Trajectory evaluation") -> dict[str, Path]:
-    """Write the plot PNGs, report.md (linking them) and report.html (embedding them) into out_dir."""
+def write_report(out_dir: Path, ev, metrics: dict, title: str = "Trajectory evaluation",
+                 position_covariances: np.ndarray | None = None) -> dict[str, Path]:
+    """Write the plot PNGs, report.md (linking them) and report.html (embedding them) into out_dir; with
+    `position_covariances` (N, 3, 3) m^2 of the estimate, 3-sigma ellipses on the top view."""
     out_dir = Path(out_dir)
-    pngs = render_plots(ev)
+    pngs = render_plots(ev, position_covariances)
     paths: dict[str, Path] = {}
     for name, png in pngs.items():
         p = out_dir / f"{name}.png"

@@ -81,6 +81,27 @@ def rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
+class PendingFeatures:
+    """The ORB extraction of one stereo pair, started in the tracker's worker threads before the pair is tracked
+    (`Tracker.extract_ahead`): while frame k is tracked, frame k+1's features are already being extracted."""
+
+    def __init__(self, extractor: OrbExtractor, pool: ThreadPoolExecutor, left: np.ndarray, right: np.ndarray):
+        self._extractor, self._left_image = extractor, left
+        self.left_future: Future = pool.submit(extractor.extract, left)
+        self.right_future: Future = pool.submit(extractor.extract, right)
+
+    def left(self) -> Features:
+        """The left image's features: waited for, or extracted in this thread if no worker has started them."""
+        if self.left_future.cancel():
+            return self._extractor.extract(self._left_image)
+        return self.left_future.result()
+
+    def cancel(self) -> None:
+        """Drop the extraction if it has not started (the pair will not be tracked)."""
+        self.left_future.cancel()
+        self.right_future.cancel()
+
+
 @dataclass
 class KeyframeCorrection:
     """A keyframe moved by local mapping from T_w_kf `old` to `new`: poses tracked relative to it follow it."""
@@ -116,19 +137,34 @@ class Tracker:
         self.pose = np.eye(4)  # last T_w_c
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.n_lost = 0
-        self._pool = ThreadPoolExecutor(max_workers=1)
+        # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
+        # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb")
+        self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo")
 
-    def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap) -> TrackedFrame:
-        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) against `local_map`."""
+    def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures:
+        """Start extracting the features of a stereo pair (uint8 rectified images) that `track` will get later."""
+        return PendingFeatures(self.extractor, self._pool, left, right)
+
+    def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap,
+              pending: PendingFeatures | None = None) -> TrackedFrame:
+        """Estimate T_w_c of stereo pair `index` (uint8 rectified left/right images) against `local_map`; `pending`:
+        the pair's extraction started earlier by `extract_ahead` (None: extracted now)."""
         timer = StageTimer()
         # The right image is extracted in a worker thread (OpenCV releases the GIL, so both cores work), which then
         # matches the stereo pair while this thread tracks the map in the left image: tracking and PnP RANSAC need
-        # only left features, the refinement waits for the depths. "orb" times the left extraction, "stereo" the
-        # wait for the worker (right extraction and stereo matching beyond what overlapped).
-        fut_r = self._pool.submit(self.extractor.extract, right)
-        feats = self.extractor.extract(left)
+        # only left features, the refinement waits for the depths. With `pending`, both images were started while
+        # the previous frame was tracked (the workers keep both cores busy). "orb" times the left extraction (or
+        # the wait for it), "stereo" the wait for the worker (right extraction and stereo matching beyond what
+        # overlapped).
+        if pending is None:
+            fut_r = self._pool.submit(self.extractor.extract, right)
+            feats = self.extractor.extract(left)
+        else:
+            fut_r = pending.right_future
+            feats = pending.left()
         timer.lap("orb")
-        fut_depth = self._pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
+        fut_depth = self._stereo_pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
         none = np.zeros(0, np.int64)
         if local_map.empty:
             depth = fut_depth.result()
@@ -143,8 +179,25 @@ class Tracker:
         ids, feat_idx, search = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
-        if est is not None and self.params.tracking.second_pass_radius > 0:
-            est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer)
+        if search != "brute" and (est is None or est.inliers.sum() < self.params.motion.min_inliers):
+            # The motion model was wrong (a turn, a jump in speed, frames dropped): the projections found too
+            # few true matches. Match the local map by descriptor alone, as ORB-SLAM tracks its reference
+            # keyframe when the motion model fails, and estimate again from those matches.
+            rows, feat_idx = match_brute_force(local_map.points.desc[local_map.ids], feats, self.params.tracking)
+            ids, search = local_map.ids[rows], "brute"
+            timer.lap("track")
+            n_matches = len(ids)
+            est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
+        tp = self.params.tracking
+        if est is not None and tp.second_pass_radius > 0:
+            est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
+                                                   tp.second_pass_radius)
+        elif est is not None and tp.research_after_miss:
+            # Search again only where the prediction was off: the estimate moved the local map's projections by
+            # more than research_shift_px (90th percentile), or the narrow search had already failed.
+            est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
+                                                   tp.search_radius, None if search != "narrow" else T_pred,
+                                                   tp.research_shift_px)
         if est is None or est.inliers.sum() < self.params.motion.min_inliers:
             self.n_lost += 1
             return TrackedFrame(index, T_pred, "lost", feats, depth, none, none, None, n_matches,
@@ -226,17 +279,29 @@ class Tracker:
 
     def _second_pass(
         self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
-        local_map: LocalMap, timer: StageTimer,
+        local_map: LocalMap, timer: StageTimer, radius: float, T_pred: np.ndarray | None = None,
+        min_shift_px: float = 0.0,
     ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
-        """ORB-SLAM's "track local map": with the refined pose, search the local map again in a narrow window
-        (more, and more exact, associations), then refine once more from that pose."""
+        """ORB-SLAM's "track local map": with the refined pose, search the local map again within `radius` px
+        (level 0) of the projections (more, and more exact, associations), then refine once more from that pose.
+        With the predicted pose T_pred, only if the estimate moved the projections by more than min_shift_px (90th
+        percentile of the points in view)."""
         tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
         pts, local = local_map.points, local_map.ids
         proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
+        if T_pred is not None:
+            T_c_w = se3_inverse(T_pred)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                uv_pred = self.camera.project(pts.pos[vis] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
+            shift = np.linalg.norm(uv_pred - proj.uv[proj.in_view], axis=1)
+            shift = shift[np.isfinite(shift)]
+            if len(shift) == 0 or np.percentile(shift, 90) <= min_shift_px:
+                timer.lap("track")
+                return est, ids, fi
         rows, f2 = match_by_projection(proj.uv[proj.in_view], proj.octave[proj.in_view], pts.desc[vis],
-                                       pts.angle[vis], feats, tp.second_pass_radius, self.scales, tp)
+                                       pts.angle[vis], feats, radius, self.scales, tp)
         timer.lap("track")
         if len(rows) < mp.min_inliers:
             return est, ids, fi
@@ -250,5 +315,6 @@ class Tracker:
         return est2, ids2, fi2
 
     def close(self) -> None:
-        """Stop the stereo worker thread."""
-        self._pool.shutdown(wait=True)
+        """Stop the worker threads (extractions not started are dropped)."""
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        self._stereo_pool.shutdown(wait=True)
