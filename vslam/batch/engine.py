@@ -164,15 +164,29 @@ def run_batch(plan: Plan, out: str | Path, workers: int | None = None, scheduler
                    dynamic_ncols=True)
     by_key: dict[str, Job] = {}
     futures = []
-    try:
-        token = f"{os.getpid()}-{time.time_ns()}"
-        for j in todo:
+    token = f"{os.getpid()}-{time.time_ns()}"
+    queue = list(todo)
+
+    def submit_next(n: int) -> list:
+        """Submit the next n jobs of the plan's order; their futures."""
+        new = []
+        for _ in range(min(n, len(queue))):
+            j = queue.pop(0)
             f = client.submit(job_fn, j, str(out), single_core, resume or overwrite, token,
                               key=f"vslam-{token}-{j.key}", pure=False, retries=0)
             by_key[f.key] = j
             futures.append(f)
+            new.append(f)
+        return new
+
+    try:
+        # As many jobs in flight as the cluster has worker threads, the next one submitted when one ends: each
+        # worker holds only the job it runs (a dying worker takes no other job with it) and a finished job's
+        # result is released before another job can land on its worker.
+        slots = max(1, sum(client.nthreads().values()))
         try:
-            for f in distributed.as_completed(futures):
+            running = distributed.as_completed(submit_next(slots))
+            for f in running:
                 j = by_key[f.key]
                 rows[j.key] = _row_of(f, j, out)
                 f.release()  # the result no longer lives on a worker (a dead worker's results are recomputed)
@@ -181,8 +195,11 @@ def run_batch(plan: Plan, out: str | Path, workers: int | None = None, scheduler
                     bar.update(1)
                     bad = sum(r["status"] != "ok" for r in rows.values())
                     bar.set_postfix(failed=bad, refresh=False)
+                for g in submit_next(1):
+                    running.add(g)
         except KeyboardInterrupt:
             interrupted = True
+            queue.clear()
             _stop_running(client, futures, by_key, rows, out, plan, bar)
     finally:
         if bar is not None:
