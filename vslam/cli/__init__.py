@@ -19,6 +19,8 @@ COMMANDS = {
     "calibrate": "calibrate",
     "mesh": "mesh",
     "report": "report",
+    "batch": "batch",
+    "leaderboard": "leaderboard",
 }
 
 
