@@ -137,6 +137,7 @@ class Tracker:
         self.pose = np.eye(4)  # last T_w_c
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.n_lost = 0
+        self._restart_motion = False  # the last frame was found by the descriptor fallback: no velocity from it
         # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
         self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb")
@@ -179,7 +180,8 @@ class Tracker:
         ids, feat_idx, search = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
-        if search != "brute" and (est is None or est.inliers.sum() < self.params.motion.min_inliers):
+        if (self.params.tracking.descriptor_fallback and search != "brute"
+                and (est is None or est.inliers.sum() < self.params.motion.min_inliers)):
             # The motion model was wrong (a turn, a jump in speed, frames dropped): the projections found too
             # few true matches. Match the local map by descriptor alone, as ORB-SLAM tracks its reference
             # keyframe when the motion model fails, and estimate again from those matches.
@@ -188,6 +190,9 @@ class Tracker:
             timer.lap("track")
             n_matches = len(ids)
             est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
+            # The step to this frame is not a velocity to extrapolate (a jump back to a mapped place, a restart):
+            # the next frame starts from rest, as the first one does.
+            self._restart_motion = est is not None
         tp = self.params.tracking
         if est is not None and tp.second_pass_radius > 0:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
@@ -213,6 +218,9 @@ class Tracker:
         self.velocity = se3_inverse(last) @ update.step_pose
         if update.velocity_scale is not None:
             self.velocity[:3, 3] *= update.velocity_scale
+        if self._restart_motion:
+            self.velocity = np.eye(4)
+            self._restart_motion = False
         self.pose = update.pose
 
     # ---------------------------------------------------------------- association
