@@ -72,3 +72,29 @@ def test_local_mapping_thread_tracks_kitti_and_keeps_poses_rigid():
     # 60 frames, ~65 m: both schedules within the clip's 0.10 m target (gt noise is a few cm).
     assert errors[True] < 0.10 and errors[False] < 0.10, errors
     assert abs(errors[True] - errors[False]) < 0.03, errors
+
+
+def test_worker_threads_off_gives_the_same_poses():
+    """tracking.worker_threads off (one core, as batch jobs run) and the default one-frame-ahead extraction in
+    worker threads compute the same thing: equal poses frame by frame."""
+    import dataclasses
+
+    from pathlib import Path
+
+    from vslam.datasets import open_sequence
+
+    seq = open_sequence(Path(__file__).resolve().parents[1] / "sequences" / "sample")
+    p = FrontendParams()
+    off = dataclasses.replace(p, tracking=dataclasses.replace(p.tracking, worker_threads=False))
+    poses = {}
+    for name, params in (("threads", p), ("inline", off)):
+        vo = StereoOdometry(seq.camera, params)
+        pending = vo.extract_ahead(seq[0].left, seq[0].right)
+        out = []
+        for i in range(12):
+            ahead = vo.extract_ahead(seq[i + 1].left, seq[i + 1].right)
+            out.append(vo.process(i, seq[i].left, seq[i].right, pending).pose)
+            pending = ahead
+        vo.close()
+        poses[name] = np.array(out)
+    np.testing.assert_array_equal(poses["threads"], poses["inline"])

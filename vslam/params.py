@@ -54,6 +54,8 @@ class TrackingParams:
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
     second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
+    worker_threads: bool = True  # extract ORB and match the stereo pair in worker threads, one frame ahead (False:
+    # everything in the calling thread, the same results; for batches that run one job per core)
     descriptor_fallback: bool = True  # when the projection matches give no pose, match the local map by descriptor
     # alone and estimate again (suite 0.1271 -> 0.0909 m: S2 every 2nd / 3rd frame 10.98 / 12.36 -> 0.54 / 1.02 m,
     # S2 second half 0.98 -> 0.21 m; every other row unchanged)

@@ -96,10 +96,11 @@ def _watchdog(job: Job, out: Path, deadline: float) -> threading.Timer:
 
 def job_overrides(job: Job, single_core: bool) -> list[dict]:
     """The config overrides of a job: its configuration's, no progress bar, and with `single_core` the windowed
-    bundle adjustment solved in this process instead of a child (the same code: the same trajectory)."""
+    bundle adjustment solved in this process instead of a child and no tracking worker threads (the same code and
+    the same trajectory, on one core)."""
     extra: dict = {"run": {"progress": False}}
     if single_core:
-        extra["frontend"] = {"map": {"ba_process": False}}
+        extra["frontend"] = {"map": {"ba_process": False}, "tracking": {"worker_threads": False}}
     return [job.config.overrides, extra]
 
 

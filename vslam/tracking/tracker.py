@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -140,12 +140,24 @@ class Tracker:
         self._restart_motion = False  # the last frame was found by the descriptor fallback: no velocity from it
         # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
-        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb")
-        self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo")
+        threads = self.params.tracking.worker_threads
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb") if threads else None
+        self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo") if threads else None
 
-    def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures:
-        """Start extracting the features of a stereo pair (uint8 rectified images) that `track` will get later."""
+    def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures | None:
+        """Start extracting the features of a stereo pair (uint8 rectified images) that `track` will get later
+        (None without worker threads: `track` extracts them)."""
+        if self._pool is None:
+            return None
         return PendingFeatures(self.extractor, self._pool, left, right)
+
+    def _submit(self, pool: ThreadPoolExecutor | None, fn: Callable[..., Any], *args: Any) -> Future:
+        """fn(*args) in `pool`'s worker, or run now in this thread when there is no pool (a finished Future)."""
+        if pool is not None:
+            return pool.submit(fn, *args)
+        done: Future = Future()
+        done.set_result(fn(*args))
+        return done
 
     def track(self, index: int, left: np.ndarray, right: np.ndarray, local_map: LocalMap,
               pending: PendingFeatures | None = None) -> TrackedFrame:
@@ -159,13 +171,13 @@ class Tracker:
         # the wait for it), "stereo" the wait for the worker (right extraction and stereo matching beyond what
         # overlapped).
         if pending is None:
-            fut_r = self._pool.submit(self.extractor.extract, right)
+            fut_r = self._submit(self._pool, self.extractor.extract, right)
             feats = self.extractor.extract(left)
         else:
             fut_r = pending.right_future
             feats = pending.left()
         timer.lap("orb")
-        fut_depth = self._stereo_pool.submit(self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
+        fut_depth = self._submit(self._stereo_pool, self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
         none = np.zeros(0, np.int64)
         if local_map.empty:
             depth = fut_depth.result()
@@ -324,5 +336,6 @@ class Tracker:
 
     def close(self) -> None:
         """Stop the worker threads (extractions not started are dropped)."""
-        self._pool.shutdown(wait=True, cancel_futures=True)
-        self._stereo_pool.shutdown(wait=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._stereo_pool.shutdown(wait=True)
