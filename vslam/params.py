@@ -53,7 +53,8 @@ class TrackingParams:
     orientation_keep: int = 3  # keep matches in the 3 most common rotation bins (ORB-SLAM's check)
     min_matches_narrow: int = 60  # below this the wide search runs
     min_matches_wide: int = 30  # below this brute-force matching against the local map runs
-    second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the refined pose; 0 = off
+    second_pass_radius: float = 0.0  # (4 px in ORB-SLAM) re-search the local map around projections from the
+    # refined pose; 0 = off
     worker_threads: bool = True  # extract ORB and match the stereo pair in worker threads, one frame ahead (False:
     # everything in the calling thread, the same results; for batches that run one job per core)
     descriptor_fallback: bool = True  # when the projection matches give no pose, match the local map by descriptor

@@ -4,9 +4,10 @@ PnP RANSAC, robust stereo refinement, and the constant-velocity motion model tha
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
@@ -96,11 +97,6 @@ class PendingFeatures:
             return self._extractor.extract(self._left_image)
         return self.left_future.result()
 
-    def cancel(self) -> None:
-        """Drop the extraction if it has not started (the pair will not be tracked)."""
-        self.left_future.cancel()
-        self.right_future.cancel()
-
 
 @dataclass
 class KeyframeCorrection:
@@ -177,7 +173,8 @@ class Tracker:
             fut_r = pending.right_future
             feats = pending.left()
         timer.lap("orb")
-        fut_depth = self._submit(self._stereo_pool, self._match_stereo, feats, fut_r, left, right, local_map.disparity_offset)
+        fut_depth = self._submit(self._stereo_pool, self._match_stereo, feats, fut_r, left, right,
+                                 local_map.disparity_offset)
         none = np.zeros(0, np.int64)
         if local_map.empty:
             depth = fut_depth.result()
