@@ -27,7 +27,8 @@ from vslam.outputs import (
     RunRecord, StreamedFile, timing_summary, write_json_atomic, write_metrics,
 )
 from vslam.pipeline import (
-    Interrupted, RunSummary, StopRequest, _summary_json, coasted_frame, prefetched, start_run, too_many_skipped,
+    RunSummary, StopRequest, _summary_json, coasted_frame, prefetched, raise_if_ended, skipped_stop, start_run,
+    stop_signal,
 )
 from vslam.tracking.tracker import TrackedFrame
 
@@ -146,12 +147,10 @@ def run_ekf_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = No
                 i, f"{t:.17g}", len(ekf.P), ekf.n_landmarks, upd.n_known, upd.n_used, upd.n_gated, upd.n_new,
                 upd.n_removed, f"{upd.nis:.6g}", upd.nis_dof, len(upd.updates), f"{ms:.3f}")) + "\n")
             record.append(t, res, ekf.T.copy(), started, len(mapping.log.keyframes))
-            if damaged and too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
-                stopped = VslamError(
-                    f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
-                    f"run.max_skipped_share = {cfg.run.max_skipped_share:g}; the run stopped at frame {i} "
-                    "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
-                break
+            if damaged:
+                stopped = skipped_stop(seq, record, n, cfg, i)
+                if stopped is not None:
+                    break
     except KeyboardInterrupt:
         interrupted = True
     finally:
@@ -166,14 +165,11 @@ def run_ekf_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = No
                       elapsed, ekf, covs.path)
     summary.skipped = record.skipped
     summary.stopped = None if stopped is None else str(stopped)
-    signum = stop.signum if stop is not None and stop.signum is not None else None
+    signum = stop_signal(stop)
     d = _summary_json(summary, tracker.n_lost, interrupted, signum)
     d.update(summary.filter)
     write_json_atomic(summary.paths["summary"], d)
-    if stopped is not None:
-        raise stopped
-    if interrupted:
-        raise Interrupted(signum) if signum is not None else KeyboardInterrupt
+    raise_if_ended(stopped, interrupted, signum)
     return summary
 
 

@@ -128,7 +128,7 @@ def make_loop_closing(cfg: Config, camera) -> LoopClosing | None:
                        lp.max_iterations, lp.accept_weight, lp.events, lp.background, lp.correct_map)
 
 
-def prefetched(seq: Sequence, n: int, extract_ahead: Callable[[np.ndarray, np.ndarray], PendingFeatures]
+def prefetched(seq: Sequence, n: int, extract_ahead: Callable[[np.ndarray, np.ndarray], PendingFeatures | None]
                ) -> Iterator[tuple[int, StereoFrame | DamagedFrame, PendingFeatures | None, tuple[float, float]]]:
     """Frames 0..n-1 of `seq` with their features' extraction and (perf_counter at the frame's start, ms waited for
     it): the next stereo pair is read and decoded in a loader thread while this one is processed (image decoding
@@ -164,6 +164,31 @@ def coasted_frame(index: int, tracker: Tracker) -> FrameResult:
 def too_many_skipped(n_skipped: int, n_frames: int, share: float) -> bool:
     """True when n_skipped frames exceed `share` (0..1) of a run of n_frames."""
     return n_skipped > share * n_frames
+
+
+def skipped_stop(seq: Sequence, record: RunRecord, n: int, cfg: Config, frame: int) -> VslamError | None:
+    """The error that stops a run at `frame` once more than run.max_skipped_share of its n frames were skipped as
+    damaged (None while fewer are)."""
+    if not too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
+        return None
+    return VslamError(
+        f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
+        f"run.max_skipped_share = {cfg.run.max_skipped_share:g}; the run stopped at frame {frame} "
+        "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
+
+
+def stop_signal(stop: StopRequest | None) -> int | None:
+    """The signal number that ended the run early (None: no signal)."""
+    return stop.signum if stop is not None and stop.signum is not None else None
+
+
+def raise_if_ended(stopped: VslamError | None, interrupted: bool, signum: int | None) -> None:
+    """Re-raise, once the outputs are written, why the run ended early: the user error that stopped it, or the
+    interruption (Interrupted for a signal, KeyboardInterrupt for Ctrl-C seen as an exception)."""
+    if stopped is not None:
+        raise stopped
+    if interrupted:
+        raise Interrupted(signum) if signum is not None else KeyboardInterrupt
 
 
 def start_run(seq: Sequence, out_dir: str | Path, cfg: Config | None, overwrite: bool
@@ -217,11 +242,8 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
                               0 if closing is None else len(closing.loops))
                 if recorder is not None:
                     recorder.frame(i, float(times[i]), None, pose)
-                if too_many_skipped(len(record.skipped), n, cfg.run.max_skipped_share):
-                    stopped = VslamError(
-                        f"{seq.path}: {len(record.skipped)} of {n} frames are damaged and were skipped, more than "
-                        f"run.max_skipped_share = {cfg.run.max_skipped_share:g}; the run stopped at frame {i} "
-                        "(summary.json lists the files): repair the recording, or raise the share with --max-skipped")
+                stopped = skipped_stop(seq, record, n, cfg, i)
+                if stopped is not None:
                     break
                 continue
             tracked = tracker.track(i, frame.left, frame.right, mapping.local_map(), pending)
@@ -247,7 +269,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
     summary = _finish(seq, out, cfg, mapping, closing, kmap, record, partial, time.perf_counter() - t_start, unmapped)
     summary.skipped = record.skipped
     summary.stopped = None if stopped is None else str(stopped)
-    signum = stop.signum if stop is not None and stop.signum is not None else None
+    signum = stop_signal(stop)
     write_json_atomic(summary.paths["summary"], _summary_json(summary, tracker.n_lost, interrupted, signum))
     if recorder is not None:
         _finish_recording(recorder, record, mapping, closing, summary, cfg)
@@ -259,10 +281,7 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
         from vslam.viz.run_report import write_run_report
 
         summary.paths["report_html"] = write_run_report(out)
-    if stopped is not None:
-        raise stopped
-    if interrupted:
-        raise Interrupted(signum) if signum is not None else KeyboardInterrupt
+    raise_if_ended(stopped, interrupted, signum)
     return summary
 
 
