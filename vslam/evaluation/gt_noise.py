@@ -15,11 +15,16 @@ import numpy as np
 from vslam.errors import VslamError
 
 
-def centre_leverage(offsets: np.ndarray, degree: int) -> float:
-    """Hat-matrix diagonal (0..1) at offset 0 of a least-squares polynomial of `degree` fitted at `offsets` (s)."""
-    V = np.vander(np.asarray(offsets, np.float64), degree + 1, increasing=True)
-    # h = e0^T (V^T V)^-1 e0 weighted by the centre row of V, which is (1, 0, 0, ...).
-    return float(np.linalg.solve(V.T @ V, np.eye(degree + 1)[:, 0])[0])
+def centre_leverage(offsets: np.ndarray, degree: int) -> float | np.ndarray:
+    """Hat-matrix diagonal (0..1) at offset 0 of a least-squares polynomial of `degree` fitted at `offsets` (s):
+    offsets (W,) give a float, a stack (K, W) one value per window (K,)."""
+    dt = np.asarray(offsets, np.float64)
+    V = dt[..., None] ** np.arange(degree + 1)
+    VtV = np.einsum("...wi,...wj->...ij", V, V)
+    # h = e0^T (V^T V)^-1 e0: the centre's row of V is (1, 0, 0, ...).
+    e0 = np.broadcast_to(np.eye(degree + 1)[:, :1], VtV.shape[:-1] + (1,))
+    h = np.linalg.solve(VtV, e0)[..., 0, 0]
+    return float(h) if dt.ndim == 1 else h
 
 
 def ground_truth_scatter(times: np.ndarray, positions: np.ndarray, half_window: int = 7, degree: int = 2) -> float:
@@ -33,14 +38,15 @@ def ground_truth_scatter(times: np.ndarray, positions: np.ndarray, half_window: 
     if n < 2 * w + 1 or w < degree:
         raise VslamError(f"ground truth too short to measure its scatter: {n} poses, need {2 * w + 1} "
                          f"(half window {w}, degree {degree})")
-    sq = []
-    for k in range(w, n - w):
-        dt = t[k - w:k + w + 1] - t[k]
-        V = np.vander(dt, degree + 1, increasing=True)
-        coef, *_ = np.linalg.lstsq(V, p[k - w:k + w + 1], rcond=None)
-        r = p[k] - coef[0]  # the fit's value at offset 0 is its constant term
-        sq.append(float(r @ r) / (1.0 - centre_leverage(dt, degree)))
-    return float(np.sqrt(np.mean(sq)))
+    # Every window at once: offsets (K, 2w+1) from each centre, Vandermonde rows (K, 2w+1, degree+1), and the
+    # normal equations solved batched; the fit's value at offset 0 is its constant term.
+    win = np.lib.stride_tricks.sliding_window_view(np.arange(n), 2 * w + 1)  # (K, 2w+1) frame indices
+    dt = t[win] - t[w:n - w, None]
+    V = dt[..., None] ** np.arange(degree + 1)
+    VtV = np.einsum("kwi,kwj->kij", V, V)
+    coef = np.linalg.solve(VtV, np.einsum("kwi,kwd->kid", V, p[win]))  # (K, degree+1, 3)
+    r = p[w:n - w] - coef[:, 0, :]
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1) / (1.0 - centre_leverage(dt, degree)))))
 
 
 def scatter_or_none(times: np.ndarray, positions: np.ndarray, half_window: int = 7) -> float | None:
