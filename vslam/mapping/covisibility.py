@@ -10,6 +10,16 @@ from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
 from vslam.params import MapParams
 
 
+def earlier_pass(kf_ids: np.ndarray, kf_frames: np.ndarray, n_keyframes: int, frame_index: int,
+                 params: MapParams) -> np.ndarray:
+    """Which keyframes (ids (K,), their frame indices (K,)) belong to an earlier pass than frame `frame_index`, when
+    the map holds n_keyframes: those not among the newest local_keyframes, and those made more than
+    local_keyframes * keyframe_max_frames frames ago (after a long revisit without new keyframes, the newest
+    keyframes are an earlier pass's too: the end of a clip driven back and forth)."""
+    recent_frames = params.local_keyframes * params.keyframe_max_frames
+    return (kf_ids < n_keyframes - params.local_keyframes) | (kf_frames < frame_index - recent_frames)
+
+
 class Covisibility:
     """The last tracked frame's covisible keyframes (those that observed most of its inliers) and among them the
     reference keyframe (the most); with map.reuse_map off, the newest keyframes stand in for both."""
@@ -20,6 +30,7 @@ class Covisibility:
         self.reference_id = 0
         self.hint = np.zeros(0, np.int64)  # keyframes a loop closure joined to the current place (and neighbours)
         self._hint_frames = 0
+        self._frame_index = 0  # index of the last tracked frame
 
     @property
     def reference_keyframe(self) -> Keyframe:
@@ -51,8 +62,10 @@ class Covisibility:
         self.hint = np.unique(np.concatenate([self.hint, near[(near >= 0) & (near < n_kf)]]))
         self._hint_frames = self.HINT_FRAMES
 
-    def update(self, inlier_ids: np.ndarray) -> None:
-        """Covisible keyframes (the local map's) and the reference keyframe from a tracked frame's inlier points."""
+    def update(self, inlier_ids: np.ndarray, frame_index: int = 0) -> None:
+        """Covisible keyframes (the local map's) and the reference keyframe from the inlier points of tracked frame
+        `frame_index`."""
+        self._frame_index = int(frame_index)
         if self._hint_frames > 0:
             self._hint_frames -= 1
             if self._hint_frames == 0:
@@ -73,8 +86,12 @@ class Covisibility:
         return obs[(obs >= 0) & (obs != kf.id)]
 
     def _old_covisible(self) -> np.ndarray:
-        """Ids of the last frame's covisible keyframes of an earlier pass (not among the newest local_keyframes)."""
-        return self.covisible[self.covisible < len(self.log.keyframes) - self.params.local_keyframes]
+        """Ids of the last frame's covisible keyframes of an earlier pass (see `earlier_pass`)."""
+        if len(self.covisible) == 0:
+            return self.covisible
+        frames = np.array([self.log.keyframes[int(k)].frame_index for k in self.covisible])
+        return self.covisible[earlier_pass(self.covisible, frames, len(self.log.keyframes), self._frame_index,
+                                           self.params)]
 
     def nearest_old_keyframe(self, pose: np.ndarray) -> Keyframe | None:
         """Map reuse: the covisible keyframe of an earlier pass (not among the newest local_keyframes) nearest to

@@ -7,9 +7,9 @@ import numpy as np
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse, se3_log
-from vslam.mapping.covisibility import Covisibility
+from vslam.mapping.covisibility import Covisibility, earlier_pass
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
-from vslam.params import FrontendParams
+from vslam.params import FrontendParams, MapParams
 from vslam.tracking.features import Features
 from vslam.tracking.stereo_matching import StereoDepth
 
@@ -91,7 +91,7 @@ def insert_keyframe(
         # A lost frame has no refinement Hessian: a weak information says so to the back-end.
         info = hessian if hessian is not None else np.eye(6) * 1e-6
         log.edges.append((prev.id, kf_id, info))
-        old = _covisible_old_keyframe(points, ids, kf_id, mp.local_keyframes, mp.covisibility_edge_min_points)
+        old = _covisible_old_keyframe(log, points, ids, kf_id, index, mp)
         if old is not None and hessian is not None:
             log.covisibility_edges.append((old, kf_id, info))
     log.keyframes.append(kf)
@@ -103,15 +103,17 @@ def insert_keyframe(
     return kf
 
 
-def _covisible_old_keyframe(points: MapPoints, ids: np.ndarray, kf_id: int, local_keyframes: int,
-                            min_points: int) -> int | None:
-    """The keyframe of an earlier pass (older than the local_keyframes before kf_id) that observed most of the
-    tracked points `ids`, if at least min_points (0: never); the newest among equals."""
-    first_old = kf_id - local_keyframes
-    if min_points <= 0 or first_old <= 0 or len(ids) == 0:
+def _covisible_old_keyframe(log: KeyframeLog, points: MapPoints, ids: np.ndarray, kf_id: int, frame_index: int,
+                            mp: MapParams) -> int | None:
+    """The keyframe of an earlier pass (covisibility.earlier_pass) that observed most of the tracked points `ids`
+    of new keyframe kf_id (frame `frame_index`), if at least map.covisibility_edge_min_points (0: never); the newest
+    among equals."""
+    if mp.covisibility_edge_min_points <= 0 or kf_id == 0 or len(ids) == 0:
         return None
-    counts = points.observer_counts(ids, kf_id + 1)[:first_old]
-    if counts.max(initial=0) < min_points:
+    counts = points.observer_counts(ids, kf_id + 1)[:kf_id]
+    frames = np.array([kf.frame_index for kf in log.keyframes[:kf_id]])
+    counts[~earlier_pass(np.arange(kf_id), frames, kf_id, frame_index, mp)] = 0
+    if counts.max(initial=0) < mp.covisibility_edge_min_points:
         return None
     return int(np.flatnonzero(counts == counts.max())[-1])
 

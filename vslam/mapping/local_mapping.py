@@ -118,7 +118,7 @@ class LocalMapping:
         self.frames_since_kf += 1
         close = depth.valid & ~depth.far
         n_close_tracked = int(close[t.inlier_feat].sum())
-        self.covisibility.update(inl_ids)
+        self.covisibility.update(inl_ids, t.index)
         if need_keyframe(self.log, self.points, self.covisibility, self.params, self.frames_since_kf, pose,
                          len(inl_ids), n_close_tracked, int(close.sum()) - n_close_tracked, res.status):
             res.is_keyframe = True
