@@ -43,7 +43,7 @@ def test_turning_jump_is_tracked_by_descriptor_fallback():
 @pytest.mark.skipif(not RAW.exists(), reason=f"shared KITTI raw clip absent ({RAW})")
 def test_fast_jump_is_searched_again_from_the_estimate():
     """raw 0001 frames 0 -> 3 (4 m): the far points found by the wrong prediction leave the forward motion loose; a
-    second search from the estimate (tracking.research_after_miss, off by default) finds the near points and the
+    second search from the estimate (tracking.research_after_miss, on by default) finds the near points and the
     position error drops to the few-cm level."""
     p = FrontendParams()
     on = dataclasses.replace(p, tracking=dataclasses.replace(p.tracking, research_after_miss=True))

@@ -60,10 +60,12 @@ class TrackingParams:
     descriptor_fallback: bool = True  # when the projection matches give no pose, match the local map by descriptor
     # alone and estimate again (suite 0.1271 -> 0.0909 m: S2 every 2nd / 3rd frame 10.98 / 12.36 -> 0.54 / 1.02 m,
     # S2 second half 0.98 -> 0.21 m; every other row unchanged)
-    research_after_miss: bool = False  # when the motion model was off (the first frames, a turn, frames dropped),
+    research_after_miss: bool = True  # when the motion model was off (the first frames, a turn, frames dropped),
     # search the local map again within search_radius of the projections from the estimated pose and refine once
-    # more (the near points the wrong prediction missed) ... (suite 0.0909 -> 0.0887 m: raw 0001 every 3rd frame
-    # -3.8 %, seeds -6..-12 %, S2 +3.4 %; but the 10-lap raw 0001 run broke: a 14 m jump in lap 5, APE 6.96 m)
+    # more (the near points the wrong prediction missed) ... (session 7, with covisibility.earlier_pass: suite
+    # 0.0908 -> 0.0885 m, worst row s2/every3 15.20 -> 15.10 mm/m; raw 0001 every 2nd / 3rd frame -6.6 / -3.8 %,
+    # seeds -6..-12 %, S2 +3.4 %; the 10-lap raw 0001 run stays healthy, APE 0.0459 m, no keyframe after lap 1.
+    # Session 6 had measured it off: the 10-lap run broke, the chain earlier_pass mends)
     research_shift_px: float = 6.0  # ... i.e. when the estimate moved the projections of the local map by more
     # than this (90th percentile, level-0 px) from the predicted ones, or the narrow search had failed
 
