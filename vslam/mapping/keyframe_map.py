@@ -40,10 +40,14 @@ class KeyframeMap:
         self.keyframe_ms: list[float] = []  # per keyframe: the time add() took
 
     def add(self, kf: Keyframe, left: np.ndarray, log: KeyframeLog, points: MapPoints) -> None:
-        """A new keyframe (with its left image): its grey values, then every keyframe's points collected again."""
+        """A new keyframe (with its left image): its grey values, then the points of the oldest keyframe still
+        holding observations, collected for the last time (the next keyframe releases them); `collect` at the end
+        takes the rest. The same chunks as collecting every keyframe each time: a chunk's last collection wins."""
         t0 = time.perf_counter()
         self.add_keyframe(kf, left)
-        self.collect(log, points)
+        window = self._window(log)
+        if window:
+            self._chunks[window[0].id] = self._chunk(window[0], window, points)
         self.keyframe_ms.append((time.perf_counter() - t0) * 1e3)
 
     def add_keyframe(self, kf: Keyframe, left: np.ndarray) -> None:
@@ -53,14 +57,20 @@ class KeyframeMap:
         c = np.clip(np.rint(uv[:, 0]).astype(int), 0, left.shape[1] - 1)
         self._grey[kf.id] = np.asarray(left[r, c], dtype=np.uint8)
 
-    def collect(self, log: KeyframeLog, points: MapPoints) -> None:
-        """(Re)collect the points created by every keyframe still holding observations (ids are consistent now)."""
+    @staticmethod
+    def _window(log: KeyframeLog) -> list[Keyframe]:
+        """The newest keyframes still holding their per-feature data, oldest first."""
         window: list[Keyframe] = []
         for kf in reversed(log.keyframes):
             if len(kf.point_ids) == 0 and len(kf.features.uv) == 0:
                 break
             window.append(kf)
         window.reverse()
+        return window
+
+    def collect(self, log: KeyframeLog, points: MapPoints) -> None:
+        """(Re)collect the points created by every keyframe still holding observations (ids are consistent now)."""
+        window = self._window(log)
         for kf in window:
             self._chunks[kf.id] = self._chunk(kf, window, points)
 
