@@ -21,6 +21,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from vslam.backend import graph_kernels
 from vslam.backend.fast_se3 import se3_jacobians_inverse_into, se3_log_fast
 from vslam.backend.information import sqrt_information as _sqrt_information
 from vslam.backend.residuals import Group
@@ -50,6 +51,7 @@ class EdgeBlocks:
         self._order: np.ndarray | None = None  # edge order (`orient`); None: as given
         self.num_forward = len(i)  # edges before the first reversed one
         self._minus_ad_z_inv: np.ndarray | None = None  # -Ad(Z^-1) (E, k, k), built on the first linearisation
+        self._ones: np.ndarray | None = None  # unit edge weights (E,) for `add_rows`
         self.E, self.k = len(i), 6 if group.dim == 3 else 3
         self._buffers: dict[str, np.ndarray] = {}
         self._views: dict[str, np.ndarray] | None = None  # work arrays in one shared arena (`_buffer`)
@@ -108,11 +110,32 @@ class EdgeBlocks:
 
     def squared_errors(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Errors e = Log(Z^-1 X_i^-1 X_j) (E, k) and squared whitened errors |R e|^2 = e^T Ω e (E,) at poses
-        (N, d, d), in this object's edge order (new arrays): a sum of squares, never negative. All edges at once:
-        in chunks (as `blocks`) the ~25 numpy calls per chunk cost more than the cache gains (parking-garage 2.1
-        vs 1.7 ms per cost)."""
+        (N, d, d), in this object's edge order (new arrays): a sum of squares, never negative. One compiled pass
+        (`graph_kernels`; parking-garage 0.9 vs 2.9 ms for `squared_errors_reference`, M3500 0.3 vs 2.0 ms)."""
+        e, s = np.empty((self.E, self.k)), np.empty(self.E)
+        kernel = graph_kernels.se3_squared_errors if self.group.dim == 3 else graph_kernels.se2_squared_errors
+        kernel(np.ascontiguousarray(poses, dtype=np.float64), self.i, self.j, self.Z_inv, self.sqrt_information, e, s)
+        return e, s
+
+    def squared_errors_reference(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`squared_errors` by numpy rows (the compiled pass's tested reference). All edges at once: in chunks
+        (as `blocks`) the ~25 numpy calls per chunk cost more than the cache gains (parking-garage 2.1 vs 1.7 ms)."""
         e = self.errors(self.relative_poses(poses))
         return e, whitened_squares(self.sqrt_information, e)
+
+    def add_rows(self, e: np.ndarray, weights: np.ndarray | None, target: np.ndarray, out: np.ndarray) -> None:
+        """Add every edge's normal-equation k-rows at errors e (E, k), each edge's Ω scaled by weights (E,) (all 1
+        when None), into out (rows, k) at target (E, 3k + 2) (the layout of `blocks`, whose numpy rows are this
+        compiled pass's tested reference: parking-garage 3.6 vs 7.8 ms, M3500 1.0 vs 4.1 ms)."""
+        if self._minus_ad_z_inv is None:
+            self._minus_ad_z_inv = -self.group.adjoint(self.Z_inv)
+        if weights is None:
+            if self._ones is None:
+                self._ones = np.ones(self.E)
+            weights = self._ones
+        kernel = graph_kernels.se3_add_edge_rows if self.group.dim == 3 else graph_kernels.se2_add_edge_rows
+        kernel(np.ascontiguousarray(e), self.sqrt_information, self._minus_ad_z_inv,
+               np.ascontiguousarray(weights, dtype=np.float64), self.num_forward, target, out)
 
     def orient(self, flipped: np.ndarray, order: np.ndarray) -> None:
         """Use the edges where flipped (E,) is True reversed (the assembly wants every edge oriented one way,

@@ -162,18 +162,14 @@ class PoseGraphProblem:
             self._squared_errors(poses)
             cache = self._cache
         _, e, s = cache
-        omega = self.edge_blocks.information
+        w = None
         if self.robust or edge_weights is not None:
             _, w = self.losses_and_weights(s, edge_weights)
-            omega = omega * w[:, None, None]
-        return system.assemble_edge_blocks(self.edge_blocks.blocks(e, omega))
+        return system.assemble_rows(lambda target, out: self.edge_blocks.add_rows(e, w, target, out))
 
     def retract(self, poses: np.ndarray, step: np.ndarray) -> np.ndarray:
         """Poses with free nodes moved by step (free, k) on the manifold, X ⊞ d = X Exp(d)."""
-        out = poses.copy()
-        free = self.system.free_nodes
-        out[free] = self.group.retract(poses[free], step)
-        return out
+        return self.group.retract_nodes(poses, self.system.free_nodes, step)
 
 
 def _sel_mask(sel: slice | np.ndarray, num_edges: int) -> np.ndarray:

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import ctypes
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
 import numpy as np
@@ -327,6 +327,19 @@ class NormalEquations:
             else:  # pragma: no cover - scipy without its private kernels
                 S = sp.csc_matrix((np.ones(cols), target, np.arange(cols + 1)), shape=(self._rows, cols))
                 out += S @ rows.reshape(cols, k)
+        return out[: self.nnz // k].reshape(-1), out[self.nnz // k: self._rows - 1].reshape(-1)
+
+    def assemble_rows(self, add_rows: Callable[[np.ndarray, np.ndarray], None]) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and g (n,) from add_rows(target, out), which adds each edge's k-rows (the layout of
+        `assemble_edge_blocks`' chunks, edges in `edge_order`) into out (rows, k) at rows target (E, 3k + 2) (a
+        compiled pass: `EdgeBlocks.add_rows`). Both are views of one buffer, overwritten by the next assembly."""
+        k = self.k
+        if self._out is None:
+            self._out = np.zeros((self._rows, k))
+        else:
+            self._out.fill(0.0)
+        add_rows(self._target.reshape(-1, 3 * k + 2), self._out)
+        out = self._out
         return out[: self.nnz // k].reshape(-1), out[self.nnz // k: self._rows - 1].reshape(-1)
 
     def diagonal(self, data: np.ndarray) -> np.ndarray:
