@@ -151,12 +151,11 @@ def se2_squared_errors(
 @numba.njit(cache=True, nogil=True, inline="always")
 def _add_rows(
     first: np.ndarray, second: np.ndarray, R: np.ndarray, e: np.ndarray, weight: float, target: np.ndarray,
-    out: np.ndarray, A: np.ndarray, B: np.ndarray, r: np.ndarray,
+    out: np.ndarray, A: np.ndarray, B: np.ndarray, r: np.ndarray, k: int,
 ) -> None:
     """Add one edge's k-rows to out (rows, k) at target (3k + 2,) (the layout of `EdgeBlocks.blocks`): with
     A = R first, B = R second, r = R e, times weight: the rows of B^T A and B^T B interleaved, r^T A, r^T B, the rows
-    of A^T A."""
-    k = e.shape[0]
+    of A^T A. k: the tangent dimension, passed as a literal so that the compiler sees fixed loop bounds."""
     for p in range(k):
         for c in range(k):
             acc_a = 0.0
@@ -280,9 +279,9 @@ def se3_add_edge_rows(
                 Ji[p + 3, c] = yx
                 Ji[p, c + 3] = 0.0
         if n < num_forward:
-            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r)
+            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r, 6)
         else:
-            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r)
+            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r, 6)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -306,9 +305,9 @@ def se2_add_edge_rows(
             for c in range(3):
                 Ji[p, c] = Jl[p, 0] * M[0, c] + Jl[p, 1] * M[1, c] + Jl[p, 2] * M[2, c]
         if n < num_forward:
-            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r)
+            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r, 3)
         else:
-            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r)
+            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r, 3)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
