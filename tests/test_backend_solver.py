@@ -181,18 +181,22 @@ def _block_graph_lower(num_blocks: int, a: np.ndarray, b: np.ndarray, order: np.
 
 
 @needs_cholmod
-def test_flop_count_and_ordering_choice_against_cholmod_factors() -> None:
+def test_block_ordering_reduces_the_scalar_factors_fill() -> None:
+    # A 20 x 20 grid of nodes numbered at random: the natural order fills the factor, AMD on the block graph must
+    # not. Oracle: the sum of squared column counts (flops) of CHOLMOD's simplicial factor of the scalar matrix of
+    # 6 x 6 blocks, in each order.
     import scipy.sparse as sp
 
     rng = np.random.default_rng(4)
-    M, k = 300, 6
-    a = np.concatenate([np.arange(M - 1), rng.integers(0, M, 900)])  # a chain plus many loops: a dense factor
-    b = np.concatenate([np.arange(1, M), rng.integers(0, M, 900)])
-    keep = a != b
-    a, b = a[keep], b[keep]
+    side, k = 20, 6
+    M = side * side
+    grid = np.arange(M).reshape(side, side)
+    a = np.concatenate([grid[:, :-1].ravel(), grid[:-1, :].ravel()])
+    b = np.concatenate([grid[:, 1:].ravel(), grid[1:, :].ravel()])
+    label = rng.permutation(M)
+    a, b = label[a], label[b]
 
     def scalar_flops(order: np.ndarray) -> float:
-        # Oracle: sum of squared column counts of CHOLMOD's simplicial factor of the scalar (k x k blocks) matrix.
         L = sp.kron(_block_graph_lower(M, a, b, order), np.ones((k, k)), format="csc")
         L = sp.tril(L + sp.identity(M * k) * (k * 4.0 * len(a)), format="csc")
         factor = linear_system.cholmod.analyze(L, mode="simplicial", ordering_method="natural")
@@ -200,15 +204,9 @@ def test_flop_count_and_ordering_choice_against_cholmod_factors() -> None:
         counts = np.diff(factor.L().indptr).astype(np.float64)
         return float(np.sum(counts * counts))
 
-    mmd_order, mmd_counts = linear_system._mmd_ordering(M, a, b)
-    assert linear_system._flops(mmd_counts, k) == pytest.approx(scalar_flops(mmd_order), rel=1e-12)
-    chosen = linear_system.block_ordering_for_cholmod(M, a, b, k)
+    chosen = linear_system.block_ordering_for_cholmod(M, a, b)
     assert np.array_equal(np.sort(chosen), np.arange(M))
-    amd = linear_system.cholmod.analyze(_block_graph_lower(M, a, b, np.arange(M)), mode="simplicial",
-                                        ordering_method="amd").P()
-    flops = {"chosen": scalar_flops(chosen), "mmd": scalar_flops(mmd_order), "amd": scalar_flops(amd)}
-    assert flops["chosen"] > 1e8  # the regime where both orderings are compared
-    assert flops["chosen"] == pytest.approx(min(flops["mmd"], flops["amd"]), rel=1e-12)
+    assert scalar_flops(chosen) < 0.2 * scalar_flops(np.arange(M))
 
 
 @pytest.mark.parametrize("solver", SOLVERS)

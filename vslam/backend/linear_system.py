@@ -10,8 +10,7 @@ non-zero per column (which row goes where) with those rows, into one buffer kept
 COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node), expanded to the k scalars of each node:
-- with CHOLMOD, its AMD on the block graph (~1 ms), plus SuperLU's minimum degree on A^T + A (4-6 ms) when AMD's
-  factor needs more than 1e8 flops, keeping whichever needs fewer (`block_ordering_for_cholmod`);
+- with CHOLMOD, its AMD on the block graph (~1 ms, `block_ordering_for_cholmod`);
 - with SuperLU, the minimum degree only. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve,
   loaded 2-core machine): SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural
   0.10 s; the block minimum degree gives 1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M)
@@ -96,36 +95,25 @@ def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _mmd_ordering(num_blocks, a, b)[0]
 
 
-def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
-    """Fill-reducing order (num_blocks,) of the block graph for CHOLMOD's factorisation of k x k blocks.
+def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Fill-reducing order (num_blocks,) of the block graph with edges (a, b) for CHOLMOD: its AMD (with the
+    elimination-tree postorder), ~1 ms.
 
-    CHOLMOD's AMD on the block graph (with its elimination-tree postorder) takes ~1 ms where SuperLU's minimum
-    degree takes 4-6 ms, and factorises as fast or faster where the factor is sparse (same H, interleaved, loaded
-    2-core machine: parking-garage 8.5 vs 10.0 ms, M3500 4.1 vs 4.4 ms). Where the factor is dense, minimum degree's
-    lower fill wins (sphere2500: 2.75e8 vs 4.0e8 flops, 39.5 vs 48 ms per factorisation), so when AMD's factor needs
-    more than 1e8 flops (one factorisation then costs far more than a second ordering) minimum degree is computed
-    too and the ordering with fewer flops is kept. Flops come from the block factor's column counts (`_flops`).
-    """
+    AMD factorises as fast as SuperLU's minimum degree or faster everywhere, although its factor can need more
+    flops (same H, interleaved, loaded 2-core machine: parking-garage 8.5 vs 10.0 ms, M3500 4.1 vs 4.4 ms;
+    sphere2500, 4.05e8 vs 2.75e8 flops, CPU time 35-38 vs 36-40 ms, best and median of 25): the supernodal factor
+    is not bound by its flops. Minimum degree (4-8 ms more set-up) is therefore not computed for CHOLMOD."""
     if num_blocks == 0:
         return np.zeros(0, dtype=np.int64)
     keep = (a >= 0) & (b >= 0) & (a != b)
     lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
     diag = np.arange(num_blocks)
-    # Lower triangle, diagonally dominant values: the numeric factor only reveals the symbolic one's column counts.
-    L = sp.csc_matrix(
-        (np.concatenate([np.ones(len(lo)), np.full(num_blocks, 4.0 * len(lo) + 1.0)]),
-         (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
+    L = sp.csc_matrix(  # lower triangle; values are not read by the analysis
+        (np.ones(len(lo) + num_blocks), (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
         shape=(num_blocks, num_blocks),
     )
     with _serial_openmp():
-        factor = cholmod.analyze(L, mode="simplicial", ordering_method="amd")
-        factor.cholesky_inplace(L)
-    order, flops = factor.P(), _flops(np.diff(factor.L().indptr), k)
-    if flops > 1e8:
-        mmd_order, mmd_counts = _mmd_ordering(num_blocks, a, b)
-        if _flops(mmd_counts, k) < flops:
-            order = mmd_order
-    return order
+        return cholmod.analyze(L, mode="simplicial", ordering_method="amd").P()
 
 
 def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -143,13 +131,6 @@ def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.nda
     lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SUPERLU_SPD)
     # perm_c[old] = new column position. Without pivoting (symmetric mode) L has the Cholesky factor's pattern.
     return np.argsort(lu.perm_c), np.diff(lu.L.indptr)
-
-
-def _flops(block_column_counts: np.ndarray, k: int) -> float:
-    """Cholesky flops (sum of squared scalar column counts) of a factor of k x k blocks with these block counts."""
-    # A block column of c blocks (diagonal included) has k scalar columns of k c, k c - 1, ..., k c - k + 1 entries.
-    c = k * block_column_counts.astype(np.float64)[:, None] - np.arange(k)
-    return float(np.sum(c * c))
 
 
 def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
@@ -187,7 +168,7 @@ class NormalEquations:
         self.n = self.num_blocks * k
         bi, bj = block_of_node[i], block_of_node[j]
         if self.linear_solver == "cholmod":
-            order = block_ordering_for_cholmod(self.num_blocks, bi, bj, k)
+            order = block_ordering_for_cholmod(self.num_blocks, bi, bj)
         else:
             order = block_ordering(self.num_blocks, bi, bj)
         new_pos = np.empty(self.num_blocks, dtype=np.int64)
