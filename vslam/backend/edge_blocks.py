@@ -41,20 +41,46 @@ class EdgeBlocks:
         """Edges with node indices i, j (E,), inverse measurements Z_inv (E, d, d), information Ω (E, k, k) and its
         upper-triangular factor R (E, k, k), Ω = R^T R (computed here when not given; Ω must be positive definite)."""
         self.group = group
-        self.i, self.j, self.Z_inv, self.information = i, j, Z_inv, information
+        self.i, self.j = i, j
         if sqrt_information is None:
             sqrt_information, failed = _sqrt_information(information)
             if failed.any():
                 first = int(np.flatnonzero(failed)[0])
                 raise np.linalg.LinAlgError(f"information of edge {first} is not positive definite")
-        self.sqrt_information = sqrt_information
+        # The per-edge matrices stay in the given order (`orient` reorders only i, j): the compiled passes read
+        # them through `edge_index`, so no (E, k, k) copy is made (parking-garage: 6.4 ms of page faults for
+        # reordered copies of Z^-1, Ω and R on a loaded machine).
+        self._given = {"Z_inv": Z_inv, "information": information, "sqrt_information": sqrt_information}
+        self._reordered: dict[str, np.ndarray] = {}
         self._order: np.ndarray | None = None  # edge order (`orient`); None: as given
+        self._edge_index: np.ndarray | None = None  # given index of each edge in this object's order
         self.num_forward = len(i)  # edges before the first reversed one
-        self._minus_ad_z_inv: np.ndarray | None = None  # -Ad(Z^-1) (E, k, k), built on the first linearisation
+        self._minus_ad_z_inv: np.ndarray | None = None  # -Ad(Z^-1) (E, k, k), given order (`_minus_ad`)
         self._ones: np.ndarray | None = None  # unit edge weights (E,) for `add_rows`
         self.E, self.k = len(i), 6 if group.dim == 3 else 3
         self._buffers: dict[str, np.ndarray] = {}
         self._views: dict[str, np.ndarray] | None = None  # work arrays in one shared arena (`_buffer`)
+
+    def _in_order(self, name: str) -> np.ndarray:
+        """A per-edge array of the constructor in this object's edge order (a copy, made once, when reordered)."""
+        given = self._given[name]
+        if self._order is None:
+            return given
+        if name not in self._reordered:
+            self._reordered[name] = given[self._order]
+        return self._reordered[name]
+
+    Z_inv = property(lambda self: self._in_order("Z_inv"), doc="Inverse measurements (E, d, d), this order.")
+    information = property(lambda self: self._in_order("information"), doc="Information Ω (E, k, k), this order.")
+    sqrt_information = property(lambda self: self._in_order("sqrt_information"),
+                                doc="Upper-triangular R (E, k, k), Ω = R^T R, this order.")
+
+    @property
+    def edge_index(self) -> np.ndarray:
+        """Index (E,) into the constructor's per-edge arrays of each edge in this object's order (int64)."""
+        if self._edge_index is None:
+            self._edge_index = np.arange(self.E, dtype=np.int64) if self._order is None else self._order
+        return self._edge_index
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A persistent float64 work array (contents undefined until written).
@@ -114,7 +140,8 @@ class EdgeBlocks:
         (`graph_kernels`; parking-garage 0.9 vs 2.9 ms for `squared_errors_reference`, M3500 0.3 vs 2.0 ms)."""
         e, s = np.empty((self.E, self.k)), np.empty(self.E)
         kernel = graph_kernels.se3_squared_errors if self.group.dim == 3 else graph_kernels.se2_squared_errors
-        kernel(np.ascontiguousarray(poses, dtype=np.float64), self.i, self.j, self.Z_inv, self.sqrt_information, e, s)
+        kernel(np.ascontiguousarray(poses, dtype=np.float64), self.i, self.j, self.edge_index, self._given["Z_inv"],
+               self._given["sqrt_information"], e, s)
         return e, s
 
     def squared_errors_reference(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -127,15 +154,19 @@ class EdgeBlocks:
         """Add every edge's normal-equation k-rows at errors e (E, k), each edge's Ω scaled by weights (E,) (all 1
         when None), into out (rows, k) at target (E, 3k + 2) (the layout of `blocks`, whose numpy rows are this
         compiled pass's tested reference: parking-garage 3.6 vs 7.8 ms, M3500 1.0 vs 4.1 ms)."""
-        if self._minus_ad_z_inv is None:
-            self._minus_ad_z_inv = -self.group.adjoint(self.Z_inv)
         if weights is None:
             if self._ones is None:
                 self._ones = np.ones(self.E)
             weights = self._ones
         kernel = graph_kernels.se3_add_edge_rows if self.group.dim == 3 else graph_kernels.se2_add_edge_rows
-        kernel(np.ascontiguousarray(e), self.sqrt_information, self._minus_ad_z_inv,
+        kernel(np.ascontiguousarray(e), self.edge_index, self._given["sqrt_information"], self._minus_ad(),
                np.ascontiguousarray(weights, dtype=np.float64), self.num_forward, target, out)
+
+    def _minus_ad(self) -> np.ndarray:
+        """-Ad(Z^-1) (E, k, k) in the given edge order, built on the first linearisation."""
+        if self._minus_ad_z_inv is None:
+            self._minus_ad_z_inv = -self.group.adjoint(self._given["Z_inv"])
+        return self._minus_ad_z_inv
 
     def orient(self, flipped: np.ndarray, order: np.ndarray) -> None:
         """Use the edges where flipped (E,) is True reversed (the assembly wants every edge oriented one way,
@@ -145,11 +176,10 @@ class EdgeBlocks:
         self.num_forward = int(len(flipped) - np.count_nonzero(flipped))
         if self.num_forward == len(flipped):
             return  # nothing reversed: the given order already is the assembly order
-        self._order = np.asarray(order)
+        self._order = np.ascontiguousarray(order, dtype=np.int64)
         self.i, self.j = self.i[order], self.j[order]
-        self.Z_inv, self.information = self.Z_inv[order], self.information[order]
-        self.sqrt_information = self.sqrt_information[order]
-        self._minus_ad_z_inv = None
+        self._reordered.clear()
+        self._edge_index = None
 
     def public(self, x: np.ndarray) -> np.ndarray:
         """Per-edge values (E, ...) in the edges' given order, from values in this object's order (`orient`)."""
@@ -178,8 +208,9 @@ class EdgeBlocks:
         7.7 ms in one go (512: 7.4, 2048: 6.9), sphere2500 7.4 vs 7.4.
         """
         E = self.E
-        if self._minus_ad_z_inv is None:
-            self._minus_ad_z_inv = -self.group.adjoint(self.Z_inv)
+        minus_ad = self._minus_ad()
+        if self._order is not None:
+            minus_ad = minus_ad[self._order]
         W = self._buffer("W", (min(E, CHUNK_EDGES), 3 * self.k + 2, self.k))
         # Chunks run over all edges: the one holding the first reversed edge has both kinds (`_chunk_blocks`
         # handles them in one pass), so a small graph is one chunk, not one per orientation (smallGrid3D, 297
@@ -187,7 +218,7 @@ class EdgeBlocks:
         for c0 in range(0, E, CHUNK_EDGES):
             c1 = min(E, c0 + CHUNK_EDGES)
             split = min(max(self.num_forward - c0, 0), c1 - c0)
-            self._chunk_blocks(e[c0:c1], omega[c0:c1], self._minus_ad_z_inv[c0:c1], W[: c1 - c0], split)
+            self._chunk_blocks(e[c0:c1], omega[c0:c1], minus_ad[c0:c1], W[: c1 - c0], split)
             yield c0, W[: c1 - c0]
 
     def _chunk_blocks(

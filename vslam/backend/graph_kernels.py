@@ -126,26 +126,32 @@ def _whitened_square(R: np.ndarray, e: np.ndarray, r: np.ndarray) -> float:
 
 @numba.njit(cache=True, nogil=True)
 def se3_squared_errors(
-    poses: np.ndarray, i: np.ndarray, j: np.ndarray, Z_inv: np.ndarray, R: np.ndarray, e: np.ndarray, s: np.ndarray
+    poses: np.ndarray, i: np.ndarray, j: np.ndarray, index: np.ndarray, Z_inv: np.ndarray, R: np.ndarray,
+    e: np.ndarray, s: np.ndarray,
 ) -> None:
-    """Errors e (E, 6) and squared whitened errors s (E,) = |R e|^2 of SE(3) edges (i, j) at poses (N, 4, 4)."""
+    """Errors e (E, 6) and squared whitened errors s (E,) = |R e|^2 of SE(3) edges (i, j) at poses (N, 4, 4);
+    edge n's Z^-1 and R are Z_inv[index[n]], R[index[n]]."""
     d = np.empty((3, 4))
     m = np.empty((3, 4))
     r = np.empty(6)
     for n in range(i.shape[0]):
-        _se3_error(poses, i[n], j[n], Z_inv[n], d, m, e[n])
-        s[n] = _whitened_square(R[n], e[n], r)
+        g = index[n]
+        _se3_error(poses, i[n], j[n], Z_inv[g], d, m, e[n])
+        s[n] = _whitened_square(R[g], e[n], r)
 
 
 @numba.njit(cache=True, nogil=True)
 def se2_squared_errors(
-    poses: np.ndarray, i: np.ndarray, j: np.ndarray, Z_inv: np.ndarray, R: np.ndarray, e: np.ndarray, s: np.ndarray
+    poses: np.ndarray, i: np.ndarray, j: np.ndarray, index: np.ndarray, Z_inv: np.ndarray, R: np.ndarray,
+    e: np.ndarray, s: np.ndarray,
 ) -> None:
-    """Errors e (E, 3) and squared whitened errors s (E,) = |R e|^2 of SE(2) edges (i, j) at poses (N, 3, 3)."""
+    """Errors e (E, 3) and squared whitened errors s (E,) = |R e|^2 of SE(2) edges (i, j) at poses (N, 3, 3);
+    edge n's Z^-1 and R are Z_inv[index[n]], R[index[n]]."""
     r = np.empty(3)
     for n in range(i.shape[0]):
-        _se2_error(poses, i[n], j[n], Z_inv[n], e[n])
-        s[n] = _whitened_square(R[n], e[n], r)
+        g = index[n]
+        _se2_error(poses, i[n], j[n], Z_inv[g], e[n])
+        s[n] = _whitened_square(R[g], e[n], r)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -195,11 +201,12 @@ def _add_rows(
 
 @numba.njit(cache=True, nogil=True)
 def se3_add_edge_rows(
-    e: np.ndarray, R: np.ndarray, minus_ad_z_inv: np.ndarray, weights: np.ndarray, num_forward: int,
-    target: np.ndarray, out: np.ndarray,
+    e: np.ndarray, index: np.ndarray, R: np.ndarray, minus_ad_z_inv: np.ndarray, weights: np.ndarray,
+    num_forward: int, target: np.ndarray, out: np.ndarray,
 ) -> None:
     """Add every SE(3) edge's normal-equation rows at errors e (E, 6) into out (rows, 6) at target (E, 20):
-    Jj = Jr^-1(e), Ji = Jl^-1(e) (-Ad(Z^-1)) (`EdgeBlocks.blocks`), edges from num_forward on used reversed."""
+    Jj = Jr^-1(e), Ji = Jl^-1(e) (-Ad(Z^-1)) (`EdgeBlocks.blocks`), edges from num_forward on used reversed; edge
+    n's R and -Ad(Z^-1) are R[index[n]], minus_ad_z_inv[index[n]], its weight weights[n]."""
     Jr = np.empty((6, 6))
     Ji = np.empty((6, 6))
     Jl = np.empty((6, 6))
@@ -266,7 +273,7 @@ def se3_add_edge_rows(
         Jl[5, 0] += hv1
         Jl[5, 1] -= hv0
         # Ji = Jl^-1 (-Ad): both block lower triangular [[X, 0], [Y, X]], so Ji = [[X X', 0], [Y X' + X Y', X X']].
-        M = minus_ad_z_inv[n]
+        M = minus_ad_z_inv[index[n]]
         for p in range(3):
             for c in range(3):
                 xx = 0.0
@@ -279,18 +286,19 @@ def se3_add_edge_rows(
                 Ji[p + 3, c] = yx
                 Ji[p, c + 3] = 0.0
         if n < num_forward:
-            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r, 6)
+            _add_rows(Ji, Jr, R[index[n]], e[n], weights[n], target[n], out, A, B, r, 6)
         else:
-            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r, 6)
+            _add_rows(Jr, Ji, R[index[n]], e[n], weights[n], target[n], out, A, B, r, 6)
 
 
 @numba.njit(cache=True, nogil=True)
 def se2_add_edge_rows(
-    e: np.ndarray, R: np.ndarray, minus_ad_z_inv: np.ndarray, weights: np.ndarray, num_forward: int,
-    target: np.ndarray, out: np.ndarray,
+    e: np.ndarray, index: np.ndarray, R: np.ndarray, minus_ad_z_inv: np.ndarray, weights: np.ndarray,
+    num_forward: int, target: np.ndarray, out: np.ndarray,
 ) -> None:
     """Add every SE(2) edge's normal-equation rows at errors e (E, 3) into out (rows, 3) at target (E, 11):
-    Jj = Jr^-1(e), Ji = Jr^-1(-e) (-Ad(Z^-1)), edges from num_forward on used reversed."""
+    Jj = Jr^-1(e), Ji = Jr^-1(-e) (-Ad(Z^-1)), edges from num_forward on used reversed; edge n's R and -Ad(Z^-1)
+    are R[index[n]], minus_ad_z_inv[index[n]], its weight weights[n]."""
     Jr = np.empty((3, 3))
     Jl = np.empty((3, 3))
     Ji = np.empty((3, 3))
@@ -300,14 +308,14 @@ def se2_add_edge_rows(
     for n in range(e.shape[0]):
         _se2_jr_inverse(e[n, 0], e[n, 1], e[n, 2], Jr)
         _se2_jr_inverse(-e[n, 0], -e[n, 1], -e[n, 2], Jl)
-        M = minus_ad_z_inv[n]
+        M = minus_ad_z_inv[index[n]]
         for p in range(3):
             for c in range(3):
                 Ji[p, c] = Jl[p, 0] * M[0, c] + Jl[p, 1] * M[1, c] + Jl[p, 2] * M[2, c]
         if n < num_forward:
-            _add_rows(Ji, Jr, R[n], e[n], weights[n], target[n], out, A, B, r, 3)
+            _add_rows(Ji, Jr, R[index[n]], e[n], weights[n], target[n], out, A, B, r, 3)
         else:
-            _add_rows(Jr, Ji, R[n], e[n], weights[n], target[n], out, A, B, r, 3)
+            _add_rows(Jr, Ji, R[index[n]], e[n], weights[n], target[n], out, A, B, r, 3)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

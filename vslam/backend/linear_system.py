@@ -36,6 +36,7 @@ import os
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
@@ -133,6 +134,19 @@ def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.nda
     return np.argsort(lu.perm_c), np.diff(lu.L.indptr)
 
 
+@numba.njit(cache=True, nogil=True)
+def _write_block_row_indices(seg: np.ndarray, first_row: np.ndarray, indices: np.ndarray) -> None:
+    """indices[seg[t, b], a] = first_row[t] + a: the k scalar row indices of block t in each of its k columns'
+    segments (`NormalEquations`; parking-garage 1.6 ms as a numpy scatter of (T, k, k) values)."""
+    k = indices.shape[1]
+    for t in range(seg.shape[0]):
+        base = first_row[t]
+        for b in range(k):
+            row = seg[t, b]
+            for a in range(k):
+                indices[row, a] = base + a
+
+
 def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
     """Whether two 1-D arrays are views of exactly the same memory (start, length, stride)."""
     return (a.__array_interface__["data"][0] == b.__array_interface__["data"][0] and a.shape == b.shape
@@ -228,7 +242,7 @@ class NormalEquations:
         # The row indices, written per segment (k entries) instead of gathered per entry from nnz-sized index
         # arrays: 0.7 vs 2.7 ms (line profiler) and ~900 fewer page faults on parking-garage.
         indices = np.empty((seg_rows, k), dtype=np.int32)
-        indices[seg[:T]] = (brow * k).astype(np.int32)[:, None, None] + r.astype(np.int32)
+        _write_block_row_indices(seg[:T], brow * k, indices)
         self._indices = indices.reshape(-1)
         self._indptr = np.zeros(self.n + 1, dtype=np.int32)
         np.cumsum(np.repeat(count * k, k), out=self._indptr[1:])
