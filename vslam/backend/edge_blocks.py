@@ -4,7 +4,8 @@ For an edge with error e = Log(Z^-1 X_i^-1 X_j), Jacobians Jj = Jr^-1(e) and Ji 
 and information Ω: H_ii = Ji^T Ω Ji, H_jj = Jj^T Ω Jj, H_ji = Jj^T Ω Ji, g_i = Ji^T Ω e, g_j = Jj^T Ω e.
 Edges may be used reversed (`orient`): the same cost term with the Jacobians of its two ends exchanged.
 The blocks and gradients go, a chunk of edges at a time, into one (C, 3k + 2, k) array whose rows the sparse
-assembly adds as they are.
+assembly adds as they are. The optimiser uses the compiled single passes of `graph_kernels` (`squared_errors`,
+`add_rows`); the numpy rows here (`squared_errors_reference`, `blocks`) are their tested reference.
 
 Why buffers: every temporary of a pose graph is an (E, 6, 6) array of a few MB. Allocated afresh, glibc hands each
 one back to the kernel when it is freed and the next allocation page-faults it in again (with transparent huge

@@ -4,10 +4,11 @@ The pattern (which scalar entries of H are non-zero, and where each edge's block
 edges and fixed nodes, so it is built once (`NormalEquations`). Only the lower triangle of the symmetric H is
 stored, in CSC; every column of a k x k block is a contiguous run of k entries starting at a multiple of k, so the
 CSC data viewed as rows of k holds one row per block column, and the gradient one row per node. Each edge's blocks
-come as such rows (`EdgeBlocks.blocks`, a chunk of edges at a time, edges oriented so that their off-diagonal block
-is stored as computed, in `edge_order`), and assembly adds each chunk by a product of a sparse matrix with one
-non-zero per column (which row goes where) with those rows, into one buffer kept for the optimisation: no
-COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
+come as such rows, edges oriented so that their off-diagonal block is stored as computed, in `edge_order`: a
+compiled pass (`EdgeBlocks.add_rows` through `assemble_rows`) adds each edge's rows straight into one buffer kept for
+the optimisation, at the rows `_target` precomputes (no COO -> CSC conversion, no per-scalar scatter). The numpy
+reference (`EdgeBlocks.blocks`, a chunk of edges at a time, through `assemble_edge_blocks`) adds each chunk by a
+product of a sparse matrix with one non-zero per column (which row goes where) with those rows.
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node), expanded to the k scalars of each node:
 - with CHOLMOD, its AMD on the block graph (~1 ms, `block_ordering_for_cholmod`);
