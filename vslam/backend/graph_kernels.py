@@ -60,8 +60,10 @@ def _se3_error(
     # D = X_a^-1 X_b = [R_a^T R_b, R_a^T (t_b - t_a)] into d, then M = Z^-1 D into m.
     for r in range(3):
         for c in range(3):
-            d[r, c] = poses[a, 0, r] * poses[b, 0, c] + poses[a, 1, r] * poses[b, 1, c] + poses[a, 2, r] * poses[b, 2, c]
-        d[r, 3] = (poses[a, 0, r] * (poses[b, 0, 3] - poses[a, 0, 3]) + poses[a, 1, r] * (poses[b, 1, 3] - poses[a, 1, 3])
+            d[r, c] = (poses[a, 0, r] * poses[b, 0, c] + poses[a, 1, r] * poses[b, 1, c]
+                       + poses[a, 2, r] * poses[b, 2, c])
+        d[r, 3] = (poses[a, 0, r] * (poses[b, 0, 3] - poses[a, 0, 3])
+                   + poses[a, 1, r] * (poses[b, 1, 3] - poses[a, 1, 3])
                    + poses[a, 2, r] * (poses[b, 2, 3] - poses[a, 2, 3]))
     for r in range(3):
         for c in range(4):
