@@ -4,14 +4,14 @@ The pattern (which scalar entries of H are non-zero, and where each edge's block
 edges and fixed nodes, so it is built once (`NormalEquations`). Only the lower triangle of the symmetric H is
 stored, in CSC; every column of a k x k block is a contiguous run of k entries starting at a multiple of k, so the
 CSC data viewed as rows of k holds one row per block column, and the gradient one row per node. Each edge's blocks
-come as such rows (`EdgeBlocks.blocks`, a chunk of edges at a time, edges oriented so that their off-diagonal block
-is stored as computed, in `edge_order`), and assembly adds each chunk by a product of a sparse matrix with one
-non-zero per column (which row goes where) with those rows, into one buffer kept for the optimisation: no
-COO -> CSC conversion, no per-scalar scatter (parking-garage: 0.75 ms against 1.3 ms for `np.bincount`).
+come as such rows, edges oriented so that their off-diagonal block is stored as computed, in `edge_order`: a
+compiled pass (`EdgeBlocks.add_rows` through `assemble_rows`) adds each edge's rows straight into one buffer kept for
+the optimisation, at the rows `_target` precomputes (no COO -> CSC conversion, no per-scalar scatter). The numpy
+reference (`EdgeBlocks.blocks`, a chunk of edges at a time, through `assemble_edge_blocks`) adds each chunk by a
+product of a sparse matrix with one non-zero per column (which row goes where) with those rows.
 Fixed nodes are removed (the gauge). The variables are permuted by a fill-reducing ordering computed once on the
 BLOCK graph (one vertex per free node), expanded to the k scalars of each node:
-- with CHOLMOD, its AMD on the block graph (~1 ms), plus SuperLU's minimum degree on A^T + A (4-6 ms) when AMD's
-  factor needs more than 1e8 flops, keeping whichever needs fewer (`block_ordering_for_cholmod`);
+- with CHOLMOD, its AMD on the block graph (~1 ms, `block_ordering_for_cholmod`);
 - with SuperLU, the minimum degree only. Measured on sphere2500 (15k unknowns, one SuperLU factorisation + solve,
   loaded 2-core machine): SuperLU's own COLAMD 0.63 s, scalar MMD_AT_PLUS_A 0.19 s, block MMD_AT_PLUS_A + natural
   0.10 s; the block minimum degree gives 1.34M non-zeros in L, less than GTSAM's COLAMD (1.49M) or METIS (1.50M)
@@ -34,9 +34,10 @@ from __future__ import annotations
 
 import ctypes
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
@@ -96,36 +97,25 @@ def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _mmd_ordering(num_blocks, a, b)[0]
 
 
-def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray, k: int) -> np.ndarray:
-    """Fill-reducing order (num_blocks,) of the block graph for CHOLMOD's factorisation of k x k blocks.
+def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Fill-reducing order (num_blocks,) of the block graph with edges (a, b) for CHOLMOD: its AMD (with the
+    elimination-tree postorder), ~1 ms.
 
-    CHOLMOD's AMD on the block graph (with its elimination-tree postorder) takes ~1 ms where SuperLU's minimum
-    degree takes 4-6 ms, and factorises as fast or faster where the factor is sparse (same H, interleaved, loaded
-    2-core machine: parking-garage 8.5 vs 10.0 ms, M3500 4.1 vs 4.4 ms). Where the factor is dense, minimum degree's
-    lower fill wins (sphere2500: 2.75e8 vs 4.0e8 flops, 39.5 vs 48 ms per factorisation), so when AMD's factor needs
-    more than 1e8 flops (one factorisation then costs far more than a second ordering) minimum degree is computed
-    too and the ordering with fewer flops is kept. Flops come from the block factor's column counts (`_flops`).
-    """
+    AMD factorises as fast as SuperLU's minimum degree or faster everywhere, although its factor can need more
+    flops (same H, interleaved, loaded 2-core machine: parking-garage 8.5 vs 10.0 ms, M3500 4.1 vs 4.4 ms;
+    sphere2500, 4.05e8 vs 2.75e8 flops, CPU time 35-38 vs 36-40 ms, best and median of 25): the supernodal factor
+    is not bound by its flops. Minimum degree (4-8 ms more set-up) is therefore not computed for CHOLMOD."""
     if num_blocks == 0:
         return np.zeros(0, dtype=np.int64)
     keep = (a >= 0) & (b >= 0) & (a != b)
     lo, hi = np.minimum(a[keep], b[keep]), np.maximum(a[keep], b[keep])
     diag = np.arange(num_blocks)
-    # Lower triangle, diagonally dominant values: the numeric factor only reveals the symbolic one's column counts.
-    L = sp.csc_matrix(
-        (np.concatenate([np.ones(len(lo)), np.full(num_blocks, 4.0 * len(lo) + 1.0)]),
-         (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
+    L = sp.csc_matrix(  # lower triangle; values are not read by the analysis
+        (np.ones(len(lo) + num_blocks), (np.concatenate([hi, diag]), np.concatenate([lo, diag]))),
         shape=(num_blocks, num_blocks),
     )
     with _serial_openmp():
-        factor = cholmod.analyze(L, mode="simplicial", ordering_method="amd")
-        factor.cholesky_inplace(L)
-    order, flops = factor.P(), _flops(np.diff(factor.L().indptr), k)
-    if flops > 1e8:
-        mmd_order, mmd_counts = _mmd_ordering(num_blocks, a, b)
-        if _flops(mmd_counts, k) < flops:
-            order = mmd_order
-    return order
+        return cholmod.analyze(L, mode="simplicial", ordering_method="amd").P()
 
 
 def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -145,11 +135,17 @@ def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.nda
     return np.argsort(lu.perm_c), np.diff(lu.L.indptr)
 
 
-def _flops(block_column_counts: np.ndarray, k: int) -> float:
-    """Cholesky flops (sum of squared scalar column counts) of a factor of k x k blocks with these block counts."""
-    # A block column of c blocks (diagonal included) has k scalar columns of k c, k c - 1, ..., k c - k + 1 entries.
-    c = k * block_column_counts.astype(np.float64)[:, None] - np.arange(k)
-    return float(np.sum(c * c))
+@numba.njit(cache=True, nogil=True)
+def _write_block_row_indices(seg: np.ndarray, first_row: np.ndarray, indices: np.ndarray) -> None:
+    """indices[seg[t, b], a] = first_row[t] + a: the k scalar row indices of block t in each of its k columns'
+    segments (`NormalEquations`; parking-garage 1.6 ms as a numpy scatter of (T, k, k) values)."""
+    k = indices.shape[1]
+    for t in range(seg.shape[0]):
+        base = first_row[t]
+        for b in range(k):
+            row = seg[t, b]
+            for a in range(k):
+                indices[row, a] = base + a
 
 
 def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
@@ -187,7 +183,7 @@ class NormalEquations:
         self.n = self.num_blocks * k
         bi, bj = block_of_node[i], block_of_node[j]
         if self.linear_solver == "cholmod":
-            order = block_ordering_for_cholmod(self.num_blocks, bi, bj, k)
+            order = block_ordering_for_cholmod(self.num_blocks, bi, bj)
         else:
             order = block_ordering(self.num_blocks, bi, bj)
         new_pos = np.empty(self.num_blocks, dtype=np.int64)
@@ -247,7 +243,7 @@ class NormalEquations:
         # The row indices, written per segment (k entries) instead of gathered per entry from nnz-sized index
         # arrays: 0.7 vs 2.7 ms (line profiler) and ~900 fewer page faults on parking-garage.
         indices = np.empty((seg_rows, k), dtype=np.int32)
-        indices[seg[:T]] = (brow * k).astype(np.int32)[:, None, None] + r.astype(np.int32)
+        _write_block_row_indices(seg[:T], brow * k, indices)
         self._indices = indices.reshape(-1)
         self._indptr = np.zeros(self.n + 1, dtype=np.int32)
         np.cumsum(np.repeat(count * k, k), out=self._indptr[1:])
@@ -327,6 +323,19 @@ class NormalEquations:
             else:  # pragma: no cover - scipy without its private kernels
                 S = sp.csc_matrix((np.ones(cols), target, np.arange(cols + 1)), shape=(self._rows, cols))
                 out += S @ rows.reshape(cols, k)
+        return out[: self.nnz // k].reshape(-1), out[self.nnz // k: self._rows - 1].reshape(-1)
+
+    def assemble_rows(self, add_rows: Callable[[np.ndarray, np.ndarray], None]) -> tuple[np.ndarray, np.ndarray]:
+        """CSC data of H (nnz,) and g (n,) from add_rows(target, out), which adds each edge's k-rows (the layout of
+        `assemble_edge_blocks`' chunks, edges in `edge_order`) into out (rows, k) at rows target (E, 3k + 2) (a
+        compiled pass: `EdgeBlocks.add_rows`). Both are views of one buffer, overwritten by the next assembly."""
+        k = self.k
+        if self._out is None:
+            self._out = np.zeros((self._rows, k))
+        else:
+            self._out.fill(0.0)
+        add_rows(self._target.reshape(-1, 3 * k + 2), self._out)
+        out = self._out
         return out[: self.nnz // k].reshape(-1), out[self.nnz // k: self._rows - 1].reshape(-1)
 
     def diagonal(self, data: np.ndarray) -> np.ndarray:
