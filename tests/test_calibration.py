@@ -13,6 +13,7 @@ import yaml
 from conftest import ROOT, data_path
 from vslam.calibration.boards import Board, Detection, detect_board, parse_board_size
 from vslam.calibration.calib_file import read_kitti_cam_to_cam, read_kitti_calib_txt
+from vslam.calibration import rig as rig_module
 from vslam.calibration.rig import detect_pairs
 from vslam.calibration.stereo import calibrate_stereo, outlier_threshold, rectified_vertical_errors
 from vslam.cli import main as cli_main
@@ -40,20 +41,38 @@ def chess_dir() -> Path:
 
 
 @pytest.fixture(scope="module")
-def chess_run(chess_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """One end-to-end `vslam calibrate` run on the reference set; returns its output folder."""
-    out = tmp_path_factory.mktemp("calib_chess")
-    rc = cli_main(["calibrate", "--left", str(chess_dir / "left*.jpg"), "--right", str(chess_dir / "right*.jpg"),
-                   "--board", "9x6", "--square", str(SQUARE_M), "--quiet", "-o", str(out)])
-    assert rc == 0
-    return out
-
-
-@pytest.fixture(scope="module")
 def chess_detections(chess_dir: Path):
     """Board detections of the reference set (reused by tests that calibrate with other options)."""
     return detect_pairs(str(chess_dir / "left*.jpg"), str(chess_dir / "right*.jpg"),
                         Board(9, 6, SQUARE_M), progress=False)
+
+
+@pytest.fixture(scope="module")
+def chess_run(chess_dir: Path, chess_detections, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One end-to-end `vslam calibrate` run on the reference set; returns its output folder.
+
+    The board detection is the slow part (about 1 s per image) and is deterministic: the run's own detect_pairs
+    call, on the same globs and board, returns chess_detections (that same function on the same files) instead
+    of detecting every image a second time.
+    """
+    out = tmp_path_factory.mktemp("calib_chess")
+    real = rig_module.detect_pairs
+    same = (str(chess_dir / "left*.jpg"), str(chess_dir / "right*.jpg"), Board(9, 6, SQUARE_M))
+    calls = []
+
+    def detect_once(left, right, board, progress=True):
+        # The CLI hands on its --left / --right arguments as lists of globs.
+        key = (*(g[0] if isinstance(g, list) and len(g) == 1 else g for g in (left, right)), board)
+        calls.append(key)
+        return chess_detections if key == same else real(left, right, board, progress)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(rig_module, "detect_pairs", detect_once)
+        rc = cli_main(["calibrate", "--left", same[0], "--right", same[1], "--board", "9x6", "--square",
+                       str(SQUARE_M), "--quiet", "-o", str(out)])
+    assert rc == 0
+    assert calls == [same]  # the CLI detected exactly these images with exactly this board
+    return out
 
 
 @pytest.fixture(scope="module")
