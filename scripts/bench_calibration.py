@@ -1,14 +1,18 @@
 #!/usr/bin/env python
 """Corner refinement and calibration against exact truth: vslam's pipeline beside OpenCV's standard choices.
 
-    .venv/bin/python scripts/bench_calibration.py [--views N] [--quick] [--real DIR] [--json OUT]
+    .venv/bin/python scripts/bench_calibration.py [--views N] [--quick] [--seeds S ...] [--jobs J] [--real DIR]
+                                                  [--json OUT]
 
 Synthetic stereo views of a chessboard (and a ChArUco board) are rendered by `vslam.simulation.boards_render`
 with a known distorted rig over a grid of conditions: defocus blur (Gaussian sigma px) x square size (px) x sensor
 noise (grey levels), plus JPEG levels; vignetting 0.25 throughout. Per condition and per method it prints the
 corner error against the true projections (mean, p95 px; 'found' = images where the board was detected) and the
 error of the calibration made from those corners by vslam's own solver (`calibrate_stereo`, the same for every
-method): fx %, cx px and k1 (worst of both cameras), baseline %, rotation deg.
+method): fx %, cx px and k1 (worst of both cameras), baseline %, rotation deg. 'smooth' is the median over images
+of corner_refinement.fit_absorbed_excess: the part of the corner error that a planar-board fit absorbs, over what
+uncorrelated scatter of the same size would leave there (~1: scatter; > 1: a bias smooth over the board, which
+moves the calibration while the fit, and so any choice made by the fit, cannot see it).
 
 Methods (the same quad detection is shared by the cornerSubPix ones, as a user of OpenCV would run it):
   vslam     `vslam.calibration.boards.detect_board` (what `vslam calibrate` uses)
@@ -16,6 +20,13 @@ Methods (the same quad detection is shared by the cornerSubPix ones, as a user o
   sp11      cv2.findChessboardCorners + cv2.cornerSubPix(winSize=(11, 11)) (23x23 px, the OpenCV tutorials')
   sb        cv2.findChessboardCornersSB(NORMALIZE | EXHAUSTIVE | ACCURACY)
 For ChArUco: vslam, `charuco` (cv2.aruco.CharucoDetector's corners), sp5 / sp11 (those corners refined again).
+
+With several --seeds every condition is drawn once per seed (other board poses, other noise). 8 views give
+calibration errors of a few hundredths of a percent whose draw-to-draw scatter is as large as the differences
+between methods, so per condition the bench then prints each method's mean and SD over the seeds, and for fx and
+baseline the difference d = vslam - (best of OpenCV's three in the same draw): its mean, its standard error, how
+many draws vslam was no worse, and whether the mean is significant (|mean d| > t(0.975, seeds - 1) SE, a
+two-sided paired t-test at 5 %; use 5 or more seeds).
 
 With --real DIR (a folder of left*.jpg/right*.jpg of a 9x6 chessboard, e.g. ../shared/data/stereo_calibration/
 chessboard_9x6_640x512) each method also calibrates that set: stereo RMS, baseline (squares), rectified mean |dy|.
@@ -38,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from vslam.calibration.boards import (  # noqa: E402
     Board, Detection, detect_board, find_charuco, refine_chessboard,
 )
+from vslam.calibration.corner_refinement import fit_absorbed_excess  # noqa: E402
 from vslam.calibration.stereo import calibrate_stereo  # noqa: E402
 from vslam.errors import VslamError  # noqa: E402
 from vslam.simulation.boards_render import (  # noqa: E402
@@ -116,14 +128,27 @@ def detect_all(grey: np.ndarray, board: Board) -> dict[str, Detection | None]:
     return out
 
 
-def corner_errors(det: Detection, truth: np.ndarray, board: Board) -> np.ndarray:
-    """Per-corner distances (px) of a detection to the true corners; a chessboard may be listed either way round."""
-    e = np.linalg.norm(det.corners.astype(np.float64) - truth[det.ids], axis=1)
+def in_truth_order(det: Detection, truth: np.ndarray, board: Board) -> np.ndarray:
+    """A detection's corners (N, 2) float64 in the order of truth[det.ids] (a chessboard may be listed either way
+    round)."""
+    c = det.corners.astype(np.float64)
     if not board.charuco:
-        rev = np.linalg.norm(det.corners[::-1].astype(np.float64) - truth[det.ids], axis=1)
-        if rev.mean() < e.mean():
-            e = rev
-    return e
+        t = truth[det.ids]
+        if np.linalg.norm(c[::-1] - t, axis=1).mean() < np.linalg.norm(c - t, axis=1).mean():
+            c = c[::-1]
+    return c
+
+
+def corner_errors(det: Detection, truth: np.ndarray, board: Board) -> np.ndarray:
+    """Per-corner distances (px) of a detection to the true corners."""
+    return np.linalg.norm(in_truth_order(det, truth, board) - truth[det.ids], axis=1)
+
+
+def smooth_excess(det: Detection, truth: np.ndarray, board: Board, image_size: tuple[int, int]) -> float:
+    """corner_refinement.fit_absorbed_excess of one detection: ~1 when its error is scatter, > 1 when part of it is
+    a bias smooth over the board, which the board fit (and so vslam's choice) cannot see."""
+    xy = board.object_points()[det.ids, :2].astype(np.float64)
+    return fit_absorbed_excess(in_truth_order(det, truth, board), truth[det.ids], xy, image_size)
 
 
 def calibration_errors(board: Board, rig, left: list, right: list) -> dict[str, float]:
@@ -162,6 +187,7 @@ def run_condition(cond: Condition, views_cache: dict, n_views: int, seed: int) -
     methods = CHARUCO_METHODS if board.charuco else CHESS_METHODS
     dets = {m: ([], []) for m in methods}
     errs: dict[str, list] = {m: [] for m in methods}
+    smooth: dict[str, list] = {m: [] for m in methods}
     for view in views_cache[key]:
         v = with_optics(view, optics, rng)
         for side, (img, truth) in enumerate(((v.left, v.corners_left), (v.right, v.corners_right))):
@@ -169,13 +195,65 @@ def run_condition(cond: Condition, views_cache: dict, n_views: int, seed: int) -
                 dets[m][side].append(d)
                 if d is not None:
                     errs[m].append(corner_errors(d, truth, board))
+                    smooth[m].append(smooth_excess(d, truth, board, size))
     out = {}
     for m in methods:
         e = np.concatenate(errs[m]) if errs[m] else np.array([np.nan])
         found = sum(d is not None for d in dets[m][0] + dets[m][1])
         out[m] = {"found": found, "images": 2 * len(views_cache[key]), "corner_mean_px": float(np.mean(e)),
                   "corner_p95_px": float(np.percentile(e, 95)) if errs[m] else float("nan"),
+                  "smooth_excess": float(np.nanmedian(smooth[m])) if smooth[m] else float("nan"),
                   **calibration_errors(board, rig, *dets[m])}
+    return out
+
+
+def _task(args: tuple) -> list[tuple[Condition, int, dict]]:
+    """One seed's conditions that share a board and square size (one render cache): [(condition, seed, result)]."""
+    conds, n_views, seed = args
+    cache: dict = {}
+    return [(c, seed, run_condition(c, cache, n_views, seed)) for c in conds]
+
+
+def run_grid(grid: list[Condition], n_views: int, seeds: list[int], jobs: int):
+    """Every (condition, seed) result, in grid order then seed order; conditions sharing a render run together."""
+    groups: dict[tuple, list[Condition]] = {}
+    for c in grid:
+        groups.setdefault((c.kind, c.square_px), []).append(c)
+    tasks = [(conds, n_views, s) for s in seeds for conds in groups.values()]
+    if jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(jobs) as pool:
+            done = [r for rs in pool.map(_task, tasks) for r in rs]
+    else:
+        done = [r for t in tasks for r in _task(t)]
+    index = {(c, s): r for c, s, r in done}
+    return [(c, [(s, index[(c, s)]) for s in seeds]) for c in grid]
+
+
+def seed_summary(cond: Condition, runs: list[tuple[int, dict]]) -> dict:
+    """Over the seeds of one condition: per method mean / SD of corner mean, fx %, baseline %; per metric the
+    difference vslam - best OpenCV choice in the same draw (mean, SE, draws no worse, significant at 5 %)."""
+    ref = OPENCV[cond.kind]
+    out: dict = {"methods": {}, "vs_best": {}}
+    for m in runs[0][1]:
+        out["methods"][m] = {k: (float(np.nanmean(v)), float(np.nanstd(v, ddof=1)) if len(v) > 1 else float("nan"))
+                             for k in ("corner_mean_px", "fx_pct", "baseline_pct")
+                             for v in [np.array([r[m][k] for _, r in runs])]}
+    for key in ("corner_mean_px", "fx_pct", "baseline_pct"):
+        d = []
+        for _, r in runs:
+            vals = [r[m][key] for m in ref if np.isfinite(r[m][key])]
+            if vals and np.isfinite(r["vslam"][key]):
+                d.append(r["vslam"][key] - min(vals))
+        d = np.array(d)
+        se = float(np.std(d, ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        mean = float(d.mean()) if len(d) else float("nan")
+        from scipy.stats import t as student_t
+
+        sig = bool(len(d) > 1 and abs(mean) > student_t.ppf(0.975, len(d) - 1) * se)
+        out["vs_best"][key] = {"mean": mean, "se": se, "no_worse": int((d <= 1e-9).sum()), "draws": int(len(d)),
+                               "verdict": ("worse" if mean > 0 else "better") if sig else "within spread"}
     return out
 
 
@@ -213,7 +291,9 @@ def _fmt(x: float, nd: int = 3) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--views", type=int, default=8, help="stereo views per condition (default 8)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="the draw of board poses and noise (one seed)")
+    ap.add_argument("--seeds", type=int, nargs="+", help="several draws: per-seed tables and the spread over them")
+    ap.add_argument("--jobs", type=int, default=1, help="processes (one per board size and seed at a time)")
     ap.add_argument("--quick", action="store_true", help="a small grid of 6 conditions")
     ap.add_argument("--blur", type=float, nargs="+", help="chessboard blur sigmas (px) instead of the default grid's")
     ap.add_argument("--squares", type=float, nargs="+", help="square sizes (px) instead of the default grid's")
@@ -222,32 +302,50 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     grid = default_grid(args.quick, args.blur, args.squares)
-    cache: dict = {}
+    seeds = args.seeds or [args.seed]
     results = []
     t0 = time.time()
     hdr = f"{'method':8s} {'found':>7s} {'mean px':>8s} {'p95 px':>8s} {'fx %':>7s} {'cx px':>7s} {'k1':>7s} " \
-          f"{'base %':>7s} {'rot deg':>8s} {'RMS px':>7s} {'|dy| px':>7s} {'B sq':>6s}"
+          f"{'base %':>7s} {'rot deg':>8s} {'RMS px':>7s} {'|dy| px':>7s} {'B sq':>6s} {'smooth':>6s}"
     wins = {"corner": 0, "fx": 0, "baseline": 0}
-    for cond in grid:
-        res = run_condition(cond, cache, args.views, args.seed)
-        results.append({"condition": asdict(cond), "methods": res})
-        print(f"\n{cond.label()}\n{hdr}")
-        for m, r in res.items():
-            print(f"{m:8s} {r['found']:3d}/{r['images']:<3d} {_fmt(r['corner_mean_px']):>8s} "
-                  f"{_fmt(r['corner_p95_px']):>8s} {_fmt(r['fx_pct']):>7s} {_fmt(r['cx_px'], 2):>7s} "
-                  f"{_fmt(r['k1'], 4):>7s} {_fmt(r['baseline_pct']):>7s} {_fmt(r['rot_deg'], 4):>8s} "
-                  f"{_fmt(r['stereo_rms_px']):>7s} {_fmt(r['rect_dy_px']):>7s} {_fmt(r['baseline_squares']):>6s}")
-        ref = OPENCV[cond.kind]
-        verdict = []
-        for key, name in (("corner_mean_px", "corner"), ("fx_pct", "fx"), ("baseline_pct", "baseline")):
-            best = np.nanmin([res[m][key] for m in ref]) if any(np.isfinite(res[m][key]) for m in ref) else np.nan
-            ok = not np.isfinite(best) or (np.isfinite(res["vslam"][key]) and res["vslam"][key] <= best * 1.0 + 1e-9)
-            wins[name] += ok
-            verdict.append(f"{name} {'<=' if ok else '>'} best OpenCV ({_fmt(res['vslam'][key])} vs {_fmt(best)})")
-        print("vslam: " + "; ".join(verdict))
-    n = len(grid)
-    print(f"\nvslam no worse than the best of OpenCV's three: corner error {wins['corner']}/{n}, fx {wins['fx']}/{n}, "
-          f"baseline {wins['baseline']}/{n} conditions ({time.time() - t0:.0f} s)")
+    draws = 0
+    summaries = []
+    for cond, runs in run_grid(grid, args.views, seeds, args.jobs):
+        for seed, res in runs:
+            results.append({"condition": asdict(cond), "seed": seed, "methods": res})
+            print(f"\n{cond.label()}" + (f" seed {seed}" if len(seeds) > 1 else "") + f"\n{hdr}")
+            for m, r in res.items():
+                print(f"{m:8s} {r['found']:3d}/{r['images']:<3d} {_fmt(r['corner_mean_px']):>8s} "
+                      f"{_fmt(r['corner_p95_px']):>8s} {_fmt(r['fx_pct']):>7s} {_fmt(r['cx_px'], 2):>7s} "
+                      f"{_fmt(r['k1'], 4):>7s} {_fmt(r['baseline_pct']):>7s} {_fmt(r['rot_deg'], 4):>8s} "
+                      f"{_fmt(r['stereo_rms_px']):>7s} {_fmt(r['rect_dy_px']):>7s} {_fmt(r['baseline_squares']):>6s} "
+                      f"{_fmt(r['smooth_excess'], 2):>6s}")
+            ref = OPENCV[cond.kind]
+            verdict = []
+            draws += 1
+            for key, name in (("corner_mean_px", "corner"), ("fx_pct", "fx"), ("baseline_pct", "baseline")):
+                best = np.nanmin([res[m][key] for m in ref]) if any(np.isfinite(res[m][key]) for m in ref) else np.nan
+                ok = not np.isfinite(best) or (np.isfinite(res["vslam"][key]) and res["vslam"][key] <= best + 1e-9)
+                wins[name] += ok
+                verdict.append(f"{name} {'<=' if ok else '>'} best OpenCV ({_fmt(res['vslam'][key])} vs {_fmt(best)})")
+            print("vslam: " + "; ".join(verdict))
+        if len(seeds) > 1:
+            summ = seed_summary(cond, runs)
+            summaries.append({"condition": asdict(cond), **summ})
+    print(f"\nvslam no worse than the best of OpenCV's three: corner error {wins['corner']}/{draws}, fx {wins['fx']}/"
+          f"{draws}, baseline {wins['baseline']}/{draws} (conditions x seeds; {time.time() - t0:.0f} s)")
+    if summaries:
+        print(f"\nover seeds {seeds}: mean (SD) per method; d = vslam - best OpenCV in the same draw, mean +- SE, "
+              f"draws no worse, verdict (paired t-test, 5 %)")
+        for s_, cond in zip(summaries, grid):
+            ms = s_["methods"]
+            cells = "  ".join(f"{m} fx {ms[m]['fx_pct'][0]:.3f}({ms[m]['fx_pct'][1]:.3f}) base "
+                              f"{ms[m]['baseline_pct'][0]:.3f}({ms[m]['baseline_pct'][1]:.3f})" for m in ms)
+            print(f"\n{cond.label()}: {cells}")
+            for key, name in (("corner_mean_px", "corner px"), ("fx_pct", "fx %"), ("baseline_pct", "base %")):
+                v = s_["vs_best"][key]
+                print(f"  {name:9s} d {v['mean']:+.4f} +- {v['se']:.4f}  no worse {v['no_worse']}/{v['draws']}  "
+                      f"{v['verdict']}")
     real = None
     if args.real:
         real = real_set(args.real)
@@ -260,7 +358,8 @@ def main(argv: list[str] | None = None) -> int:
                       f"{r['left_rms_px']:.3f} px  baseline {r['baseline_squares']:.4f} squares  rectified mean "
                       f"|dy| {r['rect_mean_abs_dy_px']:.3f} px")
     if args.json:
-        args.json.write_text(json.dumps({"grid": results, "real": real, "views": args.views}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"grid": results, "seed_summary": summaries, "real": real,
+                                              "views": args.views, "seeds": seeds}, indent=1) + "\n")
     return 0
 
 

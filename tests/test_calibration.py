@@ -82,7 +82,7 @@ def report(chess_run: Path) -> dict:
 
 def test_all_pairs_detected_and_rms(report: dict) -> None:
     assert report["pairs_detected"] == 25 and report["pairs_used"] == 25
-    assert report["rms_px"] <= 0.25
+    assert report["rms_px"] <= 0.20  # issue 14: no regression past 0.20 px on this set (0.163 measured)
     assert report["rms_left_px"] <= 0.25 and report["rms_right_px"] <= 0.25
     assert len(report["per_view_left_px"]) == 25 and len(report["per_pair"]) == 25
 

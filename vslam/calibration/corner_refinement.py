@@ -44,22 +44,24 @@ def _radial_fit_residuals(params: np.ndarray, board_xy: np.ndarray, px: np.ndarr
     return (px - pred).ravel()
 
 
-def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
-    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about the best planar-board model: a
-    homography of the board points (N, 2, metres or squares) followed by radial distortion k1, k2 about the image
-    centre (`image_size` (w, h); default: the corners' centre), fitted by least squares; inf for < 8 corners."""
+def board_fit(corners: np.ndarray, board_xy: np.ndarray,
+              image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, float] | None:
+    """The best planar-board model of pixel corners (N, 2): a homography of the board points (N, 2, metres or
+    squares) followed by radial distortion k1, k2 about the image centre (`image_size` (w, h); default: the
+    corners' centre), fitted by least squares. Returns (the model's pixels (N, 2), RMS px per coordinate
+    dof-corrected), or None for < 8 corners or a degenerate homography."""
     from scipy.optimize import least_squares
 
     n = len(corners)
     if n < 8:
-        return float("inf")
+        return None
     px = np.asarray(corners, np.float64).reshape(-1, 2)
     xy = np.asarray(board_xy, np.float64).reshape(-1, 2)
     # Board coordinates scaled to about unit size keep the homography's entries comparable.
     xy = (xy - xy.mean(axis=0)) / max(float(xy.std()), 1e-12)
     H, _ = cv2.findHomography(xy, px, 0)
     if H is None or abs(H[2, 2]) < 1e-12:
-        return float("inf")
+        return None
     H = H / H[2, 2]
     if image_size is None:
         centre = px.mean(axis=0)
@@ -70,7 +72,30 @@ def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[i
     x0 = np.concatenate([H.ravel()[:8], [0.0, 0.0]])
     sol = least_squares(_radial_fit_residuals, x0, args=(xy, px, centre, scale), method="lm", x_scale="jac")
     dof = 2 * n - 10
-    return float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
+    return px - sol.fun.reshape(-1, 2), float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
+
+
+def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
+    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about board_fit's model; inf when it has
+    none (< 8 corners, degenerate homography)."""
+    fit = board_fit(corners, board_xy, image_size)
+    return float("inf") if fit is None else fit[1]
+
+
+def fit_absorbed_excess(corners: np.ndarray, truth: np.ndarray, board_xy: np.ndarray,
+                        image_size: tuple[int, int]) -> float:
+    """How much of a view's corner error (corners - truth, (N, 2) px) the board fit cannot see, against scatter:
+    the RMS of the error's smooth part (board_fit of the corners minus board_fit of the truth) over the RMS that
+    uncorrelated errors of the same size leave in the fit's 10 parameters (sqrt(10 / 2N) x error RMS). About 1
+    for scatter; above 1 for a bias that varies smoothly over the board (it calibrates wrong, the fit hides it).
+    nan when either has no fit."""
+    a, b = board_fit(corners, board_xy, image_size), board_fit(truth, board_xy, image_size)
+    err = np.asarray(corners, np.float64) - np.asarray(truth, np.float64)
+    rms = float(np.sqrt(np.mean(err**2)))
+    if a is None or b is None or rms == 0:
+        return float("nan")
+    smooth = float(np.sqrt(np.mean((a[0] - b[0]) ** 2)))
+    return smooth / (np.sqrt(10 / (2 * len(err))) * rms)
 
 
 def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
