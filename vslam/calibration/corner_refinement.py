@@ -10,7 +10,13 @@ view and candidate; the residual that is left is the corners' own scatter (px, R
 Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
 cornerSubPix window's true error within ~30 %; the sector detector's corners come out smoother than they are
 accurate (true error 1.4-2.2x its residual), so it is kept only when its residual is below the best window's by
-SB_PENALTY.
+SB_PENALTY. What a fit cannot see is measured by fit_absorbed_excess (needs the truth, so the benchmark's): on that
+grid (5 draws) cornerSubPix corners leave 0.8-1.2x what uncorrelated scatter leaves in the fit (2-2.4x at blur 2.5
+on 12-25 px squares), the sector detector's 1.3-6.2x, a bias smooth over the board that moves fx and the baseline.
+Measured offline on the same candidates and not adopted (draws no worse than the best of OpenCV's three, corner /
+fx / baseline): the sector detector decided once per set instead of per view 55 / 27 / 31 of 63 (per view: 55 / 26
+/ 31); never kept 33 / 12 / 20 of 42 (36 / 14 / 20); the largest window within 10 % of the best fit 48 / 31 / 29 of
+63. So the per-view rule stays.
 """
 
 from __future__ import annotations
