@@ -10,7 +10,13 @@ view and candidate; the residual that is left is the corners' own scatter (px, R
 Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
 cornerSubPix window's true error within ~30 %; the sector detector's corners come out smoother than they are
 accurate (true error 1.4-2.2x its residual), so it is kept only when its residual is below the best window's by
-SB_PENALTY.
+SB_PENALTY. What a fit cannot see is measured by fit_absorbed_excess (needs the truth, so the benchmark's): on that
+grid (5 draws) cornerSubPix corners leave 0.8-1.2x what uncorrelated scatter leaves in the fit (2-2.4x at blur 2.5
+on 12-25 px squares), the sector detector's 1.3-6.2x, a bias smooth over the board that moves fx and the baseline.
+Measured offline on the same candidates and not adopted (draws no worse than the best of OpenCV's three, corner /
+fx / baseline): the sector detector decided once per set instead of per view 55 / 27 / 31 of 63 (per view: 55 / 26
+/ 31); never kept 33 / 12 / 20 of 42 (36 / 14 / 20); the largest window within 10 % of the best fit 48 / 31 / 29 of
+63. So the per-view rule stays.
 """
 
 from __future__ import annotations
@@ -44,22 +50,24 @@ def _radial_fit_residuals(params: np.ndarray, board_xy: np.ndarray, px: np.ndarr
     return (px - pred).ravel()
 
 
-def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
-    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about the best planar-board model: a
-    homography of the board points (N, 2, metres or squares) followed by radial distortion k1, k2 about the image
-    centre (`image_size` (w, h); default: the corners' centre), fitted by least squares; inf for < 8 corners."""
+def board_fit(corners: np.ndarray, board_xy: np.ndarray,
+              image_size: tuple[int, int] | None = None) -> tuple[np.ndarray, float] | None:
+    """The best planar-board model of pixel corners (N, 2): a homography of the board points (N, 2, metres or
+    squares) followed by radial distortion k1, k2 about the image centre (`image_size` (w, h); default: the
+    corners' centre), fitted by least squares. Returns (the model's pixels (N, 2), RMS px per coordinate
+    dof-corrected), or None for < 8 corners or a degenerate homography."""
     from scipy.optimize import least_squares
 
     n = len(corners)
     if n < 8:
-        return float("inf")
+        return None
     px = np.asarray(corners, np.float64).reshape(-1, 2)
     xy = np.asarray(board_xy, np.float64).reshape(-1, 2)
     # Board coordinates scaled to about unit size keep the homography's entries comparable.
     xy = (xy - xy.mean(axis=0)) / max(float(xy.std()), 1e-12)
     H, _ = cv2.findHomography(xy, px, 0)
     if H is None or abs(H[2, 2]) < 1e-12:
-        return float("inf")
+        return None
     H = H / H[2, 2]
     if image_size is None:
         centre = px.mean(axis=0)
@@ -70,7 +78,30 @@ def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[i
     x0 = np.concatenate([H.ravel()[:8], [0.0, 0.0]])
     sol = least_squares(_radial_fit_residuals, x0, args=(xy, px, centre, scale), method="lm", x_scale="jac")
     dof = 2 * n - 10
-    return float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
+    return px - sol.fun.reshape(-1, 2), float(np.sqrt((sol.fun**2).sum() / max(dof, 1)))
+
+
+def board_fit_rms(corners: np.ndarray, board_xy: np.ndarray, image_size: tuple[int, int] | None = None) -> float:
+    """RMS (px, per coordinate, dof-corrected) of pixel corners (N, 2) about board_fit's model; inf when it has
+    none (< 8 corners, degenerate homography)."""
+    fit = board_fit(corners, board_xy, image_size)
+    return float("inf") if fit is None else fit[1]
+
+
+def fit_absorbed_excess(corners: np.ndarray, truth: np.ndarray, board_xy: np.ndarray,
+                        image_size: tuple[int, int]) -> float:
+    """How much of a view's corner error (corners - truth, (N, 2) px) the board fit cannot see, against scatter:
+    the RMS of the error's smooth part (board_fit of the corners minus board_fit of the truth) over the RMS that
+    uncorrelated errors of the same size leave in the fit's 10 parameters (sqrt(10 / 2N) x error RMS). About 1
+    for scatter; above 1 for a bias that varies smoothly over the board (it calibrates wrong, the fit hides it).
+    nan when either has no fit."""
+    a, b = board_fit(corners, board_xy, image_size), board_fit(truth, board_xy, image_size)
+    err = np.asarray(corners, np.float64) - np.asarray(truth, np.float64)
+    rms = float(np.sqrt(np.mean(err**2)))
+    if a is None or b is None or rms == 0:
+        return float("nan")
+    smooth = float(np.sqrt(np.mean((a[0] - b[0]) ** 2)))
+    return smooth / (np.sqrt(10 / (2 * len(err))) * rms)
 
 
 def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
