@@ -94,8 +94,8 @@ class Covisibility:
                                            self.params)]
 
     def nearest_old_keyframe(self, pose: np.ndarray) -> Keyframe | None:
-        """Map reuse: the covisible keyframe of an earlier pass (not among the newest local_keyframes) nearest to
-        pose T_w_c, None when the last frame saw none."""
+        """Map reuse: the covisible keyframe of an earlier pass (`earlier_pass`) nearest to pose T_w_c, None when
+        the last frame saw none."""
         old = self._old_covisible()
         if len(old) == 0:
             return None
@@ -103,8 +103,8 @@ class Covisibility:
         return self.log.keyframes[int(old[np.argmin(np.linalg.norm(centres - pose[:3, 3], axis=1))])]
 
     def covered_by_old_keyframe(self, pose: np.ndarray) -> bool:
-        """Map reuse: a keyframe of an earlier pass (not among the newest local_keyframes), covisible with this
-        frame, lies within map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""
+        """Map reuse: a keyframe of an earlier pass (`earlier_pass`), covisible with this frame, lies within
+        map.redundant_translation m and map.redundant_rotation_deg of pose T_w_c."""
         mp = self.params
         for k in self._old_covisible():
             rel = se3_inverse(self.log.keyframes[int(k)].pose) @ pose
