@@ -1,15 +1,22 @@
-"""Map reuse on a stretch driven many times: which keyframes count as an earlier pass's. Once a pass makes no
-keyframes, the newest keyframes (by id) were made long ago and are an earlier pass's too, so the end of a clip
-driven back and forth is recognised as mapped. Oracle: the keyframes' construction (poses on a line, one metre
-apart, each observing its own points)."""
+"""Map reuse on a stretch driven many times. Which keyframes count as an earlier pass's: once a pass makes no
+keyframes, the newest keyframes (by id) were made long ago and are an earlier pass's too, so the end of a clip driven
+back and forth is recognised as mapped (oracle: keyframes constructed on a line, one metre apart, each observing its
+own points). And the sample's first 40 frames driven back and forth (oracle: its exact ground truth)."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from vslam.mapping.covisibility import Covisibility, earlier_pass
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
 from vslam.params import MapParams
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+import clip_views  # noqa: E402
 
 N_KF, PTS = 20, 30
 
@@ -65,3 +72,37 @@ def test_the_newest_keyframes_cover_a_revisit_long_after():
     far[2, 3] += 3.0
     cov.update(inliers, frame_index=20 + 200)
     assert not cov.covered_by_old_keyframe(far)
+
+
+@pytest.mark.slow
+def test_sample_stretch_driven_back_and_forth(tmp_path):
+    """The sample's first 40 frames driven forward and back 8 times (313 frames): every frame is tracked, each
+    later pass adds fewer keyframes than the first, and the APE stays within 0.05 m of the exact ground truth.
+    Before the motion-only refinement's whitening was factorised from the last row up, map points with a huge
+    covariance along one direction turned poses into NaN here: 5-7 frames lost, APE 0.08-0.54 m."""
+    from vslam.config import Config
+    from vslam.datasets import open_sequence
+    from vslam.evaluation.alignment import umeyama
+    from vslam.outputs import read_frame_log
+    from vslam.pipeline import run_pipeline
+    from vslam.trajectory.io import read_kitti
+
+    n_clip, passes = 40, 8
+    seq = clip_views.open_clip(clip_views.SAMPLE)
+    view = clip_views.write_view(seq, tmp_path / "view", clip_views.forward_backward_laps(n_clip, passes))
+    cfg = Config()
+    cfg.run.progress = False
+    cfg.run.report = False
+    cfg.run.export_map = cfg.run.export_colmap = False
+    run_pipeline(open_sequence(view), tmp_path / "run", cfg)
+    fr = read_frame_log(tmp_path / "run" / "frames.csv")
+    assert np.all(fr["status"][1:] == "ok")
+    kf = np.asarray(fr["keyframe"], int)
+    bounds = np.r_[0, n_clip + np.arange(passes) * (n_clip - 1)]
+    per_pass = [int(kf[a:b].sum()) for a, b in zip(bounds[:-1], bounds[1:])]
+    assert max(per_pass[1:]) < per_pass[0], per_pass
+    est = read_kitti(tmp_path / "run" / "trajectory.kitti.txt").poses
+    gt = read_kitti(view.parent.parent / "poses" / "00.txt").poses
+    R, t, _ = umeyama(est[:, :3, 3], gt[:, :3, 3])
+    ape = float(np.sqrt(np.mean(np.sum((est[:, :3, 3] @ R.T + t - gt[:, :3, 3]) ** 2, axis=1))))
+    assert ape <= 0.05, ape

@@ -101,3 +101,63 @@ def test_hessian_predicts_the_pose_covariance():
     C_pred = np.linalg.inv(H)
     ratio = np.diag(C_emp) / np.diag(C_pred)
     assert np.all((ratio > 0.6) & (ratio < 1.6)), ratio
+
+
+def _near_rank_one_covariances(rng, n: int, scale: float) -> np.ndarray:
+    """Point covariances (n, 3, 3) m^2: 2e-4 m^2 isotropic plus `scale` m^2 along one random direction each."""
+    v = rng.normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    return np.eye(3) * 2e-4 + scale * v[:, :, None] * v[:, None, :]
+
+
+@pytest.mark.parametrize("scale", [1e-2, 1e3, 1e5, 1e7])
+def test_compiled_whitening_holds_for_near_singular_point_covariances(scale):
+    """W^T W S = I (S = pixel noise + the point covariance projected, built here in numpy) for point covariances
+    huge along one direction: the closed-form adjugate inverse lost every digit from about 1e5 m^2 (W^T W S - I up
+    to 1e2, or NaN); the factorisation from the last row up keeps them."""
+    from vslam.tracking.whitened_stereo import stereo_whitening
+
+    rng = np.random.default_rng(3)
+    n = 200
+    X_c = np.column_stack([rng.uniform(-5, 5, n), rng.uniform(-2, 2, n), rng.uniform(5, 40, n)])
+    stereo = rng.random(n) < 0.7
+    sigma = rng.uniform(1.0, 2.0, n)
+    cov = _near_rank_one_covariances(rng, n, scale)
+    W = stereo_whitening(sigma, SIGMA_D, stereo, CAM, X_c.T, np.eye(3), cov)
+    assert np.isfinite(W).all()
+    x, y, z = X_c.T
+    J = np.zeros((n, 3, 3))
+    J[:, 0, 0] = J[:, 2, 0] = CAM.fx / z
+    J[:, 1, 1] = CAM.fy / z
+    J[:, 0, 2] = -CAM.fx * x / z**2
+    J[:, 1, 2] = -CAM.fy * y / z**2
+    J[:, 2, 2] = -(CAM.fx * x - CAM.bf) / z**2
+    S = measurement_covariance(sigma, SIGMA_D, stereo) + J @ cov @ np.swapaxes(J, 1, 2)
+    Wm = np.zeros((n, 3, 3))
+    Wm[:, 0, :] = W[0:3].T
+    Wm[:, 1, 1:] = W[3:5].T
+    Wm[:, 2, 2] = W[5]
+    prod = np.swapaxes(Wm, 1, 2) @ Wm @ S
+    tol = 1e-9 * max(1.0, scale)
+    np.testing.assert_allclose(prod[stereo], np.broadcast_to(np.eye(3), prod[stereo].shape), atol=tol)
+    # Mono: (u_l, v) whitened by the 2x2 block, u_r without weight.
+    np.testing.assert_allclose(prod[~stereo][:, :2, :2], np.broadcast_to(np.eye(2), (int((~stereo).sum()), 2, 2)),
+                               atol=tol)
+    assert np.all(W[[2, 4, 5]][:, ~stereo] == 0.0)
+
+
+def test_refine_survives_points_without_information():
+    """A scene with exact measurements where a tenth of the map points carry a covariance of 1e7-1e9 m^2 along one
+    direction (they say almost nothing): the refinement still finds the true pose, from a perturbed start."""
+    rng = np.random.default_rng(4)
+    T = true_pose()
+    X, meas = scene(rng, 300, T)
+    stereo = np.ones(len(X), bool)
+    cov = np.tile(np.eye(3) * 1e-4, (len(X), 1, 1))
+    bad = np.arange(0, len(X), 10)
+    cov[bad] = _near_rank_one_covariances(rng, len(bad), 1e8)
+    T0 = T @ se3_exp(np.array([0.01, -0.01, 0.01, 0.2, 0.1, -0.3]))
+    est = refine_pose(T0, X, meas, stereo, np.ones(len(X)), SIGMA_D, CAM, MotionParams(), cov)
+    assert np.isfinite(est.pose).all()
+    np.testing.assert_allclose(se3_log(se3_inverse(T) @ est.pose), 0.0, atol=1e-6)
+    assert est.inliers.sum() >= 0.9 * len(X)

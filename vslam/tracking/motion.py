@@ -115,6 +115,7 @@ def refine_pose(
     sigma_px = np.ascontiguousarray(sigma_px, dtype=np.float64)
     chi2 = np.zeros(m)
     W = np.zeros((6, m))
+    unusable = np.zeros(m, bool)
     # Each linearisation is one compiled pass over the points (whitened_stereo.pose_normal_equations); the
     # whitening, which depends on the pose through the map points' projected covariances, is renewed once a round.
     for rnd in range(params.refine_rounds):
@@ -131,6 +132,13 @@ def refine_pose(
                     inl &= ~behind
                     X[behind, 2] = MIN_DEPTH_M
                 W = stereo_whitening(sigma_px, sigma_d, stereo, camera, X.T, R_cw, point_cov_w)
+                # A map point whose covariance is huge against the pixel noise (sigma of kilometres: S is
+                # ill-conditioned and its closed-form inverse loses every digit) gets no finite whitening: it
+                # carries no information, is no inlier, and must not turn the pose into NaN.
+                unusable = ~np.isfinite(W).all(axis=0)
+                if unusable.any():
+                    W[:, unusable] = 0.0
+                    inl &= ~unusable
             if inl.sum() < 3:
                 break
             Hg, _, _ = pose_normal_equations(T_c_w, pts, z_meas, W, camera, huber, robust, inl)
@@ -138,13 +146,15 @@ def refine_pose(
                 delta = np.linalg.solve(Hg[:, :6] + 1e-9 * np.eye(6), Hg[:, 6])
             except np.linalg.LinAlgError:
                 break
+            if not np.all(np.isfinite(delta)):
+                break
             T = T @ se3_exp(delta)
             # Gauss-Newton converges quadratically here (steps 4e-2, 2e-4, 3e-7, ... on KITTI): after a step below
             # converged_step the pose is within ~converged_step^2 of the optimum.
             if np.linalg.norm(delta) < params.converged_step:
                 break
         _, chi2, z = pose_normal_equations(se3_inverse(T), pts, z_meas, W, camera, huber, False, np.zeros(m))
-        inl = (chi2 <= chi2_thr) & (z > 0)
+        inl = (chi2 <= chi2_thr) & (z > 0) & ~unusable
     Hg, _, _ = pose_normal_equations(se3_inverse(T), pts, z_meas, W, camera, huber, False, inl)
     H = Hg[:, :6]
     mean_chi2 = float(np.mean(chi2[inl] / dims[inl])) if inl.any() else float("inf")

@@ -166,32 +166,23 @@ def _stereo_whitening_kernel(
             s02 = 0.0
             s12 = 0.0
             s22 = 1.0
-        # Inverse by the adjugate (as inverse_sym_3x3), then the upper Cholesky factor (as cholesky_upper_3x3).
-        A = s11 * s22 - s12 * s12
-        B = s02 * s12 - s01 * s22
-        Cc = s01 * s12 - s02 * s11
-        D = s00 * s22 - s02 * s02
-        E = s01 * s02 - s00 * s12
-        F = s00 * s11 - s01 * s01
-        inv_det = 1.0 / (s00 * A + s01 * B + s02 * Cc)
-        i00, i10, i20 = A * inv_det, B * inv_det, Cc * inv_det
-        i11, i21, i22 = D * inv_det, E * inv_det, F * inv_det
-        if not st:
-            i20 = 0.0
-            i21 = 0.0
-            i22 = 1.0
-        l00 = np.sqrt(i00)
-        l10 = i10 / l00
-        l20 = i20 / l00
-        l11 = np.sqrt(i11 - l10 * l10)
-        l21 = (i21 - l20 * l10) / l11
-        l22 = np.sqrt(i22 - l20 * l20 - l21 * l21)
-        W[0, i] = l00
-        W[1, i] = l10
-        W[2, i] = l20
-        W[3, i] = l11
-        W[4, i] = l21
-        W[5, i] = l22 if st else 0.0
+        # W = U^-1 for S = U U^T, U upper triangular (a Cholesky factorisation taken from the last row up): the
+        # upper-triangular W with positive diagonal and W^T W = S^-1, the same W as the Cholesky factor of S^-1, but
+        # through Schur complements instead of S's adjugate and determinant, so a map point whose covariance is
+        # huge along one direction (S near rank one) keeps its digits (the adjugate lost them all from about
+        # 1e5 m^2: W^T W S - I reached 1e2, or NaN).
+        u22 = np.sqrt(s22)
+        u12 = s12 / u22
+        u02 = s02 / u22
+        u11 = np.sqrt(s11 - u12 * u12)
+        u01 = (s01 - u02 * u12) / u11
+        u00 = np.sqrt(s00 - u01 * u01 - u02 * u02)
+        W[0, i] = 1.0 / u00
+        W[1, i] = -u01 / (u00 * u11)
+        W[2, i] = (u01 * u12 - u02 * u11) / (u00 * u11 * u22) if st else 0.0
+        W[3, i] = 1.0 / u11
+        W[4, i] = -u12 / (u11 * u22) if st else 0.0
+        W[5, i] = 1.0 / u22 if st else 0.0
     return W
 
 
