@@ -132,9 +132,9 @@ def refine_pose(
                     inl &= ~behind
                     X[behind, 2] = MIN_DEPTH_M
                 W = stereo_whitening(sigma_px, sigma_d, stereo, camera, X.T, R_cw, point_cov_w)
-                # A map point whose covariance is huge against the pixel noise (sigma of kilometres: S is
-                # ill-conditioned and its closed-form inverse loses every digit) gets no finite whitening: it
-                # carries no information, is no inlier, and must not turn the pose into NaN.
+                # An observation whose whitening is not finite (a map point covariance so large against the pixel
+                # noise that even the factorisation of S breaks down) carries no information: it is no inlier
+                # and must not turn the pose into NaN.
                 unusable = ~np.isfinite(W).all(axis=0)
                 if unusable.any():
                     W[:, unusable] = 0.0
