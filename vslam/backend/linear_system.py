@@ -94,7 +94,18 @@ def block_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Fill-reducing order (num_blocks,) of the block graph with edges (a, b): order[new] = old block index.
 
     SuperLU's minimum degree on A^T + A (the ordering of the SuperLU solver path)."""
-    return _mmd_ordering(num_blocks, a, b)[0]
+    if num_blocks == 0:
+        return np.zeros(0, dtype=np.int64)
+    keep = (a >= 0) & (b >= 0) & (a != b)
+    a, b = a[keep], b[keep]
+    # Values only make the matrix non-singular (diagonally dominant); the ordering depends on the pattern alone.
+    A = sp.coo_matrix(
+        (np.concatenate([np.ones(len(a) * 2), np.full(num_blocks, 4.0 * len(a) + 1.0)]),
+         (np.concatenate([a, b, np.arange(num_blocks)]), np.concatenate([b, a, np.arange(num_blocks)]))),
+        shape=(num_blocks, num_blocks),
+    ).tocsc()
+    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SUPERLU_SPD)
+    return np.argsort(lu.perm_c)  # perm_c[old] = new column position
 
 
 def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -116,23 +127,6 @@ def block_ordering_for_cholmod(num_blocks: int, a: np.ndarray, b: np.ndarray) ->
     )
     with _serial_openmp():
         return cholmod.analyze(L, mode="simplicial", ordering_method="amd").P()
-
-
-def _mmd_ordering(num_blocks: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """SuperLU's MMD_AT_PLUS_A order (num_blocks,) of the block graph and its factor's column counts (blocks)."""
-    if num_blocks == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    keep = (a >= 0) & (b >= 0) & (a != b)
-    a, b = a[keep], b[keep]
-    # Values only make the matrix non-singular (diagonally dominant); the ordering depends on the pattern alone.
-    A = sp.coo_matrix(
-        (np.concatenate([np.ones(len(a) * 2), np.full(num_blocks, 4.0 * len(a) + 1.0)]),
-         (np.concatenate([a, b, np.arange(num_blocks)]), np.concatenate([b, a, np.arange(num_blocks)]))),
-        shape=(num_blocks, num_blocks),
-    ).tocsc()
-    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", **_SUPERLU_SPD)
-    # perm_c[old] = new column position. Without pivoting (symmetric mode) L has the Cholesky factor's pattern.
-    return np.argsort(lu.perm_c), np.diff(lu.L.indptr)
 
 
 @numba.njit(cache=True, nogil=True)
