@@ -111,11 +111,13 @@ def _covisible_old_keyframe(log: KeyframeLog, points: MapPoints, ids: np.ndarray
     if mp.covisibility_edge_min_points <= 0 or kf_id == 0 or len(ids) == 0:
         return None
     counts = points.observer_counts(ids, kf_id + 1)[:kf_id]
-    frames = np.array([kf.frame_index for kf in log.keyframes[:kf_id]])
-    counts[~earlier_pass(np.arange(kf_id), frames, kf_id, frame_index, mp)] = 0
-    if counts.max(initial=0) < mp.covisibility_edge_min_points:
+    seen = np.flatnonzero(counts >= mp.covisibility_edge_min_points)  # the few candidates, not every keyframe
+    frames = np.array([log.keyframes[int(k)].frame_index for k in seen], dtype=np.int64)
+    seen = seen[earlier_pass(seen, frames, kf_id, frame_index, mp)]
+    if len(seen) == 0:
         return None
-    return int(np.flatnonzero(counts == counts.max())[-1])
+    best = counts[seen].max()
+    return int(seen[counts[seen] == best][-1])
 
 
 def compact_map(log: KeyframeLog, points: MapPoints, params: FrontendParams, newest_kf: int) -> np.ndarray:
