@@ -65,3 +65,46 @@ def test_orb_on_kitti_image_covers_the_image():
     # Deterministic.
     g = ex.extract(img)
     np.testing.assert_array_equal(f.uv, g.uv)
+
+
+def _multi_level_orb(p: FeatureParams) -> cv2.ORB:
+    """One cv2.ORB over the whole pyramid with the extractor's settings (the oracle)."""
+    return cv2.ORB_create(nfeatures=int(p.n_features * p.pool_factor), scaleFactor=p.scale_factor, nlevels=p.n_levels,
+                          edgeThreshold=p.edge_threshold, fastThreshold=p.fast_threshold_low,
+                          scoreType=cv2.ORB_FAST_SCORE, patchSize=p.patch_size)
+
+
+def test_shared_pyramid_equals_opencv_multi_level_orb():
+    # The extractor builds the pyramid once and runs a one-level cv2.ORB per level; one multi-level cv2.ORB must
+    # find the same pool (level, position, angle, response) and give the same descriptors for the kept ones. An odd
+    # size (1242 x 375, KITTI raw) exercises the level rounding (862.5 -> 862 in OpenCV's float arithmetic).
+    img = cv2.imread(str(data_path("kitti_odometry", "sequences", "S2", "image_0", "000000.png")), cv2.IMREAD_GRAYSCALE)
+    p = FeatureParams()
+    ex = OrbExtractor(p)
+    for im in (img, np.ascontiguousarray(cv2.resize(img, (1242, 375)))):
+        orb = _multi_level_orb(p)
+        pool = orb.detect(im, None)
+        f = ex.extract(im)
+        scales = p.scale_factor ** np.arange(p.n_levels)
+        # Kept features are pool members: same level, position (with the half-pixel level convention), angle and
+        # response.
+        pool_oct = np.array([k.octave for k in pool])
+        pool_uv = cv2.KeyPoint_convert(pool).astype(np.float64)
+        pos = f.uv - (0.5 * (scales[f.octave] - 1.0))[:, None]
+        for level in np.unique(f.octave):
+            mine, theirs = np.flatnonzero(f.octave == level), np.flatnonzero(pool_oct == level)
+            d = np.abs(pos[mine, None, :] - pool_uv[None, theirs, :]).max(axis=2)
+            nearest = theirs[np.argmin(d, axis=1)]
+            assert d.min(axis=1).max() < 1e-3
+            np.testing.assert_allclose(f.angle[mine], [pool[i].angle for i in nearest], atol=1e-3)
+            np.testing.assert_array_equal(f.response[mine], [pool[i].response for i in nearest])
+        # The same selection as bucketing the multi-level pool, and the same descriptors.
+        uv_pool = cv2.KeyPoint_convert(pool).astype(np.float64)
+        resp = np.array([k.response for k in pool])
+        idx = bucket_select(uv_pool, resp, im.shape[1], im.shape[0], p.cell_size, p.n_features, p.fast_threshold)
+        assert len(idx) == len(f)
+        kept, desc = orb.compute(im, [pool[i] for i in idx.tolist()])
+        assert len(kept) == len(f)
+        np.testing.assert_allclose(cv2.KeyPoint_convert(kept) + (0.5 * (scales[f.octave] - 1.0))[:, None], f.uv,
+                                   atol=1e-3)
+        np.testing.assert_array_equal(desc, f.desc)
