@@ -165,7 +165,7 @@ def test_candidates_best_two_matches_numpy_reference():
     np.testing.assert_array_equal(bf[~has], -1)
 
 
-def test_grid_nearest_equals_the_kd_tree_where_unambiguous():
+def test_grid_nearest_equals_brute_force_and_the_kd_tree_where_unambiguous():
     from scipy.spatial import cKDTree
 
     from vslam.tracking.association import _grid_nearest
@@ -188,3 +188,11 @@ def test_grid_nearest_equals_the_kd_tree_where_unambiguous():
                 assert set(zip(cand[i].tolist(), dist[i].tolist())) == set(zip(c_t[i].tolist(), d_t[i].tolist()))
                 assert np.all(np.diff(dist[i][np.isfinite(dist[i])]) >= 0)
             assert (~amb).sum() > 0.5 * len(q)
+            # Every query, ties included: the first k by (distance, index) of a brute-force search.
+            d_all = np.abs(q[:, None, :] - feat[None, :, :]).max(axis=2)
+            for i in range(len(q)):
+                inside = np.flatnonzero(d_all[i] < bound)
+                first = inside[np.lexsort((inside, d_all[i, inside]))][:k]
+                np.testing.assert_array_equal(cand[i, :len(first)], first)
+                np.testing.assert_array_equal(dist[i, :len(first)], d_all[i, first])
+                assert np.all(cand[i, len(first):] == len(feat))

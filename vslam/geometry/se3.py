@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from vslam.geometry.so3 import hat, so3_exp, so3_log
@@ -18,9 +21,48 @@ def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     return T
 
 
+@numba.njit(cache=True, nogil=True)
+def _inverse_one(T: np.ndarray) -> np.ndarray:
+    """Inverse (4, 4) of one pose (4, 4): (R^T, -R^T t)."""
+    out = np.zeros((4, 4))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = T[j, i]
+        out[i, 3] = -(T[0, i] * T[0, 3] + T[1, i] * T[1, 3] + T[2, i] * T[2, 3])
+    out[3, 3] = 1.0
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _exp_one(xi: np.ndarray) -> np.ndarray:
+    """Pose (4, 4) from one tangent vector (6,) [omega, v]: Rodrigues and V(omega) v, the series of so3_exp and
+    _v_matrix below 1e-10 rad^2."""
+    wx, wy, wz = xi[0], xi[1], xi[2]
+    t2 = wx * wx + wy * wy + wz * wz
+    if t2 < 1e-10:
+        a, b, c = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0, 1.0 / 6.0 - t2 / 120.0
+    else:
+        t = math.sqrt(t2)
+        a, b, c = math.sin(t) / t, (1.0 - math.cos(t)) / t2, (t - math.sin(t)) / (t2 * t)
+    W = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    out = np.zeros((4, 4))
+    for i in range(3):
+        acc = 0.0
+        for j in range(3):
+            ww = W[i, 0] * W[0, j] + W[i, 1] * W[1, j] + W[i, 2] * W[2, j]  # [w]x^2
+            eye = 1.0 if i == j else 0.0
+            out[i, j] = eye + a * W[i, j] + b * ww
+            acc += (eye + b * W[i, j] + c * ww) * xi[3 + j]
+        out[i, 3] = acc
+    out[3, 3] = 1.0
+    return out
+
+
 def se3_inverse(T: np.ndarray) -> np.ndarray:
     """Inverse poses (..., 4, 4) using the rigid structure (R^T, -R^T t)."""
     T = np.asarray(T, dtype=np.float64)
+    if T.shape == (4, 4):  # one pose: a compiled pass (the batched path costs tens of us in numpy calls)
+        return _inverse_one(T)
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     return make_pose(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
@@ -57,6 +99,8 @@ def _v_inverse(w: np.ndarray) -> np.ndarray:
 def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Poses (..., 4, 4) from tangent vectors (..., 6) ordered [omega (rad), v (m)], as GTSAM's Pose3.Expmap."""
     xi = np.asarray(xi, dtype=np.float64)
+    if xi.shape == (6,):  # one tangent vector: a compiled pass
+        return _exp_one(xi)
     w, v = xi[..., :3], xi[..., 3:]
     return make_pose(so3_exp(w), np.einsum("...ij,...j->...i", _v_matrix(w), v))
 

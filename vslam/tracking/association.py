@@ -7,7 +7,6 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
-from scipy.spatial import cKDTree
 
 from vslam.tracking.features import Features
 from vslam.params import TrackingParams
@@ -106,9 +105,9 @@ def _grid_nearest(
     uv_q: np.ndarray, bound: np.ndarray, feat_uv: np.ndarray, k: int, cell: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per query pixel (Q, 2): the k features (N, 2) px nearest in Chebyshev distance below its bound (Q,) px,
-    nearest first (ties by index), as cKDTree.query(p=inf, distance_upper_bound) returns them (distances (Q, k),
-    inf and index N when missing), from a grid of `cell` px; and a mask of the queries whose k-th and (k+1)-th
-    nearest are equally far (cKDTree keeps one of them by its own order: ask it for those)."""
+    nearest first and ties by index (distances (Q, k), inf and index N when missing, as cKDTree.query(p=inf,
+    distance_upper_bound) returns them), from a grid of `cell` px; and a mask of the queries whose k-th and
+    (k+1)-th nearest are equally far (where a k-d tree may keep the other one)."""
     nq = uv_q.shape[0]
     n = feat_uv.shape[0]
     dist = np.full((nq, k), np.inf)
@@ -179,7 +178,7 @@ def _grid_nearest(
 
 def match_by_projection(
     uv_pred: np.ndarray, octave_pred: np.ndarray, desc: np.ndarray, angle: np.ndarray, features: Features,
-    radius: float, scales: np.ndarray, params: TrackingParams, tree: cKDTree | None = None, k: int = 12,
+    radius: float, scales: np.ndarray, params: TrackingParams, k: int = 12,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (point row (P,), feature index (P,)): for each predicted pixel, the feature within radius * scale of
     the predicted octave with the closest descriptor, passing the Hamming threshold, the ratio test, octave
@@ -188,22 +187,11 @@ def match_by_projection(
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     r = radius * scales[octave_pred]
     k = min(k, len(features))
-    # The k nearest features below each point's radius, from a grid (about a third of the k-d tree's time); where
-    # the k-th place is a tie, the k-d tree decides which one is kept, so the candidates are the tree's exactly.
-    # Their order differs from the tree's only among equal pixel distances, which decides the match only between
-    # equal Hamming distances: then best == second and the ratio test (ratio < 1) rejects the point either way.
-    dist_px, cand, ambiguous = _grid_nearest(
+    # The k nearest features below each point's radius (Chebyshev distance, ties by feature index), from a grid.
+    dist_px, cand, _ = _grid_nearest(
         np.ascontiguousarray(uv_pred, np.float64), np.ascontiguousarray(r, np.float64),
         np.ascontiguousarray(features.uv, np.float64), k, _GRID_CELL_PX,
     )
-    if ambiguous.any():
-        tree = tree or cKDTree(features.uv)
-        amb = np.flatnonzero(ambiguous)
-        for o in np.unique(octave_pred[amb]):
-            sel = amb[octave_pred[amb] == o]
-            d_o, c_o = tree.query(uv_pred[sel], k=k, distance_upper_bound=float(radius * scales[o]), p=np.inf)
-            dist_px[sel] = np.asarray(d_o).reshape(len(sel), k)
-            cand[sel] = np.asarray(c_o).reshape(len(sel), k)
     # Octave check, Hamming distances and the best two per point in one compiled pass over the candidates.
     best_f, best, second = _candidates_best_two(
         cand, dist_px, r, np.ascontiguousarray(octave_pred, dtype=np.int64), np.ascontiguousarray(desc).view(np.uint64),

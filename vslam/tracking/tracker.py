@@ -11,7 +11,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
@@ -243,13 +242,12 @@ class Tracker:
         vis = local[proj.in_view]
         pts.n_visible[vis] += 1
         uv, octv = proj.uv[proj.in_view], proj.octave[proj.in_view]
-        tree = cKDTree(feats.uv) if len(feats) else None
         rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.search_radius,
-                                       self.scales, tp, tree)
+                                       self.scales, tp)
         search = "narrow"
         if len(rows) < tp.min_matches_narrow:
             rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.wide_radius,
-                                           self.scales, tp, tree, k=32)
+                                           self.scales, tp, k=32)
             search = "wide"
             if len(rows) < tp.min_matches_wide:
                 rows, fi = match_brute_force(pts.desc[local], feats, tp)
