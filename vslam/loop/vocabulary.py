@@ -15,6 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from vslam.errors import VslamError
+from vslam.geometry.int_sets import unique_ints, unique_ints_counts
 from vslam.tracking.features import hamming
 from vslam.loop.hamming import cluster_bit_counts, descend, nearest
 
@@ -132,7 +133,7 @@ class BinaryVocabulary:
         """idf = log(N_images / images containing the word); a word no image hits gets the weight of one image."""
         docs_with_word = np.zeros(self.size)
         for d in sets:
-            docs_with_word[np.unique(self.words(d))] += 1.0
+            docs_with_word[unique_ints(self.words(d))] += 1.0
         return np.log(len(sets) / np.maximum(docs_with_word, 1.0))
 
     def assign(self, descriptors: np.ndarray, node_level: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -156,7 +157,7 @@ class BinaryVocabulary:
         """TF-IDF bag of words (sorted word ids, L1-normalised weights) of an image given its features' words."""
         if len(words) == 0:
             return np.zeros(0, np.int32), np.zeros(0)
-        ids, counts = np.unique(words, return_counts=True)
+        ids, counts = unique_ints_counts(words)
         w = counts / counts.sum() * self.idf[ids]
         keep = w > 0  # a word present in every training image carries no information
         ids, w = ids[keep], w[keep]

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vslam.geometry.batched_3x3 import condition_number_spd_3x3
+from vslam.geometry.int_sets import unique_ints, unique_ints_inverse
 from vslam.geometry.se3 import se3_inverse
 from vslam.mapping.local_ba import BundleProblem, BundleResult
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
@@ -53,7 +54,7 @@ def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, 
         feat = np.r_[feat, i]
     counts = np.bincount(pid, minlength=pts.n)
     keep = counts[pid] >= 2
-    cand = np.unique(pid[keep])
+    cand = unique_ints(pid[keep])
     if len(cand) > mp.ba_max_points:
         # Keep the points seen by most keyframes of the window; among equals, the oldest (longest tracked).
         order = np.lexsort((cand, -counts[cand]))
@@ -63,7 +64,7 @@ def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, 
     if keep.sum() < 20:
         return None
     kf_slot, pid, feat = kf_slot[keep], pid[keep], feat[keep]
-    uniq, pt_slot = np.unique(pid, return_inverse=True)
+    uniq, pt_slot = unique_ints_inverse(pid)
     meas = np.zeros((len(pid), 3))
     stereo = np.zeros(len(pid), bool)
     far = np.zeros(len(pid), bool)
@@ -104,13 +105,13 @@ def fixed_observers(log: KeyframeLog, points: MapPoints, window: list[Keyframe],
     if n_fixed <= 0 or len(window_pids) == 0:
         return []
     pts = points
-    wp = np.unique(window_pids)
+    wp = unique_ints(window_pids)
     obs = np.column_stack([pts.kf_obs[wp], pts.first_kf[wp]]).astype(np.int64)
     n_kf = len(log.keyframes)
     in_window = np.zeros(n_kf + 1, bool)
     in_window[[kf.id for kf in window]] = True
     ok = (obs >= 0) & ~in_window[np.where(obs >= 0, obs, n_kf)]
-    pairs = np.unique(np.repeat(np.arange(len(wp)), obs.shape[1])[ok.ravel()] * (n_kf + 1) + obs.ravel()[ok.ravel()])
+    pairs = unique_ints(np.repeat(np.arange(len(wp)), obs.shape[1])[ok.ravel()] * (n_kf + 1) + obs.ravel()[ok.ravel()])
     counts = np.bincount(pairs % (n_kf + 1), minlength=n_kf)
     order = np.lexsort((-np.arange(n_kf), -counts))
     chosen = [int(k) for k in order[:n_fixed] if counts[k] > 0 and log.keyframes[int(k)].kept is not None]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from vslam.geometry.int_sets import unique_ints
 from vslam.geometry.se3 import se3_inverse, se3_log
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints
 from vslam.params import MapParams
@@ -59,7 +60,7 @@ class Covisibility:
         loop closure moved the map, the place's older keyframes are not yet covisible with the current frame."""
         n_kf = len(self.log.keyframes)
         near = (np.asarray(kf_ids, np.int64)[:, None] + np.arange(-2, 3)[None, :]).ravel()
-        self.hint = np.unique(np.concatenate([self.hint, near[(near >= 0) & (near < n_kf)]]))
+        self.hint = unique_ints(np.concatenate([self.hint, near[(near >= 0) & (near < n_kf)]]))
         self._hint_frames = self.HINT_FRAMES
 
     def update(self, inlier_ids: np.ndarray, frame_index: int = 0) -> None:
@@ -82,7 +83,7 @@ class Covisibility:
     def connected_keyframes(self, kf: Keyframe) -> np.ndarray:
         """Ids of the keyframes that observed map points keyframe `kf` tracked (its covisible keyframes)."""
         ids = kf.point_ids[kf.point_ids >= 0]
-        obs = np.unique(self.points.kf_obs[ids])
+        obs = unique_ints(self.points.kf_obs[ids])
         return obs[(obs >= 0) & (obs != kf.id)]
 
     def _old_covisible(self) -> np.ndarray:

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vslam.geometry.batched_3x3 import inverse_sym_3x3
+from vslam.geometry.int_sets import unique_ints_inverse
 from vslam.mapping.local_ba import BundleProblem, solve_bundle
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.params import DisparityOffsetParams, StereoParams
@@ -240,7 +241,7 @@ class DisparityOffset:
         if good.sum() < 3 * p.min_points:
             return None
         slots, pid, uv, disp, sig = slots[good], pid[good], uv[good], disp[good], sig[good]
-        uniq, pt = np.unique(pid, return_inverse=True)
+        uniq, pt = unique_ints_inverse(pid)
         if len(uniq) < p.min_points:
             return None
         poses = np.array([c.keyframe.pose for c in self._window])
