@@ -61,7 +61,9 @@ def orientation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int, 
     top = np.argsort(-counts, kind="stable")[:keep]
     # As in ORB-SLAM: a secondary bin must hold at least a tenth of the main bin to count.
     top = top[counts[top] >= 0.1 * counts[top[0]]]
-    return np.isin(b, top)
+    chosen = np.zeros(bins, bool)
+    chosen[top] = True
+    return chosen[b]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -16,7 +16,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 from vslam.geometry.so3 import project_to_so3
 from vslam.params import FrontendParams
-from vslam.tracking.association import match_brute_force, match_by_projection, project_points
+from vslam.tracking.association import Projection, match_brute_force, match_by_projection, project_points
 from vslam.tracking.features import Features, OrbExtractor
 from vslam.tracking.motion import PoseEstimate, pnp_ransac, refine_pose
 from vslam.tracking.stereo_matching import StereoDepth, correct_depth, match_stereo
@@ -185,7 +185,7 @@ class Tracker:
         T_pred = self.pose @ self.velocity
         # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
         cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
-        ids, feat_idx, search = self._associate(T_pred, feats, local_map, timer)
+        ids, feat_idx, search, predicted = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
         if (self.params.tracking.descriptor_fallback and search != "brute"
@@ -209,7 +209,7 @@ class Tracker:
             # Search again only where the prediction was off: the estimate moved the local map's projections by
             # more than research_shift_px (90th percentile), or the narrow search had already failed.
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
-                                                   tp.search_radius, None if search != "narrow" else T_pred,
+                                                   tp.search_radius, None if search != "narrow" else predicted,
                                                    tp.research_shift_px)
         if est is None or est.inliers.sum() < self.params.motion.min_inliers:
             self.n_lost += 1
@@ -233,8 +233,9 @@ class Tracker:
 
     # ---------------------------------------------------------------- association
     def _associate(self, T_pred: np.ndarray, feats: Features, local_map: LocalMap, timer: StageTimer
-                   ) -> tuple[np.ndarray, np.ndarray, str]:
-        """Map-point ids and feature indices matched in the new image, and which search found them."""
+                   ) -> tuple[np.ndarray, np.ndarray, str, Projection]:
+        """Map-point ids and feature indices matched in the new image, which search found them, and the local
+        map's projection at T_pred."""
         tp, fp = self.params.tracking, self.params.features
         pts, local = local_map.points, local_map.ids
         proj = project_points(pts.pos[local], T_pred, self.camera, pts.ref_distance[local], pts.octave[local],
@@ -252,9 +253,9 @@ class Tracker:
             if len(rows) < tp.min_matches_wide:
                 rows, fi = match_brute_force(pts.desc[local], feats, tp)
                 timer.lap("track")
-                return local[rows], fi, "brute"
+                return local[rows], fi, "brute", proj
         timer.lap("track")
-        return vis[rows], fi, search
+        return vis[rows], fi, search, proj
 
     # ---------------------------------------------------------------- motion
     def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -294,23 +295,20 @@ class Tracker:
 
     def _second_pass(
         self, est: PoseEstimate, ids: np.ndarray, fi: np.ndarray, feats: Features, depth: StereoDepth,
-        local_map: LocalMap, timer: StageTimer, radius: float, T_pred: np.ndarray | None = None,
+        local_map: LocalMap, timer: StageTimer, radius: float, predicted: Projection | None = None,
         min_shift_px: float = 0.0,
     ) -> tuple[PoseEstimate, np.ndarray, np.ndarray]:
         """ORB-SLAM's "track local map": with the refined pose, search the local map again within `radius` px
         (level 0) of the projections (more, and more exact, associations), then refine once more from that pose.
-        With the predicted pose T_pred, only if the estimate moved the projections by more than min_shift_px (90th
-        percentile of the points in view)."""
+        Given the local map's projection at the predicted pose, only if the estimate moved the projections by more
+        than min_shift_px (90th percentile of the points in view)."""
         tp, fp, mp = self.params.tracking, self.params.features, self.params.motion
         pts, local = local_map.points, local_map.ids
         proj = project_points(pts.pos[local], est.pose, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
-        if T_pred is not None:
-            T_c_w = se3_inverse(T_pred)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv_pred = self.camera.project(pts.pos[vis] @ T_c_w[:3, :3].T + T_c_w[:3, 3])
-            shift = np.linalg.norm(uv_pred - proj.uv[proj.in_view], axis=1)
+        if predicted is not None:
+            shift = np.linalg.norm(predicted.uv[proj.in_view] - proj.uv[proj.in_view], axis=1)
             shift = shift[np.isfinite(shift)]
             if len(shift) == 0 or np.percentile(shift, 90) <= min_shift_px:
                 timer.lap("track")
