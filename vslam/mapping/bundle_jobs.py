@@ -122,11 +122,14 @@ def apply_bundle(job: BundleJob, res: BundleResult, points: MapPoints) -> None:
     """Write the adjusted keyframe poses and points back and drop outlier observations."""
     pts = points
     sl = slice(0, pts.n)
+    # Points only one window keyframe has seen are not in the adjustment (they need two views): they move rigidly
+    # with it, so they stay where its new pose and its stereo measurement put them.
+    first = pts.first_kf[sl]
+    lo, hi = min(kf.id for kf in job.window), max(kf.id for kf in job.window)
+    single = np.flatnonzero(pts.alive[sl] & (first == pts.last_kf[sl]) & (first >= lo) & (first <= hi))
     for slot, kf in enumerate(job.window):
-        # Points only this keyframe has seen are not in the adjustment (they need two views): they move
-        # rigidly with it, so they stay where its new pose and its stereo measurement put them.
         C = res.poses[slot] @ se3_inverse(kf.pose)
-        own = np.flatnonzero(pts.alive[sl] & (pts.first_kf[sl] == kf.id) & (pts.last_kf[sl] == kf.id))
+        own = single[pts.first_kf[single] == kf.id]
         if len(own):
             pts.pos[own] = pts.pos[own] @ C[:3, :3].T + C[:3, 3]
             pts.info[own] = C[:3, :3] @ pts.info[own] @ C[:3, :3].T
