@@ -98,3 +98,37 @@ def test_worker_threads_off_gives_the_same_poses():
         vo.close()
         poses[name] = np.array(out)
     np.testing.assert_array_equal(poses["threads"], poses["inline"])
+
+
+def test_extraction_workers_run_at_the_lower_priority():
+    """tracking.extraction_nice raises the nice value of the two extraction threads only (Linux schedules threads
+    by their own nice value), and the poses stay the same."""
+    import dataclasses
+    import os
+    import sys
+    import threading
+
+    from pathlib import Path
+
+    from vslam.datasets import open_sequence
+
+    if not sys.platform.startswith("linux"):
+        import pytest
+
+        pytest.skip("per-thread nice values are a Linux feature")
+    seq = open_sequence(Path(__file__).resolve().parents[1] / "sequences" / "sample")
+    p = FrontendParams()
+    nice = dataclasses.replace(p, tracking=dataclasses.replace(p.tracking, extraction_nice=3))
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    poses = {}
+    for name, params in (("plain", p), ("nice", nice)):
+        vo = StereoOdometry(seq.camera, params)
+        seen = [vo.tracker._pool.submit(lambda: os.getpriority(os.PRIO_PROCESS, threading.get_native_id())).result()
+                for _ in range(4)]
+        assert set(seen) == {base + params.tracking.extraction_nice}, (name, seen)
+        out = [vo.process(i, seq[i].left, seq[i].right).pose for i in range(6)]
+        vo.close()
+        poses[name] = np.array(out)
+    # The calling thread keeps its priority.
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base
+    np.testing.assert_array_equal(poses["plain"], poses["nice"])

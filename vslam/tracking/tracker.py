@@ -3,6 +3,8 @@ PnP RANSAC, robust stereo refinement, and the constant-velocity motion model tha
 
 from __future__ import annotations
 
+import os
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -121,6 +123,17 @@ class MotionUpdate:
     velocity_scale: float | None = None
 
 
+def lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's nice value by `increment` (Linux schedules threads by their own nice value);
+    nothing where the platform does not allow it."""
+    if increment <= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(os.PRIO_PROCESS, 0) + increment)
+    except (OSError, AttributeError):
+        pass
+
+
 class Tracker:
     """Tracks each stereo pair against the local map; the constant-velocity model predicts the next pose."""
 
@@ -136,7 +149,9 @@ class Tracker:
         # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
         threads = self.params.tracking.worker_threads
-        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb") if threads else None
+        nice = self.params.tracking.extraction_nice
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb", initializer=lower_thread_priority,
+                                        initargs=(nice,)) if threads else None
         self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo") if threads else None
 
     def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures | None:
