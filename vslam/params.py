@@ -112,6 +112,12 @@ class MapParams:
     cull_min_found_ratio: float = 0.25  # cull points found in < 25 % of the frames they should have been seen in
     cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
+    point_depth_debias: float = 2.0  # k: a point made (or fused) from one stereo view takes the disparity
+    # d + k sigma^2 / d (sigma = disparity_sigma_px x octave scale), since fx b / d of a noisy disparity is a depth
+    # biased far by sigma^2 / d^2 (k = 1 removes it for the model's sigma; 2: real disparities are noisier). At
+    # 3 m steps far points are seen by few keyframes and carry the bias into the scale (session 8, suite 0.0885 ->
+    # 0.0879 m, worst row s2/every3 15.09 -> 14.93 mm/m; raw 0001 every 3rd -12.1 %, S2 -4.4 %, S2 every 2nd -4.0 %,
+    # raw 0001 gain x0.6 +5.9 %, first / second half +3.9 / +3.3 %, seed 2 +8.0 %; 4: suite 0.0887 m, not kept; 0: off)
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
     # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost

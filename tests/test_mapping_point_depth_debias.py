@@ -1,0 +1,34 @@
+"""Depth of a map point made from one stereo view (mapping.keyframes._debiased): fx b / d of a noisy disparity is
+biased far by about sigma^2 / d^2; with map.point_depth_debias = 1 the mean over many noisy views is the true depth."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.mapping.keyframes import _debiased
+from vslam.params import FrontendParams
+
+
+def _mean_depth_ratio(k: float, d_true: float, octave_scale: float, n: int = 200_000) -> float:
+    """Mean of (fx b / d') / (fx b / d_true) over n Gaussian disparity draws (sigma: the model's, times the octave)."""
+    p = FrontendParams()
+    p.map.point_depth_debias = k
+    sigma = p.stereo.disparity_sigma_px * octave_scale
+    rng = np.random.default_rng(7)
+    d = d_true + sigma * rng.standard_normal(n)
+    sig_px = np.full(n, p.motion.pixel_sigma * octave_scale)
+    return float(np.mean(d_true / _debiased(d, sig_px, p)))
+
+
+def test_one_view_depth_is_biased_far_without_the_correction():
+    # closed form to second order: E[1/(d + n)] = (1/d)(1 + sigma^2 / d^2)
+    for d, s in ((6.0, 1.0), (4.0, 1.44)):
+        sigma = 0.35 * s
+        assert _mean_depth_ratio(0.0, d, s) - 1.0 > 0.7 * sigma**2 / d**2
+
+
+def test_corrected_depth_is_unbiased():
+    for d, s in ((6.0, 1.0), (4.0, 1.44), (12.0, 2.07)):
+        sigma = 0.35 * s
+        bias = _mean_depth_ratio(1.0, d, s) - 1.0
+        assert abs(bias) < 0.25 * sigma**2 / d**2 + 2e-5
