@@ -203,20 +203,23 @@ class Tracker:
         ids, feat_idx, search, predicted = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
-        if (self.params.tracking.descriptor_fallback and search != "brute"
-                and (est is None or est.inliers.sum() < self.params.motion.min_inliers)):
+        tp = self.params.tracking
+        n_inl = 0 if est is None else int(est.inliers.sum())
+        if (tp.descriptor_fallback and search != "brute"
+                and n_inl < max(self.params.motion.min_inliers, tp.fallback_below_inliers)):
             # The motion model was wrong (a turn, a jump in speed, frames dropped): the projections found too
             # few true matches. Match the local map by descriptor alone, as ORB-SLAM tracks its reference
-            # keyframe when the motion model fails, and estimate again from those matches.
-            rows, feat_idx = match_brute_force(local_map.points.desc[local_map.ids], feats, self.params.tracking)
-            ids, search = local_map.ids[rows], "brute"
+            # keyframe when the motion model fails, and estimate again from those matches; the estimate with
+            # more inliers is kept.
+            rows, fi_b = match_brute_force(local_map.points.desc[local_map.ids], feats, tp)
             timer.lap("track")
-            n_matches = len(ids)
-            est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
-            # The step to this frame is not a velocity to extrapolate (a jump back to a mapped place, a restart):
-            # the next frame starts from rest, as the first one does.
-            self._restart_motion = est is not None
-        tp = self.params.tracking
+            est_b, depth = self._estimate_motion(T_pred, local_map.ids[rows], fi_b, feats, local_map.points,
+                                                 fut_depth, timer)
+            if est_b is not None and int(est_b.inliers.sum()) > n_inl:
+                est, ids, feat_idx, search, n_matches = est_b, local_map.ids[rows], fi_b, "brute", len(rows)
+                # The step to this frame is not a velocity to extrapolate (a jump back to a mapped place, a
+                # restart): the next frame starts from rest, as the first one does.
+                self._restart_motion = True
         if est is not None and tp.second_pass_radius > 0:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
                                                    tp.second_pass_radius)
