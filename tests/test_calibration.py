@@ -155,15 +155,18 @@ def test_report_outputs(chess_run: Path, report: dict) -> None:
     assert all(e > outlier_threshold(errs) - 1e-4 for e in errs[[p["outlier"] for p in report["per_pair"]]])
     img = cv2.imread(str(chess_run / "rectified_pair.png"))
     assert img is not None and img.shape == (512, 1280, 3)
-    # Every view records its chosen refinement, whose residual is the smallest of its cornerSubPix candidates.
+    # Every view records its chosen refinement, whose residual is the smallest of its cornerSubPix / saddle-fit
+    # candidates.
     for side in ("left", "right"):
         per_view = report["views"][side]["per_view"]
         assert len(per_view) == 25
         for v in per_view.values():
             windows = {k: f for k, f in v["candidates_fit_rms_px"].items() if k.startswith("w")}
-            assert v["method"] in ("cornerSubPix", "findChessboardCornersSB")
+            assert v["method"] in ("cornerSubPix", "saddle_fit", "findChessboardCornersSB")
             if v["method"] == "cornerSubPix":
                 assert v["fit_rms_px"] == min(windows.values()) and f"w{v['half_window_px']}" in windows
+            if v["method"] == "saddle_fit":
+                assert v["fit_rms_px"] == v["candidates_fit_rms_px"]["saddle"] <= min(windows.values())
             assert 0 <= v["tilt_deg"] < 80 and v["fit_rms_px"] < 0.3
         assert 0.3 < report["views"][side]["image_coverage"] <= 1.0
         assert report["views"][side]["badly_refined"] == []

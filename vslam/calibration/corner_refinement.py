@@ -24,6 +24,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from vslam.calibration.saddle_fit import RADIUS_FRACTION, saddle_fit
+
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
 HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
 # Largest half window as a fraction of the smallest corner spacing (a window reaching past the neighbouring
@@ -33,6 +35,8 @@ MAX_WINDOW_FRACTION = 0.8
 MIN_WINDOW_PER_BLUR = 1.5
 # The sector detector's corners are kept only when their fit residual times this is below the best window's.
 SB_PENALTY = 1.6
+# The saddle fit's disc on a ChArUco board, per px of corner spacing: inside the (1 - marker/square) / 2 gap.
+SADDLE_CHARUCO_RADIUS_FRACTION = 0.12
 # A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
 BAD_FIT_PX = 0.3
 
@@ -172,13 +176,22 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
         cands[k] = np.asarray(c, np.float32).reshape(-1, 2)
     windows = [k for k in fits if k.startswith("w")]
     best = min(windows, key=fits.__getitem__)
+    # The saddle model fit, started from the best window's corners (within ~0.1 px); on a ChArUco board its disc
+    # stays inside the gap between the corner and the markers.
+    frac = SADDLE_CHARUCO_RADIUS_FRACTION if "charuco" in fits else RADIUS_FRACTION
+    saddle, _ = saddle_fit(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0, frac)
+    cands["saddle"] = saddle.astype(np.float32)
+    fits["saddle"] = board_fit_rms(saddle, board_xy, size)
+    if fits["saddle"] <= fits[best]:
+        best = "saddle"
     if "charuco" in fits and fits["charuco"] <= fits[best]:
         best = "charuco"
     if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best]:
         best = "sb"
     info = {
         "method": "cornerSubPix" if best.startswith("w") else {"sb": "findChessboardCornersSB",
-                                                                 "charuco": "CharucoDetector"}[best],
+                                                                 "charuco": "CharucoDetector",
+                                                                 "saddle": "saddle_fit"}[best],
         "half_window_px": int(best[1:]) if best.startswith("w") else None,
         "fit_rms_px": round(fits[best], 4),
         "square_px": round(spacing, 2),
