@@ -3,8 +3,8 @@
 One cornerSubPix window does not suit every camera, focus and board size (a window tuned on one set pulls blurred
 or small squares wrong on another), and no fixed rule from the square size alone holds. So each view is refined
 several ways (cornerSubPix with half windows from 1.5x the measured edge width (at least 2 px) up to 0.8 of the
-smallest corner spacing, the sector
-detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
+smallest corner spacing, the blurred-saddle model fit of saddle_fit.py started from the best window's corners, the
+sector detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
 best: a homography from the board plane followed by radial distortion (k1, k2 about the image centre), fitted per
 view and candidate; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
 Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
@@ -16,7 +16,9 @@ on 12-25 px squares), the sector detector's 1.3-6.2x, a bias smooth over the boa
 Measured offline on the same candidates and not adopted (draws no worse than the best of OpenCV's three, corner /
 fx / baseline): the sector detector decided once per set instead of per view 55 / 27 / 31 of 63 (per view: 55 / 26
 / 31); never kept 33 / 12 / 20 of 42 (36 / 14 / 20); the largest window within 10 % of the best fit 48 / 31 / 29 of
-63. So the per-view rule stays.
+63. So the per-view rule stayed; what removed the smooth bias is the saddle fit (session 8): its error is scatter
+(excess 1.0-1.15 on 50-90 px squares), 2-5x smaller than the best window's, and its fit residual tracks it, so it is
+kept whenever its residual is no worse than the best window's.
 """
 
 from __future__ import annotations

@@ -63,14 +63,22 @@ def _neighbour_directions(corners: np.ndarray, board_xy: np.ndarray) -> tuple[li
     return dirs, nearest
 
 
-def _square_wave(d: np.ndarray, sig: np.ndarray, plus: np.ndarray, minus: np.ndarray) -> tuple[np.ndarray, ...]:
+def _square_wave(d: np.ndarray, sig: np.ndarray, plus: np.ndarray, minus: np.ndarray,
+                 reach: np.ndarray) -> tuple[np.ndarray, ...]:
     """The blurred +-1 profile across a corner's edge with the neighbouring parallel edges `plus` px ahead and
-    `minus` px behind (along the normal): value, derivative in d, derivative in log sigma."""
+    `minus` px behind (along the normal): value, derivative in d, derivative in log sigma. The neighbouring edges
+    are left out when no pixel (up to `reach` px from the corner) comes within 6 sigma of them."""
     k = 1 / (np.sqrt(2) * sig)
     gn = np.sqrt(2 / np.pi) / sig
-    f = erf(d * k) - erf((d - plus) * k) - erf((d + minus) * k)
-    g0, gp, gm = (gn * np.exp(-0.5 * (x / sig) ** 2) for x in (d, d - plus, d + minus))
-    return f, g0 - gp - gm, -(d * g0 - (d - plus) * gp - (d + minus) * gm)
+    f = erf(d * k)
+    g0 = gn * np.exp(-0.5 * (d / sig) ** 2)
+    dg = d * g0
+    if np.any(np.minimum(plus, minus) < reach + 6 * sig):
+        f = f - erf((d - plus) * k) - erf((d + minus) * k)
+        gp, gm = (gn * np.exp(-0.5 * (x / sig) ** 2) for x in (d - plus, d + minus))
+        g0 = g0 - gp - gm
+        dg = dg - (d - plus) * gp - (d + minus) * gm
+    return f, g0, -dg
 
 
 def _model(theta: np.ndarray, q0: np.ndarray, r: np.ndarray, spacing: np.ndarray,
@@ -87,7 +95,7 @@ def _model(theta: np.ndarray, q0: np.ndarray, r: np.ndarray, spacing: np.ndarray
         s = -ny * qx + nx * qy  # along the line, t = (-sin, cos)
         u = nx * qx + ny * qy
         d = u + kap * s**2
-        e, g, h = _square_wave(d, sig, sp, sm)
+        e, g, h = _square_wave(d, sig, sp, sm, r[:, None] + 2.0)
         out.append((nx, ny, s, u, e, g, h))
     (n1x, n1y, s1, u1, e1, g1, h1), (n2x, n2y, s2, u2, e2, g2, h2) = out
     rr = r[:, None]
@@ -131,9 +139,10 @@ def saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigm
                 MAX_RADIUS_PX)
     R = int(np.ceil(r.max()))
     oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
+    disc = ox**2 + oy**2 <= (R + 1) ** 2  # the largest disc about the rounded start holds every corner's
     base = np.rint(c0).astype(np.int64)
-    px = base[:, None, 0] + ox.ravel()[None]
-    py = base[:, None, 1] + oy.ravel()[None]
+    px = base[:, None, 0] + ox[disc][None]
+    py = base[:, None, 1] + oy[disc][None]
     inside = (px >= 0) & (py >= 0) & (px < w) & (py < h)
     q0 = np.stack([px - c0[:, None, 0], py - c0[:, None, 1]], axis=-1)
     wgt = (inside & (np.hypot(q0[..., 0], q0[..., 1]) <= r[:, None])).astype(np.float64)
