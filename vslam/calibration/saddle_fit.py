@@ -34,6 +34,8 @@ MAX_RADIUS_PX = 24
 MIN_RADIUS_PX = 3
 _ITERATIONS = 20
 _N_PARAMS = 11  # cx cy phi1 phi2 kappa1 kappa2 log_sigma a b gx gy
+# The edge width stays within 0.1-20 px (a fit that runs off to a vanishing or huge sigma fails the corner).
+_LOG_SIGMA_MIN, _LOG_SIGMA_MAX = np.log(0.1), np.log(20.0)
 
 
 def _neighbour_directions(corners: np.ndarray, board_xy: np.ndarray) -> tuple[list, np.ndarray]:
@@ -88,7 +90,7 @@ def _model(theta: np.ndarray, q0: np.ndarray, r: np.ndarray, spacing: np.ndarray
     distances px to the neighbouring edges (line 1 ahead, behind; line 2 ahead, behind)."""
     cx, cy, p1, p2, k1, k2, ls, a, b, gx, gy = (theta[:, i:i + 1] for i in range(_N_PARAMS))
     qx, qy = q0[..., 0] - cx, q0[..., 1] - cy
-    sig = np.exp(ls)
+    sig = np.exp(np.clip(ls, _LOG_SIGMA_MIN, _LOG_SIGMA_MAX))
     out = []
     for phi, kap, sp, sm in ((p1, k1, spacing[:, 0:1], spacing[:, 1:2]), (p2, k2, spacing[:, 2:3], spacing[:, 3:4])):
         nx, ny = np.cos(phi), np.sin(phi)
@@ -120,16 +122,9 @@ def _model(theta: np.ndarray, q0: np.ndarray, r: np.ndarray, spacing: np.ndarray
     return pred, J
 
 
-def saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
+def _saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
                radius_fraction: float = RADIUS_FRACTION) -> tuple[np.ndarray, np.ndarray]:
-    """Corners (N, 2) float64 px refined by the blurred-saddle model fit, and per corner whether the fit held
-    (N,) bool (False: kept at the start, e.g. a disc off the image or a fit that walked > 1.5 px away).
-
-    `corners` (N, 2) px start the fit (within ~1 px), `board_xy` (N, 2) their board coordinates (any unit) give
-    each corner's grid neighbours, `sigma0_px` the starting edge width (edge_blur_px's measure),
-    `radius_fraction` the disc radius per px of the corner's smallest neighbour distance (smaller on a ChArUco
-    board, whose markers come close to the corners).
-    """
+    """saddle_fit without the floating-point warnings guard."""
     img = np.asarray(grey, np.float64)
     h, w = img.shape
     c0 = np.asarray(corners, np.float64).reshape(-1, 2)
@@ -218,3 +213,18 @@ def saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigm
     out = c0.copy()
     out[ok] += shift[ok]
     return out, ok
+
+
+def saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
+               radius_fraction: float = RADIUS_FRACTION) -> tuple[np.ndarray, np.ndarray]:
+    """Corners (N, 2) float64 px refined by the blurred-saddle model fit, and per corner whether the fit held
+    (N,) bool (False: kept at the start, e.g. a disc off the image or a fit that walked > 1.5 px away).
+
+    `corners` (N, 2) px start the fit (within ~1 px), `board_xy` (N, 2) their board coordinates (any unit) give
+    each corner's grid neighbours, `sigma0_px` the starting edge width (edge_blur_px's measure),
+    `radius_fraction` the disc radius per px of the corner's smallest neighbour distance (smaller on a ChArUco
+    board, whose markers come close to the corners).
+    """
+    # A diverging corner's exponentials over- or underflow on the way to being flagged: not worth a warning.
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        return _saddle_fit(grey, corners, board_xy, sigma0_px, radius_fraction)
