@@ -3,8 +3,8 @@
 One cornerSubPix window does not suit every camera, focus and board size (a window tuned on one set pulls blurred
 or small squares wrong on another), and no fixed rule from the square size alone holds. So each view is refined
 several ways (cornerSubPix with half windows from 1.5x the measured edge width (at least 2 px) up to 0.8 of the
-smallest corner spacing, the sector
-detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
+smallest corner spacing, the blurred-saddle model fit of saddle_fit.py started from the best window's corners, the
+sector detector's corners, the ChArUco detector's own) and the candidate kept is the one whose corners fit the board
 best: a homography from the board plane followed by radial distortion (k1, k2 about the image centre), fitted per
 view and candidate; the residual that is left is the corners' own scatter (px, RMS per coordinate, dof-corrected).
 Measured against exact truth on the synthetic grid of scripts/bench_calibration.py, this residual tracks each
@@ -16,13 +16,17 @@ on 12-25 px squares), the sector detector's 1.3-6.2x, a bias smooth over the boa
 Measured offline on the same candidates and not adopted (draws no worse than the best of OpenCV's three, corner /
 fx / baseline): the sector detector decided once per set instead of per view 55 / 27 / 31 of 63 (per view: 55 / 26
 / 31); never kept 33 / 12 / 20 of 42 (36 / 14 / 20); the largest window within 10 % of the best fit 48 / 31 / 29 of
-63. So the per-view rule stays.
+63. So the per-view rule stayed; what removed the smooth bias is the saddle fit (session 8): its error is scatter
+(excess 1.0-1.15 on 50-90 px squares), 2-5x smaller than the best window's, and its fit residual tracks it, so it is
+kept whenever its residual is no worse than the best window's.
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+
+from vslam.calibration.saddle_fit import RADIUS_FRACTION, saddle_fit
 
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
 HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
@@ -33,6 +37,8 @@ MAX_WINDOW_FRACTION = 0.8
 MIN_WINDOW_PER_BLUR = 1.5
 # The sector detector's corners are kept only when their fit residual times this is below the best window's.
 SB_PENALTY = 1.6
+# The saddle fit's disc on a ChArUco board, per px of corner spacing: inside the (1 - marker/square) / 2 gap.
+SADDLE_CHARUCO_RADIUS_FRACTION = 0.12
 # A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
 BAD_FIT_PX = 0.3
 
@@ -172,13 +178,22 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
         cands[k] = np.asarray(c, np.float32).reshape(-1, 2)
     windows = [k for k in fits if k.startswith("w")]
     best = min(windows, key=fits.__getitem__)
+    # The saddle model fit, started from the best window's corners (within ~0.1 px); on a ChArUco board its disc
+    # stays inside the gap between the corner and the markers.
+    frac = SADDLE_CHARUCO_RADIUS_FRACTION if "charuco" in fits else RADIUS_FRACTION
+    saddle, _ = saddle_fit(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0, frac)
+    cands["saddle"] = saddle.astype(np.float32)
+    fits["saddle"] = board_fit_rms(saddle, board_xy, size)
+    if fits["saddle"] <= fits[best]:
+        best = "saddle"
     if "charuco" in fits and fits["charuco"] <= fits[best]:
         best = "charuco"
     if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best]:
         best = "sb"
     info = {
         "method": "cornerSubPix" if best.startswith("w") else {"sb": "findChessboardCornersSB",
-                                                                 "charuco": "CharucoDetector"}[best],
+                                                                 "charuco": "CharucoDetector",
+                                                                 "saddle": "saddle_fit"}[best],
         "half_window_px": int(best[1:]) if best.startswith("w") else None,
         "fit_rms_px": round(fits[best], 4),
         "square_px": round(spacing, 2),
