@@ -62,8 +62,12 @@ class TrackingParams:
     descriptor_fallback: bool = True  # when the projection matches give no pose, match the local map by descriptor
     # alone and estimate again (suite 0.1271 -> 0.0909 m: S2 every 2nd / 3rd frame 10.98 / 12.36 -> 0.54 / 1.02 m,
     # S2 second half 0.98 -> 0.21 m; every other row unchanged)
-    fallback_below_inliers: int = 0  # also try the descriptor fallback when the projection matches' pose has
-    # fewer inliers than this (the estimate with more inliers is kept); 0: only when they give no pose
+    fallback_below_inliers: int = 100  # also try the descriptor fallback when the projection matches' pose has
+    # fewer inliers than this (the estimate with more inliers is kept); 0: only when they give no pose. (Session 8:
+    # S2 every 2nd frame had 24-60 inliers on frames 5-12 after a turn and its path came out 11 % short, 5.67 m
+    # APE, with map.point_depth_debias 2; with 100: 0.53 m. Suite with the debias 0.0989 -> 0.0882 m; without it
+    # 0.0887 -> 0.0885 m, worst row 15.09 -> 15.08 mm/m, only S2 every 2nd / 3rd / second half change, -4.0 / -0.1 /
+    # -0.2 %; it runs on few frames of other clips)
     research_after_miss: bool = True  # when the motion model was off (the first frames, a turn, frames dropped),
     # search the local map again within search_radius of the projections from the estimated pose and refine once
     # more (the near points the wrong prediction missed) ... (session 7, with covisibility.earlier_pass: suite
