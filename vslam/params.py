@@ -57,8 +57,11 @@ class TrackingParams:
     # refined pose; 0 = off
     worker_threads: bool = True  # extract ORB and match the stereo pair in worker threads, one frame ahead (False:
     # everything in the calling thread, the same results; for batches that run one job per core)
-    extraction_nice: int = 0  # OS priority increment of the two extraction workers (Linux, per thread): they
-    # extract the next pair, so the frame being tracked and mapped goes first; 0 = as the calling thread
+    extraction_nice: int = 5  # OS priority increment of the two extraction workers (Linux, per thread): they
+    # extract the next pair, so the frame being tracked and mapped goes first; 0 = as the calling thread. (Session 8,
+    # bench_frontend --vslam-only on raw 0001, quiet machine, 6 interleaved pairs: 5 was faster in all 6, median
+    # ms/frame 31.8 / 35.9 / 39.1 / 42.4 / 35.1 / 42.7 against 40.2 / 40.9 / 47.0 / 44.1 / 44.1 / 48.6 with 0; 10
+    # no faster than 0; the poses are the same)
     descriptor_fallback: bool = True  # when the projection matches give no pose, match the local map by descriptor
     # alone and estimate again (suite 0.1271 -> 0.0909 m: S2 every 2nd / 3rd frame 10.98 / 12.36 -> 0.54 / 1.02 m,
     # S2 second half 0.98 -> 0.21 m; every other row unchanged)
