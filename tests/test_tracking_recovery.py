@@ -53,3 +53,33 @@ def test_fast_jump_is_searched_again_from_the_estimate():
     assert res_on.status == res_off.status == "ok"
     assert err_on < 0.08  # GT noise is ~3 cm per frame on this clip
     assert err_on < 0.5 * err_off
+
+
+def _every_nth(seq_dir: Path, gt_file: Path, step: int, n: int, params: FrontendParams) -> tuple[np.ndarray, np.ndarray]:
+    """Track frames 0, step, 2 step, ... (n of them) in order: estimated and true positions (n, 3), both in the
+    first frame's coordinates."""
+    seq = open_sequence(seq_dir)
+    gt = np.loadtxt(gt_file).reshape(-1, 3, 4)
+    idx = list(range(0, step * n, step))
+    vo = StereoOdometry(seq.camera, params)
+    try:
+        est = np.array([vo.process(k, seq[i].left, seq[i].right).pose[:3, 3] for k, i in enumerate(idx)])
+    finally:
+        vo.close()
+    T0 = np.vstack([gt[0], [0, 0, 0, 1]])
+    true = np.array([(np.linalg.inv(T0) @ np.append(gt[i][:, 3], 1.0))[:3] for i in idx])
+    return est, true
+
+
+@pytest.mark.skipif(not S2.exists(), reason=f"shared KITTI odometry clip S2 absent ({S2})")
+def test_turn_at_every_second_frame_keeps_its_steps():
+    """S2 every 2nd frame (2 m and up to 10 deg a step): the projection matches after the turn can give a pose with
+    few inliers that passes as tracked. Without tracking.fallback_below_inliers, steps came out 35-66 % short for
+    eight frames (with map.point_depth_debias 2: 13.5 m off after 30 frames), or one step 76 % short (session 7's
+    defaults: 1.73 m off); with it every step is within 20 % of the true one (the rig's stereo makes S2's steps 2-8 %
+    long) and the end 0.87 m off."""
+    est, true = _every_nth(S2, S2_GT, 2, 16, FrontendParams())
+    step_est = np.linalg.norm(np.diff(est, axis=0), axis=1)
+    step_true = np.linalg.norm(np.diff(true, axis=0), axis=1)
+    assert np.all(np.abs(step_est / step_true - 1.0) < 0.2), np.round(step_est / step_true, 3)
+    assert np.linalg.norm(est[-1] - true[-1]) < 1.5
