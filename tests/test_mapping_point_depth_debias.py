@@ -16,8 +16,7 @@ def _mean_depth_ratio(k: float, d_true: float, octave_scale: float, n: int = 200
     sigma = p.stereo.disparity_sigma_px * octave_scale
     rng = np.random.default_rng(7)
     d = d_true + sigma * rng.standard_normal(n)
-    sig_px = np.full(n, p.motion.pixel_sigma * octave_scale)
-    return float(np.mean(d_true / _debiased(d, sig_px, p)))
+    return float(np.mean(d_true / _debiased(d, np.full(n, octave_scale), p)))
 
 
 def test_one_view_depth_is_biased_far_without_the_correction():

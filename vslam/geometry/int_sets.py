@@ -14,15 +14,18 @@ def _check_integer(x: np.ndarray) -> np.ndarray:
     return x
 
 
+def _run_starts(s: np.ndarray) -> np.ndarray:
+    """Mask (N,) of the elements of a sorted array (N,) that differ from the one before (the first is one)."""
+    first = np.empty(len(s), bool)
+    first[:1] = True
+    np.not_equal(s[1:], s[:-1], out=first[1:])
+    return first
+
+
 def unique_ints(x: np.ndarray) -> np.ndarray:
     """np.unique(x) of an integer array: its distinct values, ascending (1-D)."""
     s = np.sort(_check_integer(x))
-    if len(s) < 2:
-        return s
-    first = np.empty(len(s), bool)
-    first[0] = True
-    np.not_equal(s[1:], s[:-1], out=first[1:])
-    return s[first]
+    return s[_run_starts(s)]
 
 
 def unique_ints_inverse(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -42,8 +45,5 @@ def unique_ints_counts(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """np.unique(x, return_counts=True) of an integer array: its distinct values ascending and how often each
     occurs (intp)."""
     s = np.sort(_check_integer(x))
-    first = np.empty(len(s), bool)
-    first[:1] = True
-    np.not_equal(s[1:], s[:-1], out=first[1:])
-    starts = np.flatnonzero(first)
+    starts = np.flatnonzero(_run_starts(s))
     return s[starts], np.diff(np.append(starts, len(s))).astype(np.intp)

@@ -129,7 +129,7 @@ def apply_bundle(job: BundleJob, res: BundleResult, points: MapPoints) -> None:
     single = np.flatnonzero(pts.alive[sl] & (first == pts.last_kf[sl]) & (first >= lo) & (first <= hi))
     for slot, kf in enumerate(job.window):
         C = res.poses[slot] @ se3_inverse(kf.pose)
-        own = single[pts.first_kf[single] == kf.id]
+        own = single[first[single] == kf.id]
         if len(own):
             pts.pos[own] = pts.pos[own] @ C[:3, :3].T + C[:3, 3]
             pts.info[own] = C[:3, :3] @ pts.info[own] @ C[:3, :3].T

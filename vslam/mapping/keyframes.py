@@ -48,13 +48,13 @@ def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibilit
     )
 
 
-def _debiased(disparity: np.ndarray, sig_px: np.ndarray, params: FrontendParams) -> np.ndarray:
+def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendParams) -> np.ndarray:
     """Disparities (N,) px with map.point_depth_debias k sigma^2 / d added (sigma: the disparity sigma times the
-    octave scale sig_px / pixel_sigma), so fx b / d is not biased far by the disparity noise."""
+    features' octave scale (N,)), so fx b / d is not biased far by the disparity noise."""
     k = params.map.point_depth_debias
     if k <= 0.0:
         return disparity
-    s = params.stereo.disparity_sigma_px * sig_px / params.motion.pixel_sigma
+    s = params.stereo.disparity_sigma_px * octave_scale
     return disparity + k * s * s / np.maximum(disparity, 1e-6)
 
 
@@ -70,7 +70,8 @@ def insert_keyframe(
     point_ids = np.full(len(feats), -1, np.int64)
     point_ids[fi] = ids
     R, t = pose[:3, :3], pose[:3, 3]
-    sig_px = params.motion.pixel_sigma * scales[feats.octave]
+    octave_scale = scales[feats.octave]
+    sig_px = params.motion.pixel_sigma * octave_scale
     # Tracked points: new observation, descriptor/angle/scale of the newest view.
     if len(ids):
         pts.observe(ids, kf_id)
@@ -83,15 +84,17 @@ def insert_keyframe(
             s = depth.valid[fi]
             if s.any():
                 f = fi[s]
-                Xc, Cc = stereo_point_covariance(camera, feats.uv[f], _debiased(depth.disparity[f], sig_px[f], params),
-                                                 sig_px[f], np.full(len(f), params.stereo.disparity_sigma_px))
+                d = _debiased(depth.disparity[f], octave_scale[f], params)
+                Xc, Cc = stereo_point_covariance(camera, feats.uv[f], d, sig_px[f],
+                                                 np.full(len(f), params.stereo.disparity_sigma_px))
                 pts.fuse(ids[s], Xc @ R.T + t, R @ Cc @ R.T)
     # New points from stereo features not yet in the map, closest first.
     new = np.flatnonzero(depth.valid & (point_ids < 0))
     new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
     if len(new):
-        Xc, Cc = stereo_point_covariance(camera, feats.uv[new], _debiased(depth.disparity[new], sig_px[new], params),
-                                         sig_px[new], np.full(len(new), params.stereo.disparity_sigma_px))
+        d = _debiased(depth.disparity[new], octave_scale[new], params)
+        Xc, Cc = stereo_point_covariance(camera, feats.uv[new], d, sig_px[new],
+                                         np.full(len(new), params.stereo.disparity_sigma_px))
         new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],
                           np.linalg.norm(Xc, axis=1), depth.far[new], kf_id)
         point_ids[new] = new_ids
