@@ -39,6 +39,45 @@ def test_ply_without_colors_and_bad_input(tmp_path):
         write_ply(tmp_path / "c.ply", pts, colors=np.zeros((3, 3), np.uint8))
 
 
+def _body(path) -> bytes:
+    """A PLY file's bytes after its header."""
+    data = path.read_bytes()
+    return data[data.index(b"end_header\n") + len(b"end_header\n"):]
+
+
+@pytest.mark.parametrize("kind", ["uint8", "float", "none"])
+def test_ply_bytes_equal_open3d_writer_and_its_files_read_back(tmp_path, kind):
+    import open3d as o3d
+
+    rng = np.random.default_rng(1)
+    pts = rng.normal(size=(257, 3)) * 30.0
+    cols = {"uint8": rng.integers(0, 256, size=(257, 3), dtype=np.uint8),
+            "float": rng.random((257, 3)), "none": None}[kind]
+    ours = write_ply(tmp_path / "ours.ply", pts, cols)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if cols is not None:
+        unit = cols / 255.0 if cols.dtype == np.uint8 else cols
+        cloud.colors = o3d.utility.Vector3dVector(unit)
+    theirs = tmp_path / "theirs.ply"
+    assert o3d.io.write_point_cloud(str(theirs), cloud, write_ascii=False, compressed=False)
+    assert _body(ours) == _body(theirs)  # the same vertex records as Open3D's own writer, to the byte
+    for path in (ours, theirs):  # Open3D's file goes through the numpy reader too (same layout)
+        back, back_cols = read_ply(path)
+        np.testing.assert_array_equal(back, pts)
+        assert (back_cols is None) == (cols is None)
+    ascii_path = tmp_path / "ascii.ply"  # another layout: read through Open3D
+    assert o3d.io.write_point_cloud(str(ascii_path), cloud, write_ascii=True)
+    back, _ = read_ply(ascii_path)
+    np.testing.assert_allclose(back, pts, atol=1e-3)  # Open3D writes ASCII to 6 significant digits
+
+
+def test_truncated_ply_names_the_file(tmp_path):
+    path = write_ply(tmp_path / "t.ply", np.ones((10, 3)))
+    path.write_bytes(path.read_bytes()[:-8])
+    with pytest.raises(VslamError, match="truncated"):
+        read_ply(path)
+
+
 def _synthetic_model(rng: np.random.Generator, n_images: int = 6, n_points: int = 300):
     """Camera poses along a short path, world points in front of them, and their pixel observations."""
     xi = np.zeros((n_images, 6))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import chi2
 
 from vslam.geometry.se3 import se3_inverse, se3_log
 
@@ -22,12 +21,16 @@ def nees(T_est: np.ndarray, T_true: np.ndarray, P: np.ndarray) -> np.ndarray:
 
 def chi2_bounds(dof: np.ndarray | int, probability: float = 0.95) -> tuple[np.ndarray, np.ndarray]:
     """Two-sided `probability` interval (lower, upper) of a chi-square variable with `dof` degrees of freedom."""
+    from scipy.stats import chi2  # here, not at import: scipy.stats costs about 1 s of start-up to every `vslam run`
+
     a = 0.5 * (1.0 - probability)
     return chi2.ppf(a, dof), chi2.ppf(1.0 - a, dof)
 
 
 def share_inside(values: np.ndarray, dof: np.ndarray | int, probability: float = 0.95) -> dict:
     """Shares of `values` inside the two-sided interval and below the one-sided upper `probability` quantile."""
+    from scipy.stats import chi2
+
     lo, hi = chi2_bounds(dof, probability)
     v = np.asarray(values, dtype=np.float64)
     return {"two_sided": float(np.mean((v >= lo) & (v <= hi))),

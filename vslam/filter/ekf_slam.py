@@ -8,7 +8,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import chi2
 
 from vslam.errors import VslamError
 from vslam.filter.joseph import joseph_update
@@ -143,6 +142,8 @@ class EkfSlam:
         if s2.any():
             n2 = nu[s2, :2]
             d2[s2] = np.einsum("mi,mi->m", n2, np.linalg.solve(S[s2][:, :2, :2], n2[..., None])[..., 0])
+        from scipy.stats import chi2  # here, not at import (start-up of every run)
+
         q = self.params.gate_probability
         limit = np.where(st, chi2.ppf(q, 3), chi2.ppf(q, 2))
         return ok & (d2 < limit), d2

@@ -121,7 +121,8 @@ class BundleWorker:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Child side: lower this process's priority by argv[0] (nice increment), then answer requests until EOF."""
+    """Child side: lower this process's priority by argv[0] (nice increment), answer requests, and exit the process at
+    the end of its input."""
     args = sys.argv[1:] if argv is None else argv
     # Ctrl-C reaches the whole process group: the caller handles it (and still collects the pending answer); the
     # child ends when its input does.
@@ -136,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             problem, camera, iterations, min_gain = _receive(stdin)
         except EOFError:
-            return 0
+            # Every answer is flushed (_send) and the child holds nothing else: skip the interpreter's teardown
+            # (0.3-0.5 s with numba loaded), which the caller would otherwise wait for at the end of every run.
+            os._exit(0)
         _send(stdout, solve_bundle(problem, camera, iterations=iterations, min_gain=min_gain))
 
 
