@@ -56,3 +56,33 @@ def test_worker_falls_back_in_process_when_child_died(monkeypatch):
     assert not worker.alive  # later requests go straight to the in-process solver
     _assert_same(worker.solve(prob, CAM, 5, 0.01), res)
     worker.close()
+
+
+def test_child_started_early_is_taken_by_the_worker_at_its_nice_only():
+    from vslam import child_start
+
+    child_start.start_bundle_child_early(7)
+    early = child_start._started[7]
+    other = BundleWorker(nice=6)  # another nice: a child of its own
+    worker = BundleWorker(nice=7)
+    try:
+        assert other._proc is not early and worker._proc is early  # the early child answers this worker
+        prob = _problem(3)
+        _assert_same(worker.solve(prob, CAM, 5, 0.01), solve_bundle(prob, CAM, iterations=5, min_gain=0.01))
+        assert child_start.take_bundle_child(7) is None  # taken once
+    finally:
+        worker.close()
+        other.close()
+    child_start.start_bundle_child_early(8)
+    left = child_start._started[8]
+    child_start.discard_early_children()  # nobody took it: its input closes and it exits
+    assert left.wait(timeout=60) == 0 and not child_start._started
+
+
+def test_warm_up_window_solves_to_its_true_pose():
+    from vslam.mapping.bundle_worker import warm_up
+
+    res = warm_up()  # exact measurements of a 0.3 m step: the solve must find it
+    np.testing.assert_allclose(res.poses[1][:3, 3], [0.0, 0.0, 0.3], atol=1e-4)
+    np.testing.assert_allclose(res.poses[1][:3, :3], np.eye(3), atol=1e-5)
+    assert res.cost_after < 1e-6 * res.cost_before

@@ -134,6 +134,21 @@ def main(args: argparse.Namespace) -> int:
     # Before numpy loads. The front-end's linear algebra is many small products: BLAS worker threads only spin
     # (measured: about twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time).
     single_threaded_blas()
+    if args.estimator != "ekf":  # the graph estimator's bundle-adjustment child, started before the heavy imports
+        from vslam.child_start import start_bundle_child_early
+        from vslam.params import MapParams
+
+        start_bundle_child_early(MapParams().ba_nice)
+    try:
+        return _run(args)
+    finally:
+        from vslam.child_start import discard_early_children
+
+        discard_early_children()  # not taken (the EKF, or a config without the child): it exits
+
+
+def _run(args: argparse.Namespace) -> int:
+    """`vslam run` after the child's start: the run, and what it prints."""
     from vslam.pipeline import StopRequest
 
     overrides = run_overrides(args.max_frames, args.no_loop, args.no_progress, args.seed, args.strict,

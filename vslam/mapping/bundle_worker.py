@@ -17,10 +17,11 @@ import subprocess
 import sys
 import threading
 import warnings
-from pathlib import Path
 from typing import BinaryIO
 
-from vslam.blas_threads import single_threaded_blas
+import numpy as np
+
+from vslam.child_start import spawn_bundle_child, take_bundle_child
 from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.camera import StereoCamera
 
@@ -52,19 +53,12 @@ class BundleWorker:
 
     def __init__(self, nice: int = 10):
         self._lock = threading.Lock()
-        self._proc: subprocess.Popen | None = None
-        env = dict(os.environ)
-        single_threaded_blas(env, override=True)  # the window's products are small: BLAS threads would only spin
-        # The child imports this very vslam, wherever the caller found it (an installed one or a source tree).
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+        # A child started early by `vslam run` (vslam.child_start) at this nice, else a new one.
+        self._proc: subprocess.Popen | None = take_bundle_child(nice)
+        if self._proc is not None:
+            return
         try:
-            self._proc = subprocess.Popen(
-                # (-c rather than -m: the package imports this module, and runpy warns when it runs an imported one)
-                [sys.executable, "-c", "import sys; from vslam.mapping.bundle_worker import main; sys.exit(main())",
-                 str(int(nice))],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
-            )
+            self._proc = spawn_bundle_child(nice)
         except OSError as exc:
             warnings.warn(f"bundle-adjustment worker process not started ({exc}); solving in-process", stacklevel=2)
 
@@ -120,6 +114,26 @@ class BundleWorker:
             self._stop()
 
 
+def warm_up() -> BundleResult:
+    """Solve a small two-keyframe window (eight stereo points seen by both, the second keyframe free): the compiled
+    passes load from numba's cache on their first call, which otherwise falls on the run's first BA (0.7-1.3 s of
+    wait in its third frame, measured on raw 0001); the child does it while the caller reads its first frames."""
+    cam = StereoCamera(fx=500.0, fy=500.0, cx=320.0, cy=240.0, baseline=0.5, width=640, height=480)
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-4.0, 4.0, (8, 2)), rng.uniform(5.0, 20.0, 8)]
+    poses = np.stack([np.eye(4), np.eye(4)])
+    poses[1, 2, 3] = 0.3  # the second keyframe 0.3 m ahead
+    meas = []
+    for T in poses:
+        p_c = pts - T[:3, 3]
+        u, v = cam.fx * p_c[:, 0] / p_c[:, 2] + cam.cx, cam.fy * p_c[:, 1] / p_c[:, 2] + cam.cy
+        meas.append(np.c_[u, v, u - cam.fx * cam.baseline / p_c[:, 2]])
+    idx = np.arange(len(pts))
+    prob = BundleProblem(np.r_[np.zeros(8, np.int64), np.ones(8, np.int64)], np.r_[idx, idx], np.concatenate(meas),
+                         np.ones(16, bool), np.ones(16), np.full(16, 1.5), poses, pts + 0.05, np.array([True, False]))
+    return solve_bundle(prob, cam, iterations=3, min_gain=1e-6)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Child side: lower this process's priority by argv[0] (nice increment), answer requests, and exit the process at
     the end of its input."""
@@ -133,6 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, AttributeError):  # no nice on this platform: run at normal priority
             pass
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    warm_up()
     while True:
         try:
             problem, camera, iterations, min_gain = _receive(stdin)
