@@ -167,3 +167,46 @@ def test_report_shows_loops_kept_and_rejected_and_lost_frames(sample_run_40, tmp
     assert page.count("<td>kept</td>") == 1 and page.count("<td>rejected</td>") == 1
     assert "Tracking failed on 4 frames" in page
     assert "<td>lost frames</td><td>4: 7-9, 20</td>" in page
+
+
+def _without_file_list(page: str) -> str:
+    """The page without its closing list of the folder's files (which names report.html once it exists)."""
+    return re.sub(r"<p>Files: [^<]*</p>", "", page)
+
+
+def test_report_child_writes_the_page_the_process_would(sample_run_40, tmp_path):
+    import warnings
+
+    from vslam import child_start
+    from vslam.viz.report_child import write_report
+    from vslam.viz.run_report import write_run_report
+
+    run = tmp_path / "run"
+    shutil.copytree(sample_run_40[1].out_dir, run)
+    (run / "report.html").unlink()
+    child_start.start_report_child_early()
+    child = child_start._report[0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a failed child would warn and fall back
+        assert write_report(run) == run / "report.html"
+    assert child.wait(timeout=60) == 0
+    by_child = (run / "report.html").read_text()
+    assert _without_file_list(by_child) == _without_file_list(write_run_report(run).read_text())
+
+
+def test_report_falls_back_in_process_when_the_child_died(sample_run_40, tmp_path):
+    from vslam import child_start
+    from vslam.viz.report_child import write_report
+
+    run = tmp_path / "run"
+    shutil.copytree(sample_run_40[1].out_dir, run)
+    (run / "report.html").unlink()
+    child_start.start_report_child_early()
+    child = child_start._report[0]
+    child.kill()
+    child.wait()
+    child_start._report[:] = [child]
+    child.poll = lambda: None  # not yet noticed: the request itself fails
+    with pytest.warns(UserWarning, match="report child process failed"):
+        assert write_report(run) == run / "report.html"
+    assert "<h1>vslam run" in (run / "report.html").read_text()

@@ -1,7 +1,5 @@
 """`python -m vslam` runs the command line."""
 
-import sys
+from vslam.cli import entry
 
-from vslam.cli import main
-
-sys.exit(main())
+entry()

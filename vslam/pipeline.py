@@ -278,9 +278,9 @@ def run_pipeline(seq: Sequence, out_dir: str | Path, cfg: Config | None = None, 
 
         summary.paths.update(mesh_run(out, seq, cfg.dense, progress=cfg.run.progress))
     if cfg.run.report and summary.n_frames:
-        from vslam.viz.run_report import write_run_report
+        from vslam.viz.report_child import write_report
 
-        summary.paths["report_html"] = write_run_report(out)
+        summary.paths["report_html"] = write_report(out)
     raise_if_ended(stopped, interrupted, signum)
     return summary
 

@@ -65,5 +65,29 @@ def main(argv: list[str] | None = None) -> int:
         return 128 + int(signum)
 
 
+def exit_fast(status: int) -> None:
+    """End the process with `status` without the interpreter's teardown of its modules (0.7-1.0 s with numba,
+    OpenCV, GTSAM and matplotlib loaded, measured): atexit handlers are run and the standard streams flushed first.
+    Only when no other non-daemon thread is alive (nothing left to join); otherwise the usual sys.exit."""
+    import atexit
+    import os
+    import threading
+
+    if any(t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
+        sys.exit(status)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # closed or a broken pipe: nothing more can reach it
+            pass
+    os._exit(status)
+
+
+def entry() -> None:
+    """The `vslam` console script and `python -m vslam`: main() on sys.argv, then exit_fast with its status."""
+    exit_fast(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

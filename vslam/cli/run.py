@@ -139,12 +139,16 @@ def main(args: argparse.Namespace) -> int:
         from vslam.params import MapParams
 
         start_bundle_child_early(MapParams().ba_nice)
+    if not args.no_report:
+        from vslam.child_start import start_report_child_early
+
+        start_report_child_early()
     try:
         return _run(args)
     finally:
         from vslam.child_start import discard_early_children
 
-        discard_early_children()  # not taken (the EKF, or a config without the child): it exits
+        discard_early_children()  # not taken (the EKF, a config without them, an error): they exit
 
 
 def _run(args: argparse.Namespace) -> int:
