@@ -174,24 +174,36 @@ def _without_file_list(page: str) -> str:
     return re.sub(r"<p>Files: [^<]*</p>", "", page)
 
 
-def test_report_child_writes_the_page_the_process_would(sample_run_40, tmp_path):
+def test_report_child_writes_the_pages_the_process_would(sample_run_40, tmp_path):
     import warnings
 
     from vslam import child_start
-    from vslam.viz.report_child import write_report
+    from vslam.evaluation import evaluate, write_results
+    from vslam.viz.report_child import in_report_child, write_report
     from vslam.viz.run_report import write_run_report
 
+    seq, summary = sample_run_40
     run = tmp_path / "run"
-    shutil.copytree(sample_run_40[1].out_dir, run)
+    shutil.copytree(summary.out_dir, run)
     (run / "report.html").unlink()
+    gt = seq.ground_truth.subset(np.arange(len(summary.trajectory)))
+    metrics = evaluate(gt, summary.trajectory, align="se3")
     child_start.start_report_child_early()
-    child = child_start._report[0]
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # a failed child would warn and fall back
-        assert write_report(run) == run / "report.html"
-    assert child.wait(timeout=60) == 0
-    by_child = (run / "report.html").read_text()
-    assert _without_file_list(by_child) == _without_file_list(write_run_report(run).read_text())
+    child = child_start.report_child(wait=120)  # its imports done
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a failed child would warn and fall back
+            assert write_report(run) == run / "report.html"
+            by_child = in_report_child("write_results", tmp_path / "ev_child", gt, summary.trajectory, metrics)
+        assert child_start.report_child() is child  # one child serves every request
+    finally:
+        child_start.discard_early_children()
+    assert child.wait(timeout=60) == 0  # it exits at the end of its input
+    page = (run / "report.html").read_text()
+    assert _without_file_list(page) == _without_file_list(write_run_report(run).read_text())
+    in_process = write_results(tmp_path / "ev_here", gt, summary.trajectory, metrics)
+    assert sorted(p.name for p in by_child.values()) == sorted(p.name for p in in_process.values())
+    assert (tmp_path / "ev_child" / "metrics.json").read_text() == in_process["metrics"].read_text()
 
 
 def test_report_falls_back_in_process_when_the_child_died(sample_run_40, tmp_path):
@@ -202,11 +214,32 @@ def test_report_falls_back_in_process_when_the_child_died(sample_run_40, tmp_pat
     shutil.copytree(sample_run_40[1].out_dir, run)
     (run / "report.html").unlink()
     child_start.start_report_child_early()
-    child = child_start._report[0]
+    child = child_start.report_child(wait=120)
     child.kill()
     child.wait()
-    child_start._report[:] = [child]
     child.poll = lambda: None  # not yet noticed: the request itself fails
     with pytest.warns(UserWarning, match="report child process failed"):
         assert write_report(run) == run / "report.html"
     assert "<h1>vslam run" in (run / "report.html").read_text()
+    assert child_start.report_child() is None  # later requests run in-process
+
+
+def test_report_child_not_ready_is_dropped_without_waiting(sample_run_40, tmp_path):
+    import warnings
+
+    from vslam import child_start
+    from vslam.viz.report_child import write_report
+
+    run = tmp_path / "run"
+    shutil.copytree(sample_run_40[1].out_dir, run)
+    child_start.start_report_child_early()
+    child = child_start._report[0]
+    child.send_signal(19)  # SIGSTOP: a child starved of CPU, its imports not done
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no failure: the page is simply drawn here
+            assert write_report(run) == run / "report.html"
+        assert child_start.report_child() is None
+    finally:
+        child.kill()
+        child.wait()

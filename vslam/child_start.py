@@ -7,9 +7,12 @@ nothing but the standard library."""
 from __future__ import annotations
 
 import os
+import pickle
+import struct
 import subprocess
 import sys
 from pathlib import Path
+from typing import BinaryIO
 
 from vslam.blas_threads import single_threaded_blas
 
@@ -17,7 +20,29 @@ _CHILD = "import sys; from vslam.mapping.bundle_worker import main; sys.exit(mai
 _REPORT_CHILD = "import sys; from vslam.viz.report_child import main; sys.exit(main())"
 REPORT_NICE = 19  # the report child imports in the cores' idle time only
 _started: dict[int, subprocess.Popen] = {}  # started ahead, by nice increment, until a BundleWorker takes it
-_report: list[subprocess.Popen] = []  # the report child started ahead, until the run's report takes it
+_report: list[subprocess.Popen] = []  # the report child started ahead, while it serves this process
+_ready: set[int] = set()  # pids of report children whose imports are done
+_HEADER = struct.Struct("<Q")  # byte length of the pickled message that follows
+
+
+def send_message(stream: BinaryIO, obj: object) -> None:
+    """Write one length-prefixed pickled message to a child's (or the parent's) pipe and flush."""
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_HEADER.pack(len(data)))
+    stream.write(data)
+    stream.flush()
+
+
+def receive_message(stream: BinaryIO) -> object:
+    """Read one length-prefixed pickled message; EOFError when the stream ends."""
+    head = stream.read(_HEADER.size)
+    if len(head) < _HEADER.size:
+        raise EOFError("child stream closed")
+    (n,) = _HEADER.unpack(head)
+    data = stream.read(n)
+    if len(data) < n:
+        raise EOFError("child stream closed mid-message")
+    return pickle.loads(data)
 
 
 def _spawn(code: str, nice: int) -> subprocess.Popen:
@@ -68,19 +93,55 @@ def start_report_child_early() -> None:
         _report.clear()
 
 
-def take_report_child() -> subprocess.Popen | None:
-    """The report child started early and still running (None if there is none)."""
-    proc = _report.pop() if _report else None
-    return proc if proc is not None and proc.poll() is None else None
+READY = "ready"  # the report child's first message: its imports are done
+
+
+def report_child(wait: float = 0.0) -> subprocess.Popen | None:
+    """The report child started early, once its imports are done (waiting up to `wait` s for them) and while it
+    runs; it serves every request of this process until discard_early_children. None if there is none, or when it
+    is not ready (on a loaded machine its lowest priority may have starved it: then it is dropped and the caller
+    draws in-process, no later than without it)."""
+    if not _report:
+        return None
+    proc = _report[0]
+    if proc.poll() is not None:
+        drop_report_child()
+        return None
+    if proc.pid not in _ready:
+        import select
+
+        readable, _, _ = select.select([proc.stdout], [], [], wait)
+        try:
+            if readable and receive_message(proc.stdout) == READY:
+                _ready.add(proc.pid)
+        except (OSError, EOFError, ValueError, pickle.UnpicklingError):
+            pass
+        if proc.pid not in _ready:
+            drop_report_child()
+            return None
+    return proc
+
+
+def drop_report_child() -> None:
+    """Stop using the report child (after a failure): it is closed, and requests run in-process."""
+    for proc in _report:
+        _close(proc)
+    _report.clear()
+
+
+def _close(proc: subprocess.Popen) -> None:
+    """Close a child's pipes: it exits at the end of its input."""
+    for stream in (proc.stdin, proc.stdout):
+        try:
+            stream.close()
+        except OSError:
+            pass
 
 
 def discard_early_children() -> None:
-    """Close every child started early that nothing took (each exits at the end of its input)."""
+    """Close every child started early that nothing took, and the report child (each exits at the end of its
+    input)."""
     for proc in [*_started.values(), *_report]:
-        for stream in (proc.stdin, proc.stdout):
-            try:
-                stream.close()
-            except OSError:
-                pass
+        _close(proc)
     _started.clear()
     _report.clear()

@@ -458,7 +458,8 @@ def write_metrics(gt: Trajectory, traj: Trajectory, out: Path, paths: dict[str, 
     """metrics.json + report (SE(3) alignment) and metrics_sim3.json, against the first len(traj) gt poses;
     returns both metric dicts and adds the files to `paths`. `position_covariances` (N, 3, 3) m^2, world frame of
     the estimate: 3-sigma ellipses on the report's top view (a filter's output)."""
-    from vslam.evaluation import evaluate, write_results
+    from vslam.evaluation import evaluate
+    from vslam.viz.report_child import in_report_child
 
     if len(gt) != len(traj) and len(traj) < len(gt) and np.allclose(gt.timestamps[: len(traj)], traj.timestamps):
         gt = gt.subset(np.arange(len(traj)))
@@ -469,7 +470,9 @@ def write_metrics(gt: Trajectory, traj: Trajectory, out: Path, paths: dict[str, 
     _remove(stage)
     try:
         stage.mkdir()
-        written = write_results(stage, gt, traj, metrics, title="vslam run", position_covariances=position_covariances)
+        # Through the report child of `vslam run` when there is one (matplotlib already imported there).
+        written = in_report_child("write_results", stage, gt, traj, metrics, title="vslam run",
+                                  position_covariances=position_covariances)
         for name, p in written.items():
             paths[name] = out / p.relative_to(stage)
             os.replace(p, paths[name])

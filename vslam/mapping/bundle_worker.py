@@ -12,41 +12,18 @@ from __future__ import annotations
 import os
 import pickle
 import signal
-import struct
 import subprocess
 import sys
 import threading
 import warnings
-from typing import BinaryIO
 
 import numpy as np
 
+from vslam.child_start import receive_message as _receive  # (the worker's name for them)
+from vslam.child_start import send_message as _send
 from vslam.child_start import spawn_bundle_child, take_bundle_child
 from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.camera import StereoCamera
-
-_HEADER = struct.Struct("<Q")  # byte length of the pickled message that follows
-
-
-def _send(stream: BinaryIO, obj: object) -> None:
-    """Write one length-prefixed pickled message and flush."""
-    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(_HEADER.pack(len(data)))
-    stream.write(data)
-    stream.flush()
-
-
-def _receive(stream: BinaryIO) -> object:
-    """Read one length-prefixed pickled message; EOFError when the stream ends."""
-    head = stream.read(_HEADER.size)
-    if len(head) < _HEADER.size:
-        raise EOFError("bundle worker stream closed")
-    (n,) = _HEADER.unpack(head)
-    data = stream.read(n)
-    if len(data) < n:
-        raise EOFError("bundle worker stream closed mid-message")
-    return pickle.loads(data)
-
 
 class BundleWorker:
     """A child process solving one bundle adjustment at a time; call `solve` from one thread at a time."""

@@ -1,46 +1,63 @@
-"""report.html built by a child process started early (`vslam.child_start`): it imports matplotlib and the report's
-modules at the lowest priority while the run goes on, so the end of a run waits only for the drawing. The child
-reads one run folder from its input, writes that folder's report.html (as `vslam report` does), answers `ok` or
-`error: ...`, and exits. Without such a child, or when it fails, the report is written in this process."""
+"""A run's figures drawn by a child process started early (`vslam.child_start`): it imports matplotlib and the
+report modules at the lowest priority while the run goes on, so the end of a run waits only for the drawing (the
+imports took 0.7 s of CPU). It answers two requests, one length-prefixed pickle each (`child_start.send_message`):
+the evaluator's files of a run with ground truth (`vslam.evaluation.write_results`: metrics.json, plots,
+report.md / report.html) and the run's report.html (`vslam.viz.run_report.write_run_report`), and exits at the end
+of its input. Without such a child, or when it fails, each is written in this process."""
 
 from __future__ import annotations
 
 import os
-import subprocess
 import sys
 import warnings
 from pathlib import Path
 
+REQUESTS = ("write_results", "write_run_report")  # what the child runs: nothing else is called from a message
 
-def write_report(out_dir: str | Path) -> Path:
-    """Write report.html of the run folder `out_dir` through the child started early if there is one, else (or if
-    it fails) in this process; returns its path."""
-    from vslam.child_start import take_report_child
 
-    out = Path(out_dir)
-    child = take_report_child()
+def _function(name: str):
+    """The function a request names."""
+    if name == "write_results":
+        from vslam.evaluation import write_results
+
+        return write_results
+    if name == "write_run_report":
+        from vslam.viz.run_report import write_run_report
+
+        return write_run_report
+    raise ValueError(f"not a report request: {name!r}")
+
+
+def in_report_child(name: str, *args, **kwargs):
+    """`name`(*args, **kwargs) (one of REQUESTS) in the report child started early when there is one and its imports
+    are done, else (or if it fails: a warning) in this process; its result."""
+    from vslam.child_start import receive_message, report_child, send_message
+
+    child = report_child()
     if child is not None:
         try:
-            child.stdin.write(f"{out.resolve()}\n".encode())
-            child.stdin.close()
-            answer = child.stdout.readline().decode(errors="replace").strip()
-            child.stdout.close()
-            child.wait(timeout=60)
-        except (OSError, ValueError, subprocess.TimeoutExpired) as exc:
-            child.kill()
-            answer = f"error: {exc}"
-        if answer == "ok" and (out / "report.html").is_file():
-            return out / "report.html"
-        warnings.warn(f"report child process failed ({answer or 'no answer'}); writing report.html in-process",
-                      stacklevel=2)
-    from vslam.viz.run_report import write_run_report
+            send_message(child.stdin, (name, args, kwargs))
+            status, value = receive_message(child.stdout)
+        except (OSError, EOFError, ValueError) as exc:
+            status, value = "error", f"{type(exc).__name__}: {exc}"
+        if status == "ok":
+            return value
+        warnings.warn(f"report child process failed ({value}); running {name} in-process", stacklevel=2)
+        from vslam.child_start import drop_report_child
 
-    return write_run_report(out)
+        drop_report_child()
+    return _function(name)(*args, **kwargs)
+
+
+def write_report(out_dir: str | Path) -> Path:
+    """Write report.html of the run folder `out_dir` (as `vslam report` does), through the report child when there
+    is one; returns its path."""
+    return Path(in_report_child("write_run_report", str(Path(out_dir).resolve())))
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Child side: nice by argv[0], import the report's modules, then write the report of the folder read from
-    stdin; exits the process (skipping the interpreter's teardown)."""
+    """Child side: nice by argv[0], import the report's modules, then answer requests until the end of the input,
+    where it exits the process (skipping the interpreter's teardown)."""
     args = sys.argv[1:] if argv is None else argv
     if args:
         try:
@@ -50,17 +67,20 @@ def main(argv: list[str] | None = None) -> int:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle; this child ends with its input
+    from vslam.child_start import READY, receive_message, send_message
     from vslam.viz.run_plots import pyplot
-    from vslam.viz.run_report import write_run_report
 
     pyplot()  # matplotlib and its Agg backend, loaded now
-    line = sys.stdin.buffer.readline().decode().strip()
-    if line:
+    functions = {name: _function(name) for name in REQUESTS}
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    send_message(stdout, READY)
+    while True:
         try:
-            write_run_report(line)
-            answer = "ok"
-        except Exception as exc:  # noqa: BLE001 - any failure is reported to the caller, which writes it itself
-            answer = f"error: {type(exc).__name__}: {exc}".replace("\n", " ")
-        sys.stdout.write(answer + "\n")
-        sys.stdout.flush()
-    os._exit(0)
+            name, a, kw = receive_message(stdin)
+        except EOFError:
+            os._exit(0)
+        try:
+            answer = ("ok", functions[name](*a, **kw))
+        except Exception as exc:  # noqa: BLE001 - any failure goes to the caller, which then runs it itself
+            answer = ("error", f"{type(exc).__name__}: {exc}")
+        send_message(stdout, answer)
