@@ -73,14 +73,18 @@ def main(argv: list[str] | None = None) -> int:
     pyplot()  # matplotlib and its Agg backend, loaded now
     functions = {name: _function(name) for name in REQUESTS}
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
-    send_message(stdout, READY)
-    while True:
-        try:
-            name, a, kw = receive_message(stdin)
-        except EOFError:
-            os._exit(0)
-        try:
-            answer = ("ok", functions[name](*a, **kw))
-        except Exception as exc:  # noqa: BLE001 - any failure goes to the caller, which then runs it itself
-            answer = ("error", f"{type(exc).__name__}: {exc}")
-        send_message(stdout, answer)
+    try:
+        send_message(stdout, READY)
+        while True:
+            try:
+                name, a, kw = receive_message(stdin)
+            except EOFError:
+                break
+            try:
+                answer = ("ok", functions[name](*a, **kw))
+            except Exception as exc:  # noqa: BLE001 - any failure goes to the caller, which then runs it itself
+                answer = ("error", f"{type(exc).__name__}: {exc}")
+            send_message(stdout, answer)
+    except OSError:  # the caller dropped this child (closed its pipes) or is gone: nothing to say to anyone
+        pass
+    os._exit(0)
