@@ -48,23 +48,26 @@ def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibilit
     )
 
 
-def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendParams) -> np.ndarray:
-    """Disparities (N,) px with map.point_depth_debias k sigma^2 / d added (sigma: the disparity sigma times the
-    features' octave scale (N,)), so fx b / d is not biased far by the disparity noise."""
+def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendParams,
+              sigma_px: float | None = None) -> np.ndarray:
+    """Disparities (N,) px with map.point_depth_debias k sigma^2 / d added (sigma: the measured disparity sigma
+    `sigma_px` when given, else the model's disparity sigma times the features' octave scale (N,)), so fx b / d is
+    not biased far by the disparity noise."""
     k = params.map.point_depth_debias
     if k <= 0.0:
         return disparity
-    s = params.stereo.disparity_sigma_px * octave_scale
+    s = sigma_px if sigma_px is not None else params.stereo.disparity_sigma_px * octave_scale
     return disparity + k * s * s / np.maximum(disparity, 1e-6)
 
 
 def insert_keyframe(
     log: KeyframeLog, points: MapPoints, camera: StereoCamera, params: FrontendParams, scales: np.ndarray,
     index: int, pose: np.ndarray, feats: Features, depth: StereoDepth, ids: np.ndarray, fi: np.ndarray,
-    hessian: np.ndarray | None,
+    hessian: np.ndarray | None, disparity_sigma_px: float | None = None,
 ) -> Keyframe:
     """Insert a keyframe of frame `index` at T_w_c `pose`: update the tracked points `ids` (seen as features `fi`),
-    fuse their new stereo positions, add new points, link it to the previous keyframe, cull; returns it."""
+    fuse their new stereo positions, add new points, link it to the previous keyframe, cull; returns it.
+    `disparity_sigma_px`: the measured disparity noise the depth debias uses (None: the model's)."""
     mp, pts = params.map, points
     kf_id = len(log.keyframes)
     point_ids = np.full(len(feats), -1, np.int64)
@@ -84,15 +87,22 @@ def insert_keyframe(
             s = depth.valid[fi]
             if s.any():
                 f = fi[s]
-                d = _debiased(depth.disparity[f], octave_scale[f], params)
-                Xc, Cc = stereo_point_covariance(camera, feats.uv[f], d, sig_px[f],
-                                                 np.full(len(f), params.stereo.disparity_sigma_px))
+                d = _debiased(depth.disparity[f], octave_scale[f], params, disparity_sigma_px)
+                sd = np.full(len(f), params.stereo.disparity_sigma_px)
+                Xc, Cc = stereo_point_covariance(camera, feats.uv[f], d, sig_px[f], sd)
+                if mp.fuse_at_prior_depth:
+                    # The new view's covariance propagated at the point's current depth, not at its own noisy
+                    # disparity: a weight that grows with d^4 favours the views whose noise made them near, a
+                    # bias of about -2 sigma^2 / d^2 (tests/test_mapping_disparity_noise.py).
+                    z_prior = X_c[s, 2]
+                    d_prior = np.where(z_prior > 0, camera.bf / np.maximum(z_prior, 1e-9), d)
+                    Cc = stereo_point_covariance(camera, feats.uv[f], d_prior, sig_px[f], sd)[1]
                 pts.fuse(ids[s], Xc @ R.T + t, R @ Cc @ R.T)
     # New points from stereo features not yet in the map, closest first.
     new = np.flatnonzero(depth.valid & (point_ids < 0))
     new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
     if len(new):
-        d = _debiased(depth.disparity[new], octave_scale[new], params)
+        d = _debiased(depth.disparity[new], octave_scale[new], params, disparity_sigma_px)
         Xc, Cc = stereo_point_covariance(camera, feats.uv[new], d, sig_px[new],
                                          np.full(len(new), params.stereo.disparity_sigma_px))
         new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],

@@ -11,10 +11,12 @@ from typing import Callable
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
+from vslam.geometry.batched_3x3 import inverse_sym_3x3
 from vslam.geometry.se3 import se3_inverse
 from vslam.mapping.bundle_jobs import BundleJob, apply_bundle, prepare_bundle
 from vslam.mapping.bundle_worker import BundleWorker
 from vslam.mapping.covisibility import Covisibility
+from vslam.mapping.disparity_noise import DisparityNoise, debias_points_along_rays
 from vslam.mapping.disparity_offset import DisparityOffset
 from vslam.mapping.keyframes import compact_map, insert_keyframe, need_keyframe
 from vslam.mapping.local_ba import BundleResult, solve_bundle
@@ -68,6 +70,8 @@ class LocalMapping:
         # keyframe windows re-estimate it at the end of process().
         self.offset = DisparityOffset(camera, self.scales, self.params.disparity_offset, self.params.stereo,
                                       self.params.motion.pixel_sigma)
+        # The rig's disparity noise, read from the windowed BA's residuals (map.point_depth_debias_measured).
+        self.disparity_noise = DisparityNoise(self.params.stereo.disparity_sigma_px)
         self._world_correction: np.ndarray | None = None  # W the map moved by since the last local_map()
         # The map-point renumbering of the last process() call's compaction (new id per old id, -1: dropped), or
         # None: for consumers that hold map-point ids across frames (the EKF beside the graph).
@@ -145,8 +149,9 @@ class LocalMapping:
 
     def _insert_keyframe(self, t: TrackedFrame, pose: np.ndarray) -> Keyframe:
         """Make frame `t` a keyframe at T_w_c `pose`; compact the map every 50 keyframes."""
+        sigma = self.disparity_noise.sigma_px if self.params.map.point_depth_debias_measured else None
         kf = insert_keyframe(self.log, self.points, self.camera, self.params, self.scales, t.index, pose,
-                             t.features, t.depth, t.inlier_ids, t.inlier_feat, t.hessian)
+                             t.features, t.depth, t.inlier_ids, t.inlier_feat, t.hessian, sigma)
         if kf.id % 50 == 49:
             self.last_remap = compact_map(self.log, self.points, self.params, kf.id)
             self.offset.remap_points(self.last_remap)
@@ -199,7 +204,7 @@ class LocalMapping:
         """Solve a prepared bundle adjustment and apply it when it lowered the cost."""
         res = self._run_bundle(job)
         if res.cost_after < res.cost_before:
-            apply_bundle(job, res, self.points)
+            self._apply_bundle(job, res)
 
     def _finish_bundle(self) -> KeyframeCorrection | None:
         """Wait for the pending bundle adjustment and apply it; returns how its newest keyframe moved (the poses
@@ -211,8 +216,27 @@ class LocalMapping:
             return None
         newest = job.window[-1]
         old = newest.pose
-        apply_bundle(job, res, self.points)
+        self._apply_bundle(job, res)
         return KeyframeCorrection(old, newest.pose)
+
+    def _apply_bundle(self, job: BundleJob, res: BundleResult) -> None:
+        """Write a bundle adjustment back; measure the disparity noise from its residuals and debias its points'
+        depths (map.point_depth_debias_measured, map.ba_point_debias)."""
+        mp, p = self.params.map, job.problem
+        if mp.point_depth_debias_measured:
+            use = p.stereo & res.inliers & (np.broadcast_to(p.sigma_d, p.stereo.shape)
+                                            <= self.params.stereo.disparity_sigma_px)
+            self.disparity_noise.observe(p.kf[use], p.pt[use], p.meas[use], res.poses, res.points, self.camera)
+        if mp.ba_point_debias and mp.point_depth_debias > 0:
+            ratio2 = 1.0
+            if mp.point_depth_debias_measured:
+                ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
+            centre = res.poses[len(job.window) - 1][:3, 3]
+            cov = inverse_sym_3x3(res.point_info) * ratio2
+            moved = debias_points_along_rays(res.points, cov, centre, mp.point_depth_debias)
+            ok = np.all(np.isfinite(moved), axis=1)
+            res.points[ok] = moved[ok]
+        apply_bundle(job, res, self.points)
 
     def close(self) -> None:
         """Apply a pending bundle adjustment and stop the bundle adjustment's thread and process."""
