@@ -149,3 +149,45 @@ def test_fusing_at_the_prior_depth_keeps_the_fused_depth_unbiased():
         new = _fused_depth_ratio(True, z, n_views) - 1.0
         assert old < -1.0 * b, (n_views, old, b)
         assert abs(new) < 0.3 * b, (n_views, new, b)
+
+
+def test_bundle_points_debiased_by_their_covariance_are_unbiased():
+    # Points 90-140 m ahead seen by 3 keyframes with the noise the BA's model says (1 px keypoints, 0.35 px
+    # disparities): the BA's depths are biased far (the inverse-depth MLE), by about var_r / r; moved by that,
+    # computed from the BA's own point information, the mean depth is the true one.
+    rng = np.random.default_rng(4)
+    n_kf, n_pts = 3, 10000
+    poses = np.array([se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * k])) for k in range(n_kf)])
+    uv = np.column_stack([rng.uniform(300, 940, n_pts), rng.uniform(100, 280, n_pts)])
+    X = CAM.backproject(uv, rng.uniform(90.0, 140.0, n_pts)) + [0.0, 0.0, 0.5 * (n_kf - 1)]
+    kf, pt, meas = [], [], []
+    for k in range(n_kf):
+        Tcw = se3_inverse(poses[k])
+        m = CAM.project_stereo(X @ Tcw[:3, :3].T + Tcw[:3, 3])
+        d = m[:, 0] - m[:, 2] + 0.35 * rng.standard_normal(n_pts)
+        m[:, :2] += rng.standard_normal((n_pts, 2))
+        m[:, 2] = m[:, 0] - d
+        kf.append(np.full(n_pts, k))
+        pt.append(np.arange(n_pts))
+        meas.append(m)
+    kf, pt, meas = np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
+    fixed = np.ones(n_kf, bool)
+    fixed[-1] = False  # one free pose (the solver needs one); the others hold the gauge and the scale
+    prob = BundleProblem(kf, pt, meas, np.ones(len(kf), bool), np.ones(len(kf)), 0.35, poses, X.copy(), fixed)
+    res = solve_bundle(prob, CAM, iterations=10)
+    ok = np.bincount(pt[res.inliers], minlength=n_pts) == n_kf
+    centre = res.poses[-1][:3, 3]
+
+    def rel_bias(points: np.ndarray) -> tuple[float, float]:
+        """Mean relative depth error and its standard error."""
+        e = np.linalg.norm(points[ok] - centre, axis=1) / np.linalg.norm(X[ok] - centre, axis=1) - 1.0
+        return float(np.mean(e)), float(np.std(e) / np.sqrt(len(e)))
+
+    from vslam.geometry.batched_3x3 import inverse_sym_3x3
+    cov = inverse_sym_3x3(res.point_info)
+    u = (res.points - centre) / np.linalg.norm(res.points - centre, axis=1)[:, None]
+    expected = np.mean((np.einsum("ni,nij,nj->n", u, cov, u) / np.linalg.norm(res.points - centre, axis=1) ** 2)[ok])
+    before, noise = rel_bias(res.points)
+    after, _ = rel_bias(debias_points_along_rays(res.points, cov, centre, 1.0))
+    assert before > 0.6 * expected and before > 4 * noise, (before, expected, noise)
+    assert abs(after) < 0.25 * expected + 3 * noise, (after, expected, noise)

@@ -130,14 +130,18 @@ class MapParams:
     # 0.0879 m, worst row s2/every3 15.09 -> 14.93 mm/m; raw 0001 every 3rd -12.1 %, S2 -4.4 %, S2 every 2nd -4.0 %,
     # raw 0001 gain x0.6 +5.9 %, first / second half +3.9 / +3.3 %, seed 2 +8.0 %; 4: suite 0.0887 m, not kept; 0: off)
     point_depth_debias_measured: bool = False  # sigma of the debias measured online from the windowed BA's
-    # disparity residuals (mapping/disparity_noise.py; constant over octaves, as measured) instead of the model's
-    # disparity_sigma_px x octave scale
+    # disparity residuals (mapping/disparity_noise.py; constant over octaves, as measured: 0.2-0.3 px on raw 0001
+    # and S2, 0.07-0.11 px on the renders) instead of the model's disparity_sigma_px x octave scale. Session 9,
+    # suite 0.08818 m / worst 14.80 mm/m with the defaults: with k = 1 0.08855 / 14.85; with k = 1 and
+    # ba_point_debias 1 0.08824 / 14.89 (README, "Is the depth debias principled?"); off
     fuse_at_prior_depth: bool = False  # a fused stereo view's covariance is propagated at the point's current
     # depth (so the views of one point weigh alike) instead of at its own noisy disparity (a weight growing with d^4
-    # biases the fused depth near by about 2 sigma^2 / d^2, twice the far bias the debias removes)
-    ba_point_debias: bool = False  # after each windowed BA, move its points towards the newest keyframe by
-    # point_depth_debias x var_r / r (var_r: the BA's point covariance along the ray, scaled to the measured noise
-    # when point_depth_debias_measured), the bias of the MLE depth of a point seen by several stereo views
+    # biases the fused depth near by about 2 sigma^2 / d^2, twice the far bias the debias removes). Session 9 suite:
+    # 0.08818 -> 0.08770 m but worst row s2/every3 14.80 -> 14.98 mm/m; with ba_point_debias 2: 0.08675 m (raw
+    # 0001 every 3rd -15.9 %), worst row 14.89 mm/m (+0.6 %): not kept by the rule
+    ba_point_debias: float = 0.0  # k': after each windowed BA, move its points towards the newest keyframe by
+    # k' var_r / r (var_r: the BA's point covariance along the ray, scaled to the measured noise when
+    # point_depth_debias_measured), the bias of the MLE depth of a point seen by several stereo views; 0: off
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
     # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost

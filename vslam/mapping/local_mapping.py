@@ -227,13 +227,13 @@ class LocalMapping:
             use = p.stereo & res.inliers & (np.broadcast_to(p.sigma_d, p.stereo.shape)
                                             <= self.params.stereo.disparity_sigma_px)
             self.disparity_noise.observe(p.kf[use], p.pt[use], p.meas[use], res.poses, res.points, self.camera)
-        if mp.ba_point_debias and mp.point_depth_debias > 0:
+        if mp.ba_point_debias > 0:
             ratio2 = 1.0
             if mp.point_depth_debias_measured:
                 ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
             centre = res.poses[len(job.window) - 1][:3, 3]
             cov = inverse_sym_3x3(res.point_info) * ratio2
-            moved = debias_points_along_rays(res.points, cov, centre, mp.point_depth_debias)
+            moved = debias_points_along_rays(res.points, cov, centre, mp.ba_point_debias)
             ok = np.all(np.isfinite(moved), axis=1)
             res.points[ok] = moved[ok]
         apply_bundle(job, res, self.points)
