@@ -52,7 +52,8 @@ def in_report_child(name: str, *args, **kwargs):
 def write_report(out_dir: str | Path) -> Path:
     """Write report.html of the run folder `out_dir` (as `vslam report` does), through the report child when there
     is one; returns its path."""
-    return Path(in_report_child("write_run_report", str(Path(out_dir).resolve())))
+    in_report_child("write_run_report", str(Path(out_dir).resolve()))
+    return Path(out_dir) / "report.html"  # as the caller named the folder (the child was given it absolute)
 
 
 def main(argv: list[str] | None = None) -> int:
