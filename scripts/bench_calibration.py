@@ -86,11 +86,14 @@ class Condition:
 
 
 def default_grid(quick: bool = False, blurs: list[float] | None = None,
-                 squares: list[float] | None = None) -> list[Condition]:
-    """The benchmark's conditions: blur x square size x noise for the chessboard, JPEG levels, ChArUco cells."""
+                 squares: list[float] | None = None, chess_only: bool = False) -> list[Condition]:
+    """The benchmark's conditions: blur x square size x noise for the chessboard, JPEG levels, ChArUco cells
+    (`chess_only`: the first alone)."""
     b0, s0, noises = ((0.0, 2.5), (12, 25, 50, 90), (0.0, 4.0)) if not quick else ((0.0, 2.5), (12, 50), (3.0,))
     blurs, squares = blurs or b0, squares or s0
     grid = [Condition("chess", s, b, n) for s, b, n in itertools.product(squares, blurs, noises)]
+    if chess_only:
+        return grid
     grid += [Condition("chess", 25, 1.0, 2.0, q) for q in ((90, 60) if not quick else (60,))]
     grid += [Condition("charuco", s, 1.0, 2.0) for s in ((25, 50) if not quick else (50,))]
     grid += [Condition("public", 30, 1.0, 2.0, 85)]
@@ -297,11 +300,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a small grid of 6 conditions")
     ap.add_argument("--blur", type=float, nargs="+", help="chessboard blur sigmas (px) instead of the default grid's")
     ap.add_argument("--squares", type=float, nargs="+", help="square sizes (px) instead of the default grid's")
+    ap.add_argument("--chess-only", action="store_true", help="only the blur x square x noise chessboard cells")
     ap.add_argument("--real", type=Path, help="also calibrate this real 9x6 chessboard folder with every method")
     ap.add_argument("--json", type=Path, help="write every number to this JSON file")
     args = ap.parse_args(argv)
 
-    grid = default_grid(args.quick, args.blur, args.squares)
+    grid = default_grid(args.quick, args.blur, args.squares, args.chess_only)
     seeds = args.seeds or [args.seed]
     results = []
     t0 = time.time()

@@ -26,7 +26,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vslam.calibration.saddle_fit import RADIUS_FRACTION, saddle_fit
+from vslam.calibration.saddle_fit import RADIUS_FRACTION, WIDE_RADIUS_FRACTION, saddle_fit
 
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
 HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
@@ -39,6 +39,9 @@ MIN_WINDOW_PER_BLUR = 1.5
 SB_PENALTY = 1.6
 # The saddle fit's disc on a ChArUco board, per px of corner spacing: inside the (1 - marker/square) / 2 gap.
 SADDLE_CHARUCO_RADIUS_FRACTION = 0.12
+# The wide-disc saddle fit is tried on a view whose usual disc (RADIUS_FRACTION of the smallest corner spacing)
+# is narrower than this many measured edge widths: there the usual disc sees too little of the blurred saddle.
+WIDE_DISC_BELOW_BLURS = 3.0
 # A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
 BAD_FIT_PX = 0.3
 
@@ -181,19 +184,39 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
     # The saddle model fit, started from the best window's corners (within ~0.1 px); on a ChArUco board its disc
     # stays inside the gap between the corner and the markers.
     frac = SADDLE_CHARUCO_RADIUS_FRACTION if "charuco" in fits else RADIUS_FRACTION
-    saddle, _ = saddle_fit(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0, frac)
+    saddle, _ = saddle_fit(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0, frac,
+                           board_ends="charuco" not in fits)
     cands["saddle"] = saddle.astype(np.float32)
     fits["saddle"] = board_fit_rms(saddle, board_xy, size)
     if fits["saddle"] <= fits[best]:
         best = "saddle"
+    # Small squares under heavy blur: the usual disc sees too little of the saddle (its corners scatter 0.2 px at
+    # 12 px squares and blur 2.5); a disc past the neighbouring corners, with the neighbouring squares and the
+    # board's white surround modelled, sees enough (scripts/bench_calibration.py).
+    # It starts from the board fit of the best corners so far: the neighbouring edges it holds come from its
+    # start, and the board fit's are smooth where any candidate's own scatter 0.1-0.2 px there. The sector
+    # detector's corners carry a bias smooth over the board there (fit_absorbed_excess 2.4-6 at 12 px squares,
+    # blur 2.5; it moved fx 0.28 % and the baseline 0.36 %), which its small fit residual hides: against a
+    # wide fit that held, they are not kept.
+    wide_held = False
+    if "charuco" not in fits and np.isfinite(blur) and frac * spacing < WIDE_DISC_BELOW_BLURS * blur:
+        start = board_fit(cands[best], board_xy, size)
+        wide, ok = saddle_fit(grey, cands[best] if start is None else start[0], board_xy, blur,
+                              WIDE_RADIUS_FRACTION)
+        cands["saddle_wide"] = wide.astype(np.float32)
+        fits["saddle_wide"] = board_fit_rms(wide, board_xy, size)
+        wide_held = bool(ok.all()) and fits["saddle_wide"] < BAD_FIT_PX
+        if wide_held or fits["saddle_wide"] <= fits[best]:
+            best = "saddle_wide"
     if "charuco" in fits and fits["charuco"] <= fits[best]:
         best = "charuco"
-    if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best]:
+    if "sb" in fits and fits["sb"] * SB_PENALTY < fits[best] and not wide_held:
         best = "sb"
     info = {
         "method": "cornerSubPix" if best.startswith("w") else {"sb": "findChessboardCornersSB",
                                                                  "charuco": "CharucoDetector",
-                                                                 "saddle": "saddle_fit"}[best],
+                                                                 "saddle": "saddle_fit",
+                                                                 "saddle_wide": "saddle_fit_wide"}[best],
         "half_window_px": int(best[1:]) if best.startswith("w") else None,
         "fit_rms_px": round(fits[best], 4),
         "square_px": round(spacing, 2),
