@@ -18,7 +18,10 @@ fx / baseline): the sector detector decided once per set instead of per view 55 
 / 31); never kept 33 / 12 / 20 of 42 (36 / 14 / 20); the largest window within 10 % of the best fit 48 / 31 / 29 of
 63. So the per-view rule stayed; what removed the smooth bias is the saddle fit (session 8): its error is scatter
 (excess 1.0-1.15 on 50-90 px squares), 2-5x smaller than the best window's, and its fit residual tracks it, so it is
-kept whenever its residual is no worse than the best window's.
+kept whenever its residual is no worse than the best window's. On small squares under heavy blur (the usual disc
+narrower than WIDE_DISC_BELOW_BLURS edge widths) a wide-disc fit is one more candidate (session 9): there the
+usual disc's corners scatter 0.2 px and the sector detector's, kept before, carry a smooth bias (excess 2.4-6)
+that moved fx 0.28 % and the baseline 0.36 % at 12 px squares, blur 2.5, noise 4.
 """
 
 from __future__ import annotations

@@ -16,6 +16,13 @@ of a view at once. The model is the blurred checker exactly for perpendicular st
 keeps the checker's point symmetry about c, so the mismatch does not move c. Pixel centres are at integer
 coordinates (OpenCV's convention, as cornerSubPix and the detectors).
 
+The profiles f_k carry the next two square edges on each side (from the grid neighbours and theirs), and on a
+chessboard the board's end: past the last corner one more square, then white paper, so I = a + b f1 f2 +
+|b| (1 - X1 X2) with X_k the blurred extent of the board across line k (issue 14, session 9). That lets a disc
+reach past the neighbouring corners (WIDE_RADIUS_FRACTION): at 12 px squares under blur 2.5 the usual disc
+(~4 px) scatters 0.2 px even when started at the truth, a 1.2-spacing disc 0.03-0.05 px (border corners
+0.22-0.35 px without the board's end, 0.02-0.06 with it).
+
 Against the exact corners of boards_render (scripts/bench_calibration.py): on 50-90 px squares with noise 4 the
 mean corner error is 0.010-0.024 px where cornerSubPix's best window and the sector detector give 0.05-0.07, and
 the error is scatter (corner_refinement.fit_absorbed_excess 1.0-1.15), not the sector detector's smooth bias
