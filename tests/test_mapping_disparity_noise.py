@@ -14,6 +14,24 @@ from vslam.mapping.local_ba import BundleProblem, solve_bundle
 CAM = StereoCamera(718.856, 718.856, 607.19, 185.22, 0.537, 1241, 376)
 
 
+def _stereo_observations(rng: np.random.Generator, poses: np.ndarray, X: np.ndarray, sigma_px: float,
+                         sigma_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(keyframe slot, point slot, stereo measurement (u_l, v, u_r)) of every point X (N, 3) in every keyframe
+    T_w_c (K, 4, 4): pixel noise sigma_px on u_l and v, disparity noise sigma_d."""
+    n = len(X)
+    kf, pt, meas = [], [], []
+    for k, T in enumerate(poses):
+        Tcw = se3_inverse(T)
+        m = CAM.project_stereo(X @ Tcw[:3, :3].T + Tcw[:3, 3])
+        d = m[:, 0] - m[:, 2] + sigma_d * rng.standard_normal(n)
+        m[:, :2] += sigma_px * rng.standard_normal((n, 2))
+        m[:, 2] = m[:, 0] - d
+        kf.append(np.full(n, k))
+        pt.append(np.arange(n))
+        meas.append(m)
+    return np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
+
+
 def test_variance_of_fitted_residuals_is_rescaled_to_the_noise():
     # N disparities of one depth, the depth fitted by their mean: residuals have variance sigma^2 (N-1)/N.
     rng = np.random.default_rng(3)
@@ -35,17 +53,7 @@ def _stereo_window(rng, sigma_px: float, sigma_d: float, n_kf: int = 4, n_pts: i
     poses = np.array([se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * k])) for k in range(n_kf)])
     uv = np.column_stack([rng.uniform(200, 1040, n_pts), rng.uniform(60, 320, n_pts)])
     X = CAM.backproject(uv, rng.uniform(4.0, 15.0, n_pts)) + [0.0, 0.0, 0.5 * n_kf]
-    kf, pt, meas = [], [], []
-    for k in range(n_kf):
-        Tcw = se3_inverse(poses[k])
-        m = CAM.project_stereo(X @ Tcw[:3, :3].T + Tcw[:3, 3])
-        d = m[:, 0] - m[:, 2] + sigma_d * rng.standard_normal(n_pts)
-        m[:, :2] += sigma_px * rng.standard_normal((n_pts, 2))
-        m[:, 2] = m[:, 0] - d
-        kf.append(np.full(n_pts, k))
-        pt.append(np.arange(n_pts))
-        meas.append(m)
-    kf, pt, meas = np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
+    kf, pt, meas = _stereo_observations(rng, poses, X, sigma_px, sigma_d)
     fixed = np.zeros(n_kf, bool)
     fixed[0] = True
     return BundleProblem(kf, pt, meas, np.ones(len(kf), bool), np.ones(len(kf)), 0.35, poses, X + 0.05, fixed)
@@ -160,17 +168,7 @@ def test_bundle_points_debiased_by_their_covariance_are_unbiased():
     poses = np.array([se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.5 * k])) for k in range(n_kf)])
     uv = np.column_stack([rng.uniform(300, 940, n_pts), rng.uniform(100, 280, n_pts)])
     X = CAM.backproject(uv, rng.uniform(90.0, 140.0, n_pts)) + [0.0, 0.0, 0.5 * (n_kf - 1)]
-    kf, pt, meas = [], [], []
-    for k in range(n_kf):
-        Tcw = se3_inverse(poses[k])
-        m = CAM.project_stereo(X @ Tcw[:3, :3].T + Tcw[:3, 3])
-        d = m[:, 0] - m[:, 2] + 0.35 * rng.standard_normal(n_pts)
-        m[:, :2] += rng.standard_normal((n_pts, 2))
-        m[:, 2] = m[:, 0] - d
-        kf.append(np.full(n_pts, k))
-        pt.append(np.arange(n_pts))
-        meas.append(m)
-    kf, pt, meas = np.concatenate(kf), np.concatenate(pt), np.concatenate(meas)
+    kf, pt, meas = _stereo_observations(rng, poses, X, 1.0, 0.35)
     fixed = np.ones(n_kf, bool)
     fixed[-1] = False  # one free pose (the solver needs one); the others hold the gauge and the scale
     prob = BundleProblem(kf, pt, meas, np.ones(len(kf), bool), np.ones(len(kf)), 0.35, poses, X.copy(), fixed)
