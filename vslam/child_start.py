@@ -23,6 +23,7 @@ _started: dict[int, subprocess.Popen] = {}  # started ahead, by nice increment, 
 _report: list[subprocess.Popen] = []  # the report child started ahead, while it serves this process
 _ready: set[int] = set()  # pids of report children whose imports are done
 _HEADER = struct.Struct("<Q")  # byte length of the pickled message that follows
+READY = "ready"  # the report child's first message: its imports are done
 
 
 def send_message(stream: BinaryIO, obj: object) -> None:
@@ -91,9 +92,6 @@ def start_report_child_early() -> None:
         _report[:] = [_spawn(_REPORT_CHILD, REPORT_NICE)]
     except OSError:
         _report.clear()
-
-
-READY = "ready"  # the report child's first message: its imports are done
 
 
 def report_child(wait: float = 0.0) -> subprocess.Popen | None:
