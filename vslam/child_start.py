@@ -58,6 +58,20 @@ def _spawn(code: str, nice: int) -> subprocess.Popen:
                             stdout=subprocess.PIPE, env=env)
 
 
+def enter_child(argv: list[str]) -> None:
+    """A child's first step: lower its priority by argv[0] (nice increment; nothing where the platform has none) and
+    ignore Ctrl-C, which reaches the whole process group: the caller handles it, and the child ends with its
+    input."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if argv:
+        try:
+            os.nice(int(argv[0]))
+        except (OSError, AttributeError):
+            pass
+
+
 def spawn_bundle_child(nice: int) -> subprocess.Popen:
     """Start the child (`vslam.mapping.bundle_worker.main`, at nice + `nice`) with pipes on stdin and stdout;
     OSError when it cannot be started."""

@@ -134,21 +134,18 @@ def main(args: argparse.Namespace) -> int:
     # Before numpy loads. The front-end's linear algebra is many small products: BLAS worker threads only spin
     # (measured: about twice the CPU time per frame with BA on the 2-core machine, for a slower wall-clock time).
     single_threaded_blas()
-    if args.estimator != "ekf":  # the graph estimator's bundle-adjustment child, started before the heavy imports
-        from vslam.child_start import start_bundle_child_early
+    from vslam import child_start  # standard library only: the children start before the heavy imports
+
+    if args.estimator != "ekf":  # the graph estimator's bundle-adjustment child
         from vslam.params import MapParams
 
-        start_bundle_child_early(MapParams().ba_nice)
+        child_start.start_bundle_child_early(MapParams().ba_nice)
     if not args.no_report:
-        from vslam.child_start import start_report_child_early
-
-        start_report_child_early()
+        child_start.start_report_child_early()
     try:
         return _run(args)
     finally:
-        from vslam.child_start import discard_early_children
-
-        discard_early_children()  # not taken (the EKF, a config without them, an error): they exit
+        child_start.discard_early_children()  # not taken (the EKF, a config without them, an error): they exit
 
 
 def _run(args: argparse.Namespace) -> int:

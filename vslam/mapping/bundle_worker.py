@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import pickle
-import signal
 import subprocess
 import sys
 import threading
@@ -21,7 +20,7 @@ import numpy as np
 
 from vslam.child_start import receive_message as _receive  # (the worker's name for them)
 from vslam.child_start import send_message as _send
-from vslam.child_start import spawn_bundle_child, take_bundle_child
+from vslam.child_start import enter_child, spawn_bundle_child, take_bundle_child
 from vslam.mapping.local_ba import BundleProblem, BundleResult, solve_bundle
 from vslam.geometry.camera import StereoCamera
 
@@ -100,11 +99,7 @@ def warm_up() -> BundleResult:
     pts = np.c_[rng.uniform(-4.0, 4.0, (8, 2)), rng.uniform(5.0, 20.0, 8)]
     poses = np.stack([np.eye(4), np.eye(4)])
     poses[1, 2, 3] = 0.3  # the second keyframe 0.3 m ahead
-    meas = []
-    for T in poses:
-        p_c = pts - T[:3, 3]
-        u, v = cam.fx * p_c[:, 0] / p_c[:, 2] + cam.cx, cam.fy * p_c[:, 1] / p_c[:, 2] + cam.cy
-        meas.append(np.c_[u, v, u - cam.fx * cam.baseline / p_c[:, 2]])
+    meas = [cam.project_stereo(pts - T[:3, 3]) for T in poses]  # (the poses are translations only)
     idx = np.arange(len(pts))
     prob = BundleProblem(np.r_[np.zeros(8, np.int64), np.ones(8, np.int64)], np.r_[idx, idx], np.concatenate(meas),
                          np.ones(16, bool), np.ones(16), np.full(16, 1.5), poses, pts + 0.05, np.array([True, False]))
@@ -114,15 +109,7 @@ def warm_up() -> BundleResult:
 def main(argv: list[str] | None = None) -> int:
     """Child side: lower this process's priority by argv[0] (nice increment), answer requests, and exit the process at
     the end of its input."""
-    args = sys.argv[1:] if argv is None else argv
-    # Ctrl-C reaches the whole process group: the caller handles it (and still collects the pending answer); the
-    # child ends when its input does.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if args:
-        try:
-            os.nice(int(args[0]))
-        except (OSError, AttributeError):  # no nice on this platform: run at normal priority
-            pass
+    enter_child(sys.argv[1:] if argv is None else argv)  # (the caller still collects a pending answer on Ctrl-C)
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     warm_up()
     while True:

@@ -8,6 +8,7 @@ of its input. Without such a child, or when it fails, each is written in this pr
 from __future__ import annotations
 
 import os
+import pickle
 import sys
 import warnings
 from pathlib import Path
@@ -38,7 +39,7 @@ def in_report_child(name: str, *args, **kwargs):
         try:
             send_message(child.stdin, (name, args, kwargs))
             status, value = receive_message(child.stdout)
-        except (OSError, EOFError, ValueError) as exc:
+        except (OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
             status, value = "error", f"{type(exc).__name__}: {exc}"
         if status == "ok":
             return value
@@ -59,16 +60,9 @@ def write_report(out_dir: str | Path) -> Path:
 def main(argv: list[str] | None = None) -> int:
     """Child side: nice by argv[0], import the report's modules, then answer requests until the end of the input,
     where it exits the process (skipping the interpreter's teardown)."""
-    args = sys.argv[1:] if argv is None else argv
-    if args:
-        try:
-            os.nice(int(args[0]))
-        except (OSError, AttributeError):
-            pass
-    import signal
+    from vslam.child_start import READY, enter_child, receive_message, send_message
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle; this child ends with its input
-    from vslam.child_start import READY, receive_message, send_message
+    enter_child(sys.argv[1:] if argv is None else argv)
     from vslam.viz.run_plots import pyplot
 
     pyplot()  # matplotlib and its Agg backend, loaded now
