@@ -10,12 +10,17 @@ Typical use (the pipeline's interface):
 GTSAM is only imported by `vslam.backend.gtsam_backend`.
 """
 
-from vslam.backend.chordal import chordal_initialization
-from vslam.backend.g2o_io import GraphWarning, ReadReport, read_g2o, read_g2o_checked, write_g2o
-from vslam.backend.gauss_newton import IterationLog, OptimizationResult, PoseGraphProblem, graph_cost, optimize
-from vslam.backend.gnc import GncResult, gnc_optimize
-from vslam.backend.graph import EdgeArrays, PoseGraph
-from vslam.backend.kernels import DCS, Cauchy, GemanMcClure, Huber, RobustKernel, Tukey, make_kernel
+from vslam.lazy_exports import lazy_exports
+
+# Loaded on first use (vslam/lazy_exports.py): importing one submodule does not load the others.
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "vslam.backend.chordal": ("chordal_initialization",),
+    "vslam.backend.g2o_io": ("GraphWarning", "ReadReport", "read_g2o", "read_g2o_checked", "write_g2o"),
+    "vslam.backend.gauss_newton": ("IterationLog", "OptimizationResult", "PoseGraphProblem", "graph_cost", "optimize"),
+    "vslam.backend.gnc": ("GncResult", "gnc_optimize"),
+    "vslam.backend.graph": ("EdgeArrays", "PoseGraph"),
+    "vslam.backend.kernels": ("DCS", "Cauchy", "GemanMcClure", "Huber", "RobustKernel", "Tukey", "make_kernel"),
+})
 
 __all__ = [
     "PoseGraph",

@@ -6,7 +6,6 @@ All functions take poses T_w_c of shape (N, 4, 4), index-associated (pose i of g
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from vslam.errors import VslamError
 from vslam.geometry.se3 import se3_inverse
@@ -21,6 +20,8 @@ def rotation_angles_rad(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
     if len(R) == 0:
         return np.zeros(0)
+    from scipy.spatial.transform import Rotation  # here: scipy.spatial is not loaded by runs without ground truth
+
     return np.linalg.norm(Rotation.from_matrix(R).as_rotvec(), axis=1)
 
 

@@ -12,9 +12,14 @@ The one object that crosses into it: `StereoObservations` (per frame: map-point 
 pixels and their 1-sigma noise), built by the composition layer (`vslam/ekf_pipeline.py`) from the front-end.
 """
 
-from vslam.filter.consistency import chi2_bounds, nees
-from vslam.filter.ekf_slam import EkfSlam, FrameUpdate
-from vslam.filter.params import FilterParams
-from vslam.filter.stereo_model import StereoObservations
+from vslam.lazy_exports import lazy_exports
+
+# Loaded on first use (vslam/lazy_exports.py): importing one submodule does not load the others.
+__getattr__, __dir__ = lazy_exports(__name__, {
+    "vslam.filter.consistency": ("chi2_bounds", "nees"),
+    "vslam.filter.ekf_slam": ("EkfSlam", "FrameUpdate"),
+    "vslam.filter.params": ("FilterParams",),
+    "vslam.filter.stereo_model": ("StereoObservations",),
+})
 
 __all__ = ["EkfSlam", "FrameUpdate", "FilterParams", "StereoObservations", "chi2_bounds", "nees"]

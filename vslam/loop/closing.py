@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from vslam.backend import PoseGraph, optimize
+from vslam.backend.graph import PoseGraph
 from vslam.backend.kernels import make_kernel
 from vslam.mapping.local_mapping import FrameResult, LocalMapping
 from vslam.mapping.map import Keyframe, KeyframeLog
@@ -236,6 +236,9 @@ class LoopClosing:
 
     def _solve(self, g: PoseGraph):
         """The robust optimisation of graph g (reads only g: safe in the background thread)."""
+        # Imported at the first loop: the solvers' scipy.sparse is not loaded by runs that close none.
+        from vslam.backend.gauss_newton import optimize
+
         kernels = {"odometry": None, "loop": self.kernel}
         res = optimize(g, solver=self.solver, kernel=kernels, max_iterations=self.max_iterations)
         if self.kernel is not None:
