@@ -90,13 +90,148 @@ def step_scale_classes(view: Path, params: FrontendParams, min_points: int = 30)
     return out
 
 
+def _step(T_a: np.ndarray, T_b: np.ndarray) -> float:
+    """Translation norm (m) of the relative motion T_a^-1 T_b."""
+    return float(np.linalg.norm((se3_inverse(T_a) @ T_b)[:3, 3]))
+
+
+def _fresh_points(kf, ids: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
+    """World positions of map points `ids` re-made from keyframe `kf`'s own stereo measurement alone (fx b / d,
+    no debias, no fusion, no BA; (M, 3) m) and which of them it measured with a disparity (M,)."""
+    o = kf.observations()
+    where = {int(p): k for k, p in enumerate(o.point_ids)}
+    k = np.array([where.get(int(i), -1) for i in ids])
+    has = k >= 0
+    kk = np.where(has, k, 0)
+    d = o.uv[kk, 0] - o.u_right[kk]
+    has &= o.stereo[kk] & np.isfinite(d) & (d > 0.1)
+    z = np.where(has, cam.bf / np.where(has, d, 1.0), 1.0)
+    p_c = cam.backproject(o.uv[kk].astype(np.float64), z)
+    return p_c @ kf.pose[:3, :3].T + kf.pose[:3, 3], has
+
+
+def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: int = 30,
+                 gt_file: Path | None = None) -> dict:
+    """Stage by stage on `view`: per keyframe step (from the previous keyframe) of the tracker's refined pose, of
+    the pose after local mapping (previous BA applied), and of the final keyframe poses, each summed over the
+    keyframes after the first `skip` against the ground truth's steps; and the tracked frame re-solved on classes
+    of its inliers (depth, observations, age, octave change) and on its inliers' points re-made from the previous
+    keyframe's raw stereo alone. Returns {"stages": {name: ratio}, "classes": {name: {...}}, "per_kf": rows}."""
+    seq = clip_views.open_clip(view, gt_file)
+    if seq.ground_truth is None or len(seq.ground_truth.poses) != len(seq):
+        raise SystemExit(f"{view}: needs ground truth for every frame")
+    gt, cam = seq.ground_truth.poses, seq.camera
+    vo = StereoOdometry(cam, params)
+    far_z = params.stereo.far_baselines * cam.baseline
+    log_s = np.log(params.features.scale_factor)
+    per_kf, cls = [], {}
+    try:
+        for i in tqdm(range(len(seq)), desc=view.name, unit="frame", file=sys.stderr, leave=False):
+            fr = seq[i]
+            prev = vo.log.keyframes[-1] if vo.log.keyframes else None
+            prev_pose = prev.pose.copy() if prev is not None else None
+            t = vo.tracker.track(i, fr.left, fr.right, vo.mapping.local_map(), None)
+            row = None
+            if t.status == "ok" and prev is not None:
+                pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
+                meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
+                stereo = t.depth.valid[fi] & ~t.depth.far[fi]
+                sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
+                cov = pts.covariance(ids)
+                Tc = se3_inverse(t.pose)
+                pc = pts.pos[ids] @ Tc[:3, :3].T + Tc[:3, 3]
+                z, dist = pc[:, 2], np.linalg.norm(pc, axis=1)
+                octave = t.features.octave[fi]
+                # The octave the point is predicted at from its reference (creation) octave and distance.
+                pred = pts.octave[ids] + np.log(pts.ref_distance[ids] / np.maximum(dist, 1e-6)) / log_s
+                dz = octave - np.round(pred).astype(int)
+                gain = octave - pts.octave[ids]
+                nobs, age = pts.n_obs[ids], prev.id - pts.first_kf[ids]
+                step_gt = _step(gt[prev.frame_index], gt[i])
+                classes = {
+                    "all": np.ones(len(ids), bool),
+                    "z < 10 m": z < 10, "10 <= z < far": (z >= 10) & (z < far_z),
+                    "far <= z < 2 far": (z >= far_z) & (z < 2 * far_z), "z >= 2 far": z >= 2 * far_z,
+                    "far, octave 0": (z >= far_z) & (octave == 0), "far, octave >= 1": (z >= far_z) & (octave >= 1),
+                    "near, octave 0": (z < far_z) & (octave == 0), "near, octave >= 1": (z < far_z) & (octave >= 1),
+                    "observed by 1 kf": nobs <= 1, "by 2 kf": nobs == 2, "by >= 3 kf": nobs >= 3,
+                    "made at the previous kf": age == 0, "made earlier": age > 0,
+                    "octave = creation octave": gain == 0, "octave > creation octave": gain > 0,
+                    "octave < creation octave": gain < 0,
+                    "octave = predicted": dz == 0, "octave != predicted": dz != 0,
+                }
+                fresh, has = _fresh_points(prev, ids, cam)
+                base = None
+                for name, m in classes.items():
+                    for variant in ("map", "fresh"):
+                        mm = m if variant == "map" else (m & has)
+                        if mm.sum() < min_points:
+                            continue
+                        P = pts.pos[ids] if variant == "map" else fresh
+                        est = refine_pose(t.pose, P[mm], meas[mm], stereo[mm], sigma[mm],
+                                          params.stereo.disparity_sigma_px, cam, params.motion,
+                                          cov[mm] if variant == "map" else None)
+                        step = _step(prev_pose, est.pose)
+                        if name == "all" and variant == "map":
+                            base = step
+                        key = name if variant == "map" else name + " [prev kf's raw stereo]"
+                        cls.setdefault(key, []).append(((step - base) * 1e3, (step / step_gt - 1) * 100,
+                                                        int(mm.sum())))
+                row = {"frame": i, "prev_frame": prev.frame_index, "gt": step_gt, "tracked": _step(prev_pose, t.pose),
+                       "inliers": len(ids)}
+            res = vo.mapping.process(t)
+            vo.tracker.follow(res.motion)
+            if row is not None and len(vo.log.keyframes) >= 2:
+                kfs = vo.log.keyframes
+                row["mapped"] = _step(kfs[-2].pose, res.pose) if res.is_keyframe else float("nan")
+                row["kf"] = res.is_keyframe
+                per_kf.append(row)
+    finally:
+        vo.close()
+    kf_pose = {kf.frame_index: kf.pose for kf in vo.log.keyframes}
+    for r in per_kf:
+        r["final"] = _step(kf_pose[r["prev_frame"]], kf_pose[r["frame"]]) if r["frame"] in kf_pose else float("nan")
+    use = [r for r in per_kf[skip:] if r["kf"] and r["frame"] in kf_pose]
+    stages = {k: float(sum(r[k] for r in use) / sum(r["gt"] for r in use)) for k in ("tracked", "mapped", "final")}
+    stages["keyframes"] = len(use)
+    out = {}
+    for name, r in cls.items():
+        a = np.array(r)
+        out[name] = {"vs_full_mm_mean": float(a[:, 0].mean()), "vs_full_mm_median": float(np.median(a[:, 0])),
+                     "vs_gt_pct_mean": float(a[:, 1].mean()), "vs_gt_pct_median": float(np.median(a[:, 1])),
+                     "points": float(a[:, 2].mean()), "frames": len(a)}
+    return {"stages": stages, "classes": out, "per_kf": per_kf}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the per-class step table of each view; returns the exit status."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("views", nargs="+", type=Path, help="clip or view folders with ground truth")
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=VALUE",
                     help="override a FrontendParams field, e.g. stereo.far_baselines=60 (repeatable)")
+    ap.add_argument("--stages", action="store_true",
+                    help="stage by stage: tracked / mapped / final keyframe steps against the ground truth, and "
+                         "more inlier classes (observations, age, octave change, the previous keyframe's raw stereo)")
+    ap.add_argument("--gt", type=Path, help="with --stages: ground-truth file for views that carry none")
+    ap.add_argument("--json", type=Path, help="with --stages: also write the results (per keyframe too) here")
     args = ap.parse_args(argv)
+    if args.stages:
+        results = {}
+        for view in args.views:
+            res = stage_scales(view, apply_overrides(FrontendParams(), args.set), gt_file=args.gt)
+            results[str(view)] = res
+            st = res["stages"]
+            print(f"\n{view}: step sum / ground truth over {st['keyframes']} keyframes: tracked {st['tracked']:.5f}, "
+                  f"after local mapping {st['mapped']:.5f}, final {st['final']:.5f}")
+            print("| inliers | points/frame | frames | step - full solve, mean / median (mm) | step vs GT, mean / median (%) |")
+            print("|---|---|---|---|---|")
+            for name, r in res["classes"].items():
+                print(f"| {name} | {r['points']:.0f} | {r['frames']} | {r['vs_full_mm_mean']:+.1f} / "
+                      f"{r['vs_full_mm_median']:+.1f} | {r['vs_gt_pct_mean']:+.3f} / {r['vs_gt_pct_median']:+.3f} |")
+        if args.json:
+            import json
+            args.json.write_text(json.dumps(results, indent=1))
+        return 0
     for view in args.views:
         res = step_scale_classes(view, apply_overrides(FrontendParams(), args.set))
         print(f"\n{view}")

@@ -134,6 +134,9 @@ class MapParams:
     # and S2, 0.07-0.11 px on the renders) instead of the model's disparity_sigma_px x octave scale. Session 9,
     # suite 0.08818 m / worst 14.80 mm/m with the defaults: with k = 1 0.08855 / 14.85; with k = 1 and
     # ba_point_debias 1 0.08824 / 14.89 (README, "Is the depth debias principled?"); off
+    point_depth_debias_octave: bool = True  # the debias's model sigma grows with the octave scale (False: the
+    # model's disparity_sigma_px at every octave, as the stereo covariance and the windowed BA take it, and as the
+    # BA's residuals measure it: the disparity is refined on a level-0 patch whatever the octave)
     fuse_at_prior_depth: bool = False  # a fused stereo view's covariance is propagated at the point's current
     # depth (so the views of one point weigh alike) instead of at its own noisy disparity (a weight growing with d^4
     # biases the fused depth near by about 2 sigma^2 / d^2, twice the far bias the debias removes). Session 9 suite:
