@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import clip_views  # noqa: E402
 
 from vslam.config import Config  # noqa: E402
-from vslam.mapping.disparity_offset import offset_given_poses, solve_offset_problem  # noqa: E402
+from vslam.mapping.disparity_offset import (  # noqa: E402
+    disparity_error_given_poses, offset_given_poses, solve_offset_problem)
 from vslam.odometry import StereoOdometry  # noqa: E402
 
 S2 = clip_views.S2
@@ -88,6 +89,90 @@ def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
     return out
 
 
+DISPARITY_BANDS = (1.0, 5.0, 9.0, 13.0, 18.0, 27.0, 39.0, np.inf)  # px; 18 px ~ 40 baselines (the far flag)
+
+
+def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, align_rows: bool = False) -> dict:
+    """The front-end over `clip`, every offset window's stereo observations against the disparities its pixels and
+    the ground-truth poses give (disparity_error_given_poses); per disparity band: observations, mean and median
+    error (px), the depth error it makes (%), and a fit error = a + b d over all of them. `align_rows`: the right
+    images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames)."""
+    seq = clip_views.open_clip(clip, gt)
+    n = len(seq) if n_frames <= 0 else min(n_frames, len(seq))
+    G = clip_views._ground_truth_poses(seq, np.arange(n))
+    if G is None:
+        raise SystemExit(f"{clip}: no ground truth for its frames (give --gt FILE)")
+    cfg = Config()
+    dp = cfg.frontend.disparity_offset
+    dp.max_windows, dp.converged_sigma_px = 10**6, 0.0
+    vo = StereoOdometry(seq.camera, cfg.frontend)
+    vo.mapping.offset.recorded = []
+    fit = None
+    if align_rows:
+        import bench_row_alignment
+        from vslam.calibration.row_alignment import RowAlignment, shift_rows
+
+        r = bench_row_alignment.clip_row_alignment(clip, 12)
+        fit = RowAlignment(r["offset_px"], r["slope_u"], r["slope_v"], r["median_px"], r["matches"])
+    cam = seq.camera
+    try:
+        for i in range(n):
+            f = seq[i]
+            right = f.right if fit is None else shift_rows(f.right, fit, cam.cx, cam.cy, undo=True)
+            vo.process(f.index, f.left, right)
+    finally:
+        vo.close()
+    parts = [disparity_error_given_poses(prob, G[frames], seq.camera) for frames, prob in vo.mapping.offset.recorded]
+    d = np.concatenate([p["d_true"] for p in parts])
+    e = np.concatenate([p["error"] for p in parts])
+    s = np.concatenate([p["sigma"] for p in parts])
+    uv = np.concatenate([p["uv"] for p in parts])
+    ok = np.abs(e) < 2.0  # stereo mismatches
+    d, e, s, uv = d[ok], e[ok], s[ok], uv[ok]
+    # Each error weighs by its whole variance: the prediction's plus the model's disparity noise.
+    w = 1.0 / (s**2 + cfg.frontend.stereo.disparity_sigma_px**2)
+    bands = []
+    for lo, hi in zip(DISPARITY_BANDS[:-1], DISPARITY_BANDS[1:]):
+        m = (d >= lo) & (d < hi)
+        if m.sum() < 20:
+            continue
+        mu = float(np.sum(w[m] * e[m]) / w[m].sum())
+        spread = np.sqrt(np.sum(w[m] * (e[m] - mu) ** 2) / w[m].sum())
+        n_eff = w[m].sum() ** 2 / np.sum(w[m] ** 2)
+        bands.append({"band": [lo, hi], "n": int(m.sum()), "mean": mu, "sem": float(spread / np.sqrt(n_eff)),
+                      "median": float(np.median(e[m])),
+                      "depth_pct": float(-100 * np.sum(w[m] * e[m] / d[m]) / w[m].sum())})
+    A = np.column_stack([np.ones(len(d)), d]) * np.sqrt(w)[:, None]
+    coef = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    # Across the image: error = a + c (u - cx) + g (v - cy) (c: the right image's horizontal scale against the
+    # left one, about cx; a constant offset cannot express it), and the mean error per third of the width.
+    A = np.column_stack([np.ones(len(d)), uv[:, 0] - cam.cx, uv[:, 1] - cam.cy]) * np.sqrt(w)[:, None]
+    across = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    thirds = []
+    for k in range(3):
+        m = (uv[:, 0] >= k * cam.width / 3) & (uv[:, 0] < (k + 1) * cam.width / 3)
+        thirds.append({"n": int(m.sum()), "mean": float(np.sum(w[m] * e[m]) / max(w[m].sum(), 1e-12))})
+    return {"clip": str(clip), "frames": n, "windows": len(parts), "bands": bands,
+            "fit_offset_px": float(coef[0]), "fit_per_px": float(coef[1]),
+            "across_offset_px": float(across[0]), "across_per_u": float(across[1]), "across_per_v": float(across[2]),
+            "thirds": thirds}
+
+
+def print_bands(r: dict) -> None:
+    """The per-band table of disparity_error_by_band."""
+    print(f"\n{r['clip']} ({r['frames']} frames, {r['windows']} windows): measured - true disparity, the truth "
+          "from pixels and ground-truth poses")
+    print("| true disparity (px) | observations | weighted mean ± s.e. (px) | median (px) | depth error (%) |")
+    print("|---|---|---|---|---|")
+    for b in r["bands"]:
+        print(f"| {b['band'][0]:g}-{b['band'][1]:g} | {b['n']} | {b['mean']:+.3f} ± {b['sem']:.3f} | "
+              f"{b['median']:+.3f} | {b['depth_pct']:+.2f} |")
+    print(f"fit: error = {r['fit_offset_px']:+.4f} px + {r['fit_per_px'] * 1e3:+.2f}e-3 x d")
+    print(f"across the image: error = {r['across_offset_px']:+.4f} px + {r['across_per_u'] * 1e3:+.3f}e-3 x (u - cx) "
+          f"+ {r['across_per_v'] * 1e3:+.3f}e-3 x (v - cy); per third of the width (left, middle, right): "
+          + ", ".join(f"{t['mean']:+.3f} px ({t['n']})" for t in r["thirds"]))
+
+
 def print_report(r: dict) -> None:
     """One table per clip and its weighted means."""
     print(f"\n{r['clip']} ({r['frames']} frames, {len(r['windows'])} windows)")
@@ -108,12 +193,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gt", default=None, help="ground-truth file (one clip only) when the clip has none of its own")
     ap.add_argument("--frames", type=int, default=0, help="first N frames (default all)")
     ap.add_argument("--json", default=None, help="also write the results as JSON here")
+    ap.add_argument("--by-disparity", action="store_true",
+                    help="instead: measured minus true disparity per disparity band, the truth from the points' "
+                         "pixels and the ground-truth poses (no disparity)")
+    ap.add_argument("--align-rows", action="store_true",
+                    help="with --by-disparity: line the right images up with the left ones first")
     args = ap.parse_args(argv)
     if args.gt and len(args.clips) != 1:
         ap.error("--gt needs exactly one clip")
     clips = [(Path(c), Path(args.gt) if args.gt else None) for c in args.clips] or default_clips()
     results = []
     for clip, gt in clips:
+        if args.by_disparity:
+            r = disparity_error_by_band(clip, gt, args.frames, args.align_rows)
+            print_bands(r)
+            results.append(r)
+            continue
         r = offset_windows(clip, gt, args.frames)
         print_report(r)
         results.append(r)

@@ -17,6 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -110,13 +111,22 @@ def _fresh_points(kf, ids: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray]:
     return p_c @ kf.pose[:3, :3].T + kf.pose[:3, 3], has
 
 
+def rescale_right(image: np.ndarray, c: float, cx: float) -> np.ndarray:
+    """The right image resampled (bicubic) so that content at column u appears at u + c (u - cx): a measured
+    disparity error of c (u - cx) px (scripts/bench_offset_gt.py --by-disparity) taken out of the rig."""
+    h, w = image.shape
+    xs, ys = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+    map_x = (cx + (xs - cx) / (1.0 + c)).astype(np.float32)
+    return cv2.remap(image, map_x, ys, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
 def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: int = 30,
-                 gt_file: Path | None = None) -> dict:
+                 gt_file: Path | None = None, right_scale: float = 0.0) -> dict:
     """Stage by stage on `view`: per keyframe step (from the previous keyframe) of the tracker's refined pose, of
     the pose after local mapping (previous BA applied), and of the final keyframe poses, each summed over the
     keyframes after the first `skip` against the ground truth's steps; and the tracked frame re-solved on classes
     of its inliers (depth, observations, age, octave change) and on its inliers' points re-made from the previous
-    keyframe's raw stereo alone. Returns {"stages": {name: ratio}, "classes": {name: {...}}, "per_kf": rows}."""
+    keyframe's raw stereo alone; `right_scale` c: the right images rescaled by rescale_right first. Returns {"stages": {name: ratio}, "classes": {name: {...}}, "per_kf": rows}."""
     seq = clip_views.open_clip(view, gt_file)
     if seq.ground_truth is None or len(seq.ground_truth.poses) != len(seq):
         raise SystemExit(f"{view}: needs ground truth for every frame")
@@ -130,7 +140,8 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
             fr = seq[i]
             prev = vo.log.keyframes[-1] if vo.log.keyframes else None
             prev_pose = prev.pose.copy() if prev is not None else None
-            t = vo.tracker.track(i, fr.left, fr.right, vo.mapping.local_map(), None)
+            right = fr.right if right_scale == 0.0 else rescale_right(fr.right, right_scale, cam.cx)
+            t = vo.tracker.track(i, fr.left, right, vo.mapping.local_map(), None)
             row = None
             if t.status == "ok" and prev is not None:
                 pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
@@ -213,12 +224,15 @@ def main(argv: list[str] | None = None) -> int:
                     help="stage by stage: tracked / mapped / final keyframe steps against the ground truth, and "
                          "more inlier classes (observations, age, octave change, the previous keyframe's raw stereo)")
     ap.add_argument("--gt", type=Path, help="with --stages: ground-truth file for views that carry none")
+    ap.add_argument("--right-scale", type=float, default=0.0, metavar="C",
+                    help="with --stages: rescale the right images so that column u moves by C (u - cx) px first")
     ap.add_argument("--json", type=Path, help="with --stages: also write the results (per keyframe too) here")
     args = ap.parse_args(argv)
     if args.stages:
         results = {}
         for view in args.views:
-            res = stage_scales(view, apply_overrides(FrontendParams(), args.set), gt_file=args.gt)
+            res = stage_scales(view, apply_overrides(FrontendParams(), args.set), gt_file=args.gt,
+                               right_scale=args.right_scale)
             results[str(view)] = res
             st = res["stages"]
             print(f"\n{view}: step sum / ground truth over {st['keyframes']} keyframes: tracked {st['tracked']:.5f}, "

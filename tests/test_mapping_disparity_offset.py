@@ -15,6 +15,7 @@ from vslam.mapping.disparity_offset import (
     DisparityOffset,
     DisparityOffsetParams,
     OffsetProblem,
+    disparity_error_given_poses,
     offset_given_poses,
     solve_offset_problem,
 )
@@ -72,6 +73,34 @@ def test_solver_recovers_known_offset_within_sigma():
     assert np.all(np.abs(est - 0.4) < 3 * sig + 1e-3)
     assert np.mean(sig) < 0.05
     assert 0.3 * np.mean(sig) < np.std(est) < 2.5 * np.mean(sig)
+
+
+def _true_poses(step_m: float, n_kf: int = 6) -> np.ndarray:
+    """The keyframe poses T_w_c of _synthetic_problem (before its 5 % scale error)."""
+    out = []
+    for k in range(n_kf):
+        yaw = 0.01 * k
+        R = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]])
+        out.append(make_pose(R, np.array([0.02 * k, 0.0, k]) * step_m))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("offset, per_u", [(0.0, 0.0), (-0.1, -6e-4)])
+def test_disparity_error_given_poses_reads_an_injected_error_across_the_image(offset, per_u):
+    """Disparities measured with an error offset + per_u (u - cx) (a right image scaled about cx, which a constant
+    offset cannot express): triangulated from the pixels alone at the exact poses, the error read back per
+    observation fits the injected one to 0.01 px and 4e-5 / px, and reads 0 on an exact rig."""
+    rng = np.random.default_rng(5)
+    prob = _synthetic_problem(0.0, 1.5, rng, n_pts=1500, sigma_d=0.1)
+    injected = offset + per_u * (prob.uv[:, 0] - KITTI_CAM.cx)
+    prob.disparity = prob.disparity + injected
+    r = disparity_error_given_poses(prob, _true_poses(1.5), KITTI_CAM)
+    assert len(r["error"]) > 2000
+    w = 1.0 / (r["sigma"] ** 2 + 0.1**2)
+    A = np.column_stack([np.ones(len(w)), r["uv"][:, 0] - KITTI_CAM.cx]) * np.sqrt(w)[:, None]
+    a, c = np.linalg.lstsq(A, r["error"] * np.sqrt(w), rcond=None)[0]
+    assert abs(a - offset) < 0.01
+    assert abs(c - per_u) < 4e-5
 
 
 def test_solver_without_translation_is_unobservable():

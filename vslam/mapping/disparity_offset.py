@@ -120,6 +120,39 @@ def offset_given_poses(
     return float(res.offset), float(sigma), float(res.reduced_chi2)
 
 
+def disparity_error_given_poses(
+    prob: OffsetProblem, poses: np.ndarray, camera: StereoCamera, max_pred_sigma_px: float = 0.5, min_views: int = 3
+) -> dict[str, np.ndarray]:
+    """Measured minus true disparity (px) of a window's stereo observations, the truth being each point
+    triangulated from its pixels alone (no disparity) with every keyframe T_w_c held at `poses` (e.g. ground
+    truth): for points seen by >= min_views keyframes whose predicted disparity is known to max_pred_sigma_px.
+    Returns per kept observation: the predicted (true) disparity px, measured minus predicted px, the prediction's
+    1-sigma px, the left pixel (u, v) and the point's number of views."""
+    st = np.flatnonzero(np.isfinite(prob.disparity))
+    first = st[np.unique(prob.pt[st], return_index=True)[1]]
+    Xc = camera.backproject(prob.uv[first], camera.bf / np.maximum(prob.disparity[first], 0.25))
+    T = poses[prob.kf[first]]
+    start = np.einsum("pij,pj->pi", T[:, :3, :3], Xc) + T[:, :3, 3]
+    points = np.array(prob.points, np.float64)
+    points[prob.pt[first]] = start
+    meas = np.column_stack([prob.uv, np.full(len(prob.uv), np.nan)])
+    res = solve_bundle(BundleProblem(prob.kf, prob.pt, meas, np.zeros(len(prob.kf), bool), prob.sigma, prob.sigma_d,
+                                     np.asarray(poses, np.float64), points, np.ones(len(poses), bool)),
+                       camera, iterations=10, rounds=2, lam=1e-4, min_gain=1e-6)
+    views = np.bincount(prob.pt[res.inliers], minlength=len(points))
+    cov = inverse_sym_3x3(res.point_info)
+    Tcw = np.linalg.inv(np.asarray(poses, np.float64))[prob.kf[st]]
+    X = res.points[prob.pt[st]]
+    z = np.einsum("oj,oj->o", Tcw[:, 2, :3], X) + Tcw[:, 2, 3]
+    Rz = Tcw[:, 2, :3]
+    var_z = np.einsum("oi,oij,oj->o", Rz, cov[prob.pt[st]], Rz)
+    d_pred = camera.bf / np.maximum(z, 1e-9)
+    sd_pred = camera.bf / np.maximum(z, 1e-9) ** 2 * np.sqrt(np.maximum(var_z, 0.0))
+    keep = res.inliers[st] & (views[prob.pt[st]] >= min_views) & (z > 0) & (sd_pred < max_pred_sigma_px)
+    return {"d_true": d_pred[keep], "error": prob.disparity[st][keep] - d_pred[keep], "sigma": sd_pred[keep],
+            "uv": prob.uv[st][keep], "views": views[prob.pt[st]][keep]}
+
+
 def solve_offset_problem(
     prob: OffsetProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2
 ) -> OffsetSolution:
