@@ -161,7 +161,7 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
                 step_gt = _step(gt[prev.frame_index], gt[i])
                 classes = {
                     "all": np.ones(len(ids), bool),
-                    "z < 10 m": z < 10, "10 <= z < far": (z >= 10) & (z < far_z),
+                    "z < 10 m": z < 10, "z >= 10 m": z >= 10, "10 <= z < far": (z >= 10) & (z < far_z),
                     "far <= z < 2 far": (z >= far_z) & (z < 2 * far_z), "z >= 2 far": z >= 2 * far_z,
                     "far, octave 0": (z >= far_z) & (octave == 0), "far, octave >= 1": (z >= far_z) & (octave >= 1),
                     "near, octave 0": (z < far_z) & (octave == 0), "near, octave >= 1": (z < far_z) & (octave >= 1),
@@ -189,7 +189,7 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
                         cls.setdefault(key, []).append(((step - base) * 1e3, (step / step_gt - 1) * 100,
                                                         int(mm.sum())))
                 row = {"frame": i, "prev_frame": prev.frame_index, "gt": step_gt, "tracked": _step(prev_pose, t.pose),
-                       "inliers": len(ids)}
+                       "inliers": len(ids), "near_10m": int((z < 10).sum()), "near_far": int((z < far_z).sum())}
             res = vo.mapping.process(t)
             vo.tracker.follow(res.motion)
             if row is not None and len(vo.log.keyframes) >= 2:
@@ -205,6 +205,9 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
     use = [r for r in per_kf[skip:] if r["kf"] and r["frame"] in kf_pose]
     stages = {k: float(sum(r[k] for r in use) / sum(r["gt"] for r in use)) for k in ("tracked", "mapped", "final")}
     stages["keyframes"] = len(use)
+    stages["inliers"] = float(np.mean([r["inliers"] for r in use]))
+    stages["near_10m"] = float(np.mean([r["near_10m"] for r in use]))
+    stages["near_far"] = float(np.mean([r["near_far"] for r in use]))
     out = {}
     for name, r in cls.items():
         a = np.array(r)
@@ -236,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
             results[str(view)] = res
             st = res["stages"]
             print(f"\n{view}: step sum / ground truth over {st['keyframes']} keyframes: tracked {st['tracked']:.5f}, "
-                  f"after local mapping {st['mapped']:.5f}, final {st['final']:.5f}")
+                  f"after local mapping {st['mapped']:.5f}, final {st['final']:.5f}; inliers a frame {st['inliers']:.0f}, "
+                  f"of them nearer than 10 m {st['near_10m']:.0f}, nearer than far_baselines {st['near_far']:.0f}")
             print("| inliers | points/frame | frames | step - full solve, mean / median (mm) | step vs GT, mean / median (%) |")
             print("|---|---|---|---|---|")
             for name, r in res["classes"].items():

@@ -13,6 +13,7 @@ def _mean_depth_ratio(k: float, d_true: float, octave_scale: float, n: int = 200
     """Mean of (fx b / d') / (fx b / d_true) over n Gaussian disparity draws (sigma: the model's, times the octave)."""
     p = FrontendParams()
     p.map.point_depth_debias = k
+    p.map.point_depth_debias_octave = True  # the octave-scaled model, against noise of that sigma
     sigma = p.stereo.disparity_sigma_px * octave_scale
     rng = np.random.default_rng(7)
     d = d_true + sigma * rng.standard_normal(n)

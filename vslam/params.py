@@ -124,7 +124,7 @@ class MapParams:
     cull_after_keyframes: int = 2  # ... checked once the point is this many keyframes old
     fuse_observations: bool = True  # refine a map point's position from repeated stereo observations
     point_depth_debias: float = 2.0  # k: a point made (or fused) from one stereo view takes the disparity
-    # d + k sigma^2 / d (sigma = disparity_sigma_px x octave scale), since fx b / d of a noisy disparity is a depth
+    # d + k sigma^2 / d (sigma = disparity_sigma_px, x octave scale with point_depth_debias_octave); fx b / d is a depth
     # biased far by sigma^2 / d^2 (k = 1 removes it for the model's sigma; 2: real disparities are noisier). At
     # 3 m steps far points are seen by few keyframes and carry the bias into the scale (session 8, suite 0.0885 ->
     # 0.0879 m, worst row s2/every3 15.09 -> 14.93 mm/m; raw 0001 every 3rd -12.1 %, S2 -4.4 %, S2 every 2nd -4.0 %,
@@ -134,17 +134,21 @@ class MapParams:
     # and S2, 0.07-0.11 px on the renders) instead of the model's disparity_sigma_px x octave scale. Session 9,
     # suite 0.08818 m / worst 14.80 mm/m with the defaults: with k = 1 0.08855 / 14.85; with k = 1 and
     # ba_point_debias 1 0.08824 / 14.89 (README, "Is the depth debias principled?"); off
-    point_depth_debias_octave: bool = True  # the debias's model sigma grows with the octave scale (False: the
+    point_depth_debias_octave: bool = False  # the debias's model sigma grows with the octave scale (False: the
     # model's disparity_sigma_px at every octave, as the stereo covariance and the windowed BA take it, and as the
-    # BA's residuals measure it: the disparity is refined on a level-0 patch whatever the octave)
-    fuse_at_prior_depth: bool = False  # a fused stereo view's covariance is propagated at the point's current
+    # BA's residuals measure it: the disparity is refined on a level-0 patch whatever the octave). Session 10 suite
+    # (21 rows), with fuse_at_prior_depth and ba_point_debias 2 (the defaults since): 0.08818 -> 0.08721 m, worst row
+    # s2/every3 14.80 -> 14.73 mm/m (README, "Why the scale grows with the frame step"); alone 0.08724 m but worst
+    # row 14.82 mm/m (neutral perturbations move that row +-0.7 %), not kept by the rule
+    fuse_at_prior_depth: bool = True  # a fused stereo view's covariance is propagated at the point's current
     # depth (so the views of one point weigh alike) instead of at its own noisy disparity (a weight growing with d^4
     # biases the fused depth near by about 2 sigma^2 / d^2, twice the far bias the debias removes). Session 9 suite:
-    # 0.08818 -> 0.08770 m but worst row s2/every3 14.80 -> 14.98 mm/m; with ba_point_debias 2: 0.08675 m (raw
-    # 0001 every 3rd -15.9 %), worst row 14.89 mm/m (+0.6 %): not kept by the rule
-    ba_point_debias: float = 0.0  # k': after each windowed BA, move its points towards the newest keyframe by
+    # 0.08818 -> 0.08770 m but worst row s2/every3 14.80 -> 14.98 mm/m; with ba_point_debias 2: 0.08675 m, worst row
+    # 14.89 mm/m (+0.6 %): not kept. Session 10, with point_depth_debias_octave off too: 0.08721 m, 14.73: kept
+    ba_point_debias: float = 2.0  # k': after each windowed BA, move its points towards the newest keyframe by
     # k' var_r / r (var_r: the BA's point covariance along the ray, scaled to the measured noise when
-    # point_depth_debias_measured), the bias of the MLE depth of a point seen by several stereo views; 0: off
+    # point_depth_debias_measured), the bias of the MLE depth of a point seen by several stereo views; 0: off.
+    # Session 10 suite with the two above: k' = 2 0.08721 m / 14.73 mm/m, k' = 1 0.08765 m / 14.74 mm/m
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
     # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost
