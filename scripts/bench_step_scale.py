@@ -2,6 +2,7 @@
 """Which map points set the scale of each tracked step? Every tracked frame re-solved on classes of its inliers.
 
     .venv/bin/python scripts/bench_step_scale.py VIEW [VIEW ...] [--set section.name=value ...]
+    .venv/bin/python scripts/bench_step_scale.py --stages [--gt FILE] [--right-scale C] [--json OUT] VIEW [VIEW ...]
 
 VIEW is a clip with ground truth, e.g. a view made by scripts/clip_views.py (every 3rd frame of KITTI raw 0001 under
 bench_suite.py's work dir). `StereoOdometry` (defaults, or --set overrides of FrontendParams fields) runs over it;
@@ -9,6 +10,10 @@ after each frame's tracking, before local mapping, the motion-only refinement is
 on classes of that frame's inliers (map-point depth in the frame below / beyond far_baselines, current ORB octave 0 /
 >= 1), and the step from the previous keyframe is compared with the full solve (mm) and with the ground truth's step
 (%). Printed per class: mean and median over the frames with >= 30 points in the class, and points per frame.
+--stages: the step of every keyframe from the previous one as tracked, after local mapping and at the end (after
+every BA), each summed and divided by the ground truth's (where the scale error enters: tracking or mapping), and
+more classes: depth bands, observations, age, octave against the creation octave, and each class's points re-made
+from the previous keyframe's raw stereo (fx b / d: what the map's fusion, debias and BA did to them).
 """
 
 from __future__ import annotations
@@ -28,6 +33,10 @@ from vslam.geometry.se3 import se3_inverse  # noqa: E402
 from vslam.odometry import StereoOdometry  # noqa: E402
 from vslam.params import FrontendParams  # noqa: E402
 from vslam.tracking.motion import refine_pose  # noqa: E402
+
+
+TABLE_HEADER = ("| inliers | points/frame | frames | step - full solve, mean / median (mm) | "
+                "step vs GT, mean / median (%) |")
 
 
 def apply_overrides(params: FrontendParams, items: list[str]) -> FrontendParams:
@@ -66,7 +75,8 @@ def step_scale_classes(view: Path, params: FrontendParams, min_points: int = 30)
                 z = pts.pos[ids] @ Tc[2, :3] + Tc[2, 3]
                 octave = t.features.octave[fi]
                 classes = {"all": np.ones(len(ids), bool), "near (z < far)": z < far_z, "far (z >= far)": z >= far_z,
-                           "far, octave 0": (z >= far_z) & (octave == 0), "far, octave >= 1": (z >= far_z) & (octave >= 1),
+                           "far, octave 0": (z >= far_z) & (octave == 0),
+                           "far, octave >= 1": (z >= far_z) & (octave >= 1),
                            "octave 0": octave == 0, "octave >= 1": octave >= 1}
                 step_gt = np.linalg.norm((np.linalg.inv(gt[prev.frame_index]) @ gt[i])[:3, 3])
                 base = None
@@ -126,7 +136,8 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
     the pose after local mapping (previous BA applied), and of the final keyframe poses, each summed over the
     keyframes after the first `skip` against the ground truth's steps; and the tracked frame re-solved on classes
     of its inliers (depth, observations, age, octave change) and on its inliers' points re-made from the previous
-    keyframe's raw stereo alone; `right_scale` c: the right images rescaled by rescale_right first. Returns {"stages": {name: ratio}, "classes": {name: {...}}, "per_kf": rows}."""
+    keyframe's raw stereo alone; `right_scale` c: the right images rescaled by rescale_right first. Returns
+    {"stages": {name: ratio}, "classes": {name: {...}}, "per_kf": rows}."""
     seq = clip_views.open_clip(view, gt_file)
     if seq.ground_truth is None or len(seq.ground_truth.poses) != len(seq):
         raise SystemExit(f"{view}: needs ground truth for every frame")
@@ -239,9 +250,10 @@ def main(argv: list[str] | None = None) -> int:
             results[str(view)] = res
             st = res["stages"]
             print(f"\n{view}: step sum / ground truth over {st['keyframes']} keyframes: tracked {st['tracked']:.5f}, "
-                  f"after local mapping {st['mapped']:.5f}, final {st['final']:.5f}; inliers a frame {st['inliers']:.0f}, "
+                  f"after local mapping {st['mapped']:.5f}, final {st['final']:.5f}; "
+                  f"inliers a frame {st['inliers']:.0f}, "
                   f"of them nearer than 10 m {st['near_10m']:.0f}, nearer than far_baselines {st['near_far']:.0f}")
-            print("| inliers | points/frame | frames | step - full solve, mean / median (mm) | step vs GT, mean / median (%) |")
+            print(TABLE_HEADER)
             print("|---|---|---|---|---|")
             for name, r in res["classes"].items():
                 print(f"| {name} | {r['points']:.0f} | {r['frames']} | {r['vs_full_mm_mean']:+.1f} / "
@@ -253,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     for view in args.views:
         res = step_scale_classes(view, apply_overrides(FrontendParams(), args.set))
         print(f"\n{view}")
-        print("| inliers | points/frame | frames | step - full solve, mean / median (mm) | step vs GT, mean / median (%) |")
+        print(TABLE_HEADER)
         print("|---|---|---|---|---|")
         for name, r in res.items():
             print(f"| {name} | {r['points']:.0f} | {r['frames']} | {r['vs_full_mm_mean']:+.1f} / "
