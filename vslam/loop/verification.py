@@ -20,6 +20,7 @@ from vslam.loop.hamming import NO_MATCH, group_best_two
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 from vslam.mapping.local_ba import BundleProblem, observation_chi2, pose_information, solve_bundle
+from vslam.tracking.motion import ransac_order
 
 
 @dataclass(frozen=True)
@@ -191,9 +192,12 @@ def verify_relative_pose(
     with_3d = cand.has_depth[ci]
     if with_3d.sum() < max(min_inliers, 6):
         return None
-    cv2.setRNGSeed(seed)  # RANSAC sampling: same input and seed, same pose
+    # RANSAC sampling: same input and seed, same pose (motion.ransac_order; seed 0: OpenCV's own sequence)
+    order = ransac_order(int(with_3d.sum()), seed)
+    obj = cand.points_c[ci[with_3d]][order].astype(np.float64)
+    img = query.keypoints_uv[qi[with_3d]][order].astype(np.float64)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
-        cand.points_c[ci[with_3d]].astype(np.float64), query.keypoints_uv[qi[with_3d]].astype(np.float64), K, None,
+        obj, img, K, None,
         iterationsCount=pnp_ransac_iterations(int(with_3d.sum()), min_inliers, ransac_iterations),
         reprojectionError=reprojection_px, confidence=RANSAC_CONFIDENCE, flags=cv2.SOLVEPNP_EPNP,
     )
@@ -208,7 +212,7 @@ def verify_relative_pose(
     Y = np.where(has_i[:, None], cand.points_c[ci].astype(np.float64), 0.0)
 
     sel = np.zeros(len(qi), bool)
-    sel[np.flatnonzero(with_3d)[inl.reshape(-1)]] = True
+    sel[np.flatnonzero(with_3d)[order[inl.reshape(-1)]]] = True
     # Refine on the current inliers, re-select the consistent matches at the refined pose, and refine again.
     for _ in range(4):
         prob = two_view_problem(T, Y[sel], m_i[sel], has_i[sel], m_j[sel], has_j[sel], pixel_sigma)

@@ -7,6 +7,7 @@ Hessian is the information of the pose relative to the (fixed) map frame in that
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -33,14 +34,27 @@ class PoseEstimate:
     mean_chi2: float
 
 
+def ransac_order(n: int, seed: int | Sequence[int]) -> np.ndarray:
+    """The order (n,) in which RANSAC is given n correspondences for `seed` (an int or a sequence of ints, e.g.
+    (run seed, frame index)): as given for seed 0, else a permutation drawn from it. OpenCV's solvePnPRansac samples
+    with an RNG of its own seeded to one constant at every call (cv2.setRNGSeed does not reach it), so its sample
+    sequence is chosen through the correspondences' order."""
+    if np.all(np.asarray(seed) == 0):
+        return np.arange(n)
+    return np.random.default_rng(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()).permutation(n)
+
+
 def pnp_ransac(
-    pos_w: np.ndarray, uv: np.ndarray, camera: StereoCamera, T_w_c_guess: np.ndarray, params: MotionParams
+    pos_w: np.ndarray, uv: np.ndarray, camera: StereoCamera, T_w_c_guess: np.ndarray, params: MotionParams,
+    seed: int | Sequence[int] = 0,
 ) -> tuple[np.ndarray | None, np.ndarray]:
     """PnP inside RANSAC (OpenCV) on world points (M, 3) and left pixels (M, 2): pose T_w_c (None on failure) and
-    inlier mask (M,). Seeded through cv2.setRNGSeed by the caller."""
+    inlier mask (M,); RANSAC's samples depend on `seed` (see ransac_order; 0: OpenCV's own sequence)."""
     inl = np.zeros(len(pos_w), bool)
     if len(pos_w) < 6:
         return None, inl
+    order = ransac_order(len(pos_w), seed)
+    pos_w, uv = pos_w[order], uv[order]
     T_c_w = se3_inverse(T_w_c_guess)
     rvec0, _ = cv2.Rodrigues(T_c_w[:3, :3])
     ok, rvec, tvec, idx = cv2.solvePnPRansac(
@@ -51,7 +65,7 @@ def pnp_ransac(
     )
     if not ok or idx is None:
         return None, inl
-    inl[idx.ravel()] = True
+    inl[order[idx.ravel()]] = True
     R, _ = cv2.Rodrigues(rvec)
     return se3_inverse(make_pose(R, tvec.ravel())), inl
 

@@ -11,7 +11,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
@@ -145,6 +144,7 @@ class Tracker:
         self.pose = np.eye(4)  # last T_w_c
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.n_lost = 0
+        self._ransac_seed: int | tuple[int, int] = 0  # this frame's RANSAC seed (motion.ransac_order)
         self._restart_motion = False  # the last frame was found by the descriptor fallback: no velocity from it
         # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
@@ -198,8 +198,9 @@ class Tracker:
         if local_map.world_correction is not None:
             self.pose = rigid(local_map.world_correction @ self.pose)  # the velocity is relative: unchanged
         T_pred = self.pose @ self.velocity
-        # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process.
-        cv2.setRNGSeed(int(self.params.seed) * 1_000_003 + index)
+        # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process; seed 0 gives
+        # OpenCV's own sample sequence (motion.ransac_order).
+        self._ransac_seed = 0 if self.params.seed == 0 else (int(self.params.seed), int(index))
         ids, feat_idx, search, predicted = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
         est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
@@ -298,7 +299,7 @@ class Tracker:
         the estimate is None when RANSAC fails."""
         mp = self.params.motion
         pos = pts.pos[ids]
-        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp)
+        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp, self._ransac_seed)
         timer.lap("ransac")
         depth = fut_depth.result()
         timer.lap("stereo")
