@@ -238,7 +238,7 @@ def seed_summary(cond: Condition, runs: list[tuple[int, dict]]) -> dict:
     """Over the seeds of one condition: per method mean / SD of corner mean, fx %, baseline %; per metric the
     difference vslam - best OpenCV choice in the same draw (mean, SE, draws no worse, significant at 5 %)."""
     ref = OPENCV[cond.kind]
-    out: dict = {"methods": {}, "vs_best": {}}
+    out: dict = {"methods": {}, "vs_best": {}, "vs_best_mean": {}}
     for m in runs[0][1]:
         out["methods"][m] = {k: (float(np.nanmean(v)), float(np.nanstd(v, ddof=1)) if len(v) > 1 else float("nan"))
                              for k in ("corner_mean_px", "fx_pct", "baseline_pct")
@@ -257,6 +257,13 @@ def seed_summary(cond: Condition, runs: list[tuple[int, dict]]) -> dict:
         sig = bool(len(d) > 1 and abs(mean) > student_t.ppf(0.975, len(d) - 1) * se)
         out["vs_best"][key] = {"mean": mean, "se": se, "no_worse": int((d <= 1e-9).sum()), "draws": int(len(d)),
                                "verdict": ("worse" if mean > 0 else "better") if sig else "within spread"}
+        # The issue's target read on the means: vslam's mean over the draws against the best OpenCV choice's own
+        # mean over the same draws.
+        means = {m: out["methods"][m][key][0] for m in ref if np.isfinite(out["methods"][m][key][0])}
+        best_m = min(means, key=means.__getitem__) if means else None
+        v_mean = out["methods"]["vslam"][key][0]
+        out["vs_best_mean"][key] = {"vslam": v_mean, "best": means.get(best_m, float("nan")), "best_method": best_m,
+                                    "ok": bool(best_m is None or (np.isfinite(v_mean) and v_mean <= means[best_m] + 1e-12))}
     return out
 
 
@@ -347,9 +354,17 @@ def main(argv: list[str] | None = None) -> int:
                               f"{ms[m]['baseline_pct'][0]:.3f}({ms[m]['baseline_pct'][1]:.3f})" for m in ms)
             print(f"\n{cond.label()}: {cells}")
             for key, name in (("corner_mean_px", "corner px"), ("fx_pct", "fx %"), ("baseline_pct", "base %")):
-                v = s_["vs_best"][key]
+                v, b = s_["vs_best"][key], s_["vs_best_mean"][key]
                 print(f"  {name:9s} d {v['mean']:+.4f} +- {v['se']:.4f}  no worse {v['no_worse']}/{v['draws']}  "
-                      f"{v['verdict']}")
+                      f"{v['verdict']:13s}  mean {b['vslam']:.4f} {'<=' if b['ok'] else '> '} best-of-three mean "
+                      f"{b['best']:.4f} ({b['best_method']})")
+        met = [all(s_["vs_best_mean"][k]["ok"] for k in s_["vs_best_mean"]) for s_ in summaries]
+        counts = {k: sum(s_["vs_best_mean"][k]["ok"] for s_ in summaries) for k in ("corner_mean_px", "fx_pct",
+                                                                                     "baseline_pct")}
+        print(f"\nmean over the draws <= the best OpenCV choice's mean: corner {counts['corner_mean_px']}/{len(met)}, "
+              f"fx {counts['fx_pct']}/{len(met)}, baseline {counts['baseline_pct']}/{len(met)}; all three on "
+              f"{sum(met)}/{len(met)} conditions"
+              + ("" if all(met) else ": not on " + ", ".join(c.label() for c, ok in zip(grid, met) if not ok)))
     real = None
     if args.real:
         real = real_set(args.real)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vslam.calibration.saddle_fit import RADIUS_FRACTION, WIDE_RADIUS_FRACTION, saddle_fit
+from vslam.calibration.saddle_fit import RADIUS_FRACTION, WIDE_RADIUS_FRACTION, saddle_fit, saddle_fit_with_width
 
 _CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
 HALF_WINDOWS = (2, 3, 4, 5, 7, 9, 11, 15, 20)
@@ -45,6 +45,11 @@ SADDLE_CHARUCO_RADIUS_FRACTION = 0.12
 # The wide-disc saddle fit is tried on a view whose usual disc (RADIUS_FRACTION of the smallest corner spacing)
 # is narrower than this many measured edge widths: there the usual disc sees too little of the blurred saddle.
 WIDE_DISC_BELOW_BLURS = 3.0
+# The wide disc's radius is at most this many edge widths (the usual fit's fitted sigma): a disc of 1.2 spacings
+# on 25 px squares under blur 2.5 reaches 18-24 px (7-10 edge widths), where the model's straight neighbouring
+# edges held from the start no longer match the image, and its corners erred 0.020 px against the usual disc's
+# 0.015; capped at 6 widths 0.011 (12 px squares: the cap is above 1.2 spacings, unchanged).
+WIDE_DISC_MAX_WIDTHS = 6.0
 # A view whose chosen corners scatter more than this about the board fit is reported as badly refined.
 BAD_FIT_PX = 0.3
 
@@ -124,6 +129,17 @@ def _neighbour_pairs(board_xy: np.ndarray) -> np.ndarray:
     return np.argwhere(np.triu(np.abs(d_board - step) < 1e-6 * step, 1))
 
 
+def corner_spacings(corners: np.ndarray, board_xy: np.ndarray) -> np.ndarray:
+    """Each corner's smallest pixel distance (N,) px to a grid neighbour on the board (inf when it has none)."""
+    ij = _neighbour_pairs(board_xy)
+    c = np.asarray(corners, np.float64)
+    d = np.linalg.norm(c[ij[:, 0]] - c[ij[:, 1]], axis=1)
+    out = np.full(len(c), np.inf)
+    np.minimum.at(out, ij[:, 0], d)
+    np.minimum.at(out, ij[:, 1], d)
+    return out
+
+
 def smallest_spacing(corners: np.ndarray, board_xy: np.ndarray) -> float:
     """Smallest pixel distance (px) between corners that are grid neighbours on the board."""
     ij = _neighbour_pairs(board_xy)
@@ -187,8 +203,11 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
     # The saddle model fit, started from the best window's corners (within ~0.1 px); on a ChArUco board its disc
     # stays inside the gap between the corner and the markers.
     frac = SADDLE_CHARUCO_RADIUS_FRACTION if "charuco" in fits else RADIUS_FRACTION
-    saddle, _ = saddle_fit(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0, frac,
-                           board_ends="charuco" not in fits)
+    saddle, held, widths = saddle_fit_with_width(grey, cands[best], board_xy, blur if np.isfinite(blur) else 1.0,
+                                                 frac, board_ends="charuco" not in fits)
+    # The fit's own edge width reads the blur (2.50-2.54 px for a true 2.5 on 12-50 px squares) where
+    # edge_blur_px's short profiles read 1.6-2.2 on small squares.
+    edge_px = float(np.median(widths[held])) if held.any() else blur
     cands["saddle"] = saddle.astype(np.float32)
     fits["saddle"] = board_fit_rms(saddle, board_xy, size)
     if fits["saddle"] <= fits[best]:
@@ -202,13 +221,20 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
     # blur 2.5; it moved fx 0.28 % and the baseline 0.36 %), which its small fit residual hides: against a
     # wide fit that held, they are not kept.
     wide_held = False
-    if "charuco" not in fits and np.isfinite(blur) and frac * spacing < WIDE_DISC_BELOW_BLURS * blur:
+    # Its disc is at most WIDE_DISC_MAX_WIDTHS edge widths; corners whose usual disc is already that wide keep
+    # the usual fit.
+    n_wide = 0
+    if "charuco" not in fits and np.isfinite(edge_px) and frac * spacing < WIDE_DISC_BELOW_BLURS * edge_px:
         start = board_fit(cands[best], board_xy, size)
-        wide, ok = saddle_fit(grey, cands[best] if start is None else start[0], board_xy, blur,
-                              WIDE_RADIUS_FRACTION)
-        cands["saddle_wide"] = wide.astype(np.float32)
-        fits["saddle_wide"] = board_fit_rms(wide, board_xy, size)
-        wide_held = bool(ok.all()) and fits["saddle_wide"] < BAD_FIT_PX
+        wide, ok = saddle_fit(grey, cands[best] if start is None else start[0], board_xy, edge_px,
+                              WIDE_RADIUS_FRACTION, max_radius_px=WIDE_DISC_MAX_WIDTHS * edge_px)
+        wider = frac * corner_spacings(initial, board_xy) < WIDE_DISC_MAX_WIDTHS * edge_px
+        merged = cands[best].astype(np.float64)
+        merged[wider] = wide[wider]
+        n_wide = int(wider.sum())
+        cands["saddle_wide"] = merged.astype(np.float32)
+        fits["saddle_wide"] = board_fit_rms(merged, board_xy, size)
+        wide_held = bool(ok[wider].all()) and fits["saddle_wide"] < BAD_FIT_PX
         if wide_held or fits["saddle_wide"] <= fits[best]:
             best = "saddle_wide"
     if "charuco" in fits and fits["charuco"] <= fits[best]:
@@ -224,6 +250,8 @@ def choose_refinement(grey: np.ndarray, initial: np.ndarray, board_xy: np.ndarra
         "fit_rms_px": round(fits[best], 4),
         "square_px": round(spacing, 2),
         "edge_blur_px": round(blur, 2),
+        "edge_width_fit_px": round(edge_px, 2),
+        "wide_disc_corners": n_wide if best == "saddle_wide" else 0,
         "candidates_fit_rms_px": {k: round(v, 4) for k, v in fits.items()},
     }
     return cands[best], info

@@ -211,15 +211,16 @@ def _rows(edges: tuple, idx: np.ndarray) -> tuple:
 
 
 def _saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
-               radius_fraction: float = RADIUS_FRACTION, board_ends: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """saddle_fit without the floating-point warnings guard."""
+               radius_fraction: float = RADIUS_FRACTION, board_ends: bool = True,
+               max_radius_px: float = MAX_RADIUS_PX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """saddle_fit_with_width without the floating-point warnings guard."""
     img = np.asarray(grey, np.float64)
     h, w = img.shape
     c0 = np.asarray(corners, np.float64).reshape(-1, 2)
     n = len(c0)
     ((ax0, f0, b0), (ax1, f1, b1)), nearest = _neighbour_directions(c0, board_xy)
     r = np.clip(radius_fraction * np.where(np.isfinite(nearest), nearest, 2 * MIN_RADIUS_PX), MIN_RADIUS_PX,
-                MAX_RADIUS_PX)
+                max(MIN_RADIUS_PX, min(MAX_RADIUS_PX, max_radius_px)))
     R = int(np.ceil(r.max()))
     oy, ox = np.mgrid[-R:R + 1, -R:R + 1]
     disc = ox**2 + oy**2 <= (R + 1) ** 2  # the largest disc about the rounded start holds every corner's
@@ -294,19 +295,30 @@ def _saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sig
           & np.isfinite(shift).all(axis=1))
     out = c0.copy()
     out[ok] += shift[ok]
-    return out, ok
+    return out, ok, np.exp(np.clip(theta[:, 6], _LOG_SIGMA_MIN, _LOG_SIGMA_MAX))
+
+
+def saddle_fit_with_width(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
+                          radius_fraction: float = RADIUS_FRACTION, board_ends: bool = True,
+                          max_radius_px: float = MAX_RADIUS_PX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """saddle_fit's corners (N, 2) px and held flags (N,), and each corner's fitted edge width (N,) px (the
+    Gaussian sigma of its blurred edges; meaningful where the fit held)."""
+    # A diverging corner's exponentials over- or underflow on the way to being flagged: not worth a warning.
+    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
+        return _saddle_fit(grey, corners, board_xy, sigma0_px, radius_fraction, board_ends, max_radius_px)
 
 
 def saddle_fit(grey: np.ndarray, corners: np.ndarray, board_xy: np.ndarray, sigma0_px: float = 1.0,
-               radius_fraction: float = RADIUS_FRACTION, board_ends: bool = True) -> tuple[np.ndarray, np.ndarray]:
+               radius_fraction: float = RADIUS_FRACTION, board_ends: bool = True,
+               max_radius_px: float = MAX_RADIUS_PX) -> tuple[np.ndarray, np.ndarray]:
     """Corners (N, 2) float64 px refined by the blurred-saddle model fit, and per corner whether the fit held
     (N,) bool (False: kept at the start, e.g. a disc off the image or a fit that walked > 1.5 px away).
 
     `corners` (N, 2) px start the fit (within ~1 px), `board_xy` (N, 2) their board coordinates (any unit) give
     each corner's grid neighbours, `sigma0_px` the starting edge width (edge_blur_px's measure),
     `radius_fraction` the disc radius per px of the corner's smallest neighbour distance (smaller on a ChArUco
-    board, whose markers come close to the corners).
+    board, whose markers come close to the corners), `max_radius_px` the largest disc radius (px).
     """
-    # A diverging corner's exponentials over- or underflow on the way to being flagged: not worth a warning.
-    with np.errstate(over="ignore", invalid="ignore", under="ignore"):
-        return _saddle_fit(grey, corners, board_xy, sigma0_px, radius_fraction, board_ends)
+    out, ok, _ = saddle_fit_with_width(grey, corners, board_xy, sigma0_px, radius_fraction, board_ends,
+                                       max_radius_px)
+    return out, ok
