@@ -21,7 +21,11 @@ fx / baseline): the sector detector decided once per set instead of per view 55 
 kept whenever its residual is no worse than the best window's. On small squares under heavy blur (the usual disc
 narrower than WIDE_DISC_BELOW_BLURS edge widths) a wide-disc fit is one more candidate (session 9): there the
 usual disc's corners scatter 0.2 px and the sector detector's, kept before, carry a smooth bias (excess 2.4-6)
-that moved fx 0.28 % and the baseline 0.36 % at 12 px squares, blur 2.5, noise 4.
+that moved fx 0.28 % and the baseline 0.36 % at 12 px squares, blur 2.5, noise 4. Session 10: the wide disc is
+at most WIDE_DISC_MAX_WIDTHS edge widths and replaces only the corners whose usual disc is narrower than that; the
+edge width is the usual fit's own (median fitted sigma), since edge_blur_px reads 1.6-1.9 px for a true 2.5 on
+12 px squares. Uncapped (1.2 spacings, up to 24 px) on tilted 25 px squares under blur 2.5 its corners erred 0.020 px
+against the usual disc's 0.015 (exact truth, 5 draws), and kept on 43 of 79 views it moved fx 0.011 -> 0.024 %.
 """
 
 from __future__ import annotations

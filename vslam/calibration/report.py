@@ -123,7 +123,8 @@ def build_report(
         "per_pair": per_pair,
         "corner_refinement": "per view, the candidate whose corners fit the board best: cornerSubPix half "
         "windows 2 px .. 0.8 of the smallest corner spacing, the saddle model fit (saddle_fit; saddle_fit_wide "
-        "on small squares under heavy blur, kept when it holds), the sector detector's (kept if 1.6x better) or "
+        "on small squares under heavy blur: a disc of up to 6 fitted edge widths on the corners whose usual disc is "
+        "narrower, kept when it holds), the sector detector's (kept if 1.6x better) or "
         "the ChArUco detector's corners; fit = homography + smooth distortion correction, residual RMS px",
         "views": views,
         "warnings": warnings,

@@ -21,7 +21,9 @@ chessboard the board's end: past the last corner one more square, then white pap
 |b| (1 - X1 X2) with X_k the blurred extent of the board across line k (issue 14, session 9). That lets a disc
 reach past the neighbouring corners (WIDE_RADIUS_FRACTION): at 12 px squares under blur 2.5 the usual disc
 (~4 px) scatters 0.2 px even when started at the truth, a 1.2-spacing disc 0.03-0.05 px (border corners
-0.22-0.35 px without the board's end, 0.02-0.06 with it).
+0.22-0.35 px without the board's end, 0.02-0.06 with it). A wider disc is not better everywhere: the neighbouring
+edges are straight and held where the start puts them, so on 25 px squares a 1.2-spacing disc (18-24 px) erred
+more than the usual one; corner_refinement caps it at a few fitted edge widths (saddle_fit_with_width's sigma).
 
 Against the exact corners of boards_render (scripts/bench_calibration.py): on 50-90 px squares with noise 4 the
 mean corner error is 0.010-0.024 px where cornerSubPix's best window and the sector detector give 0.05-0.07, and
