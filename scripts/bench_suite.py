@@ -2,6 +2,7 @@
 """Benchmark suite: `vslam run` with defaults on every clip with ground truth and on variants made on the fly.
 
     python scripts/bench_suite.py [--config FILE] [--rows PATTERN] [--jobs N] [--work DIR] [--out DIR] [--peers]
+                                  [--seeds 0 1 2 3]
     python scripts/bench_suite.py --compare OLD.csv NEW.csv
 
 Rows: KITTI raw 2011_09_26 drive 0001, KITTI odometry S2, the EuRoC V1_01 micro clip (static: APE in mm, no path
@@ -15,6 +16,10 @@ ORB-SLAM3 (../shared/peers/run.sh) on each real row's view. One table is printed
 WORK/suite.csv (or under --out), with summary lines (geometric means of APE SE(3), the worst row per metre of
 path, rows failing the issue's targets). `--compare` prints per-row deltas of two CSVs and both summaries: a
 change of defaults is kept only if the geometric mean improves and the worst row does not get worse.
+With `--seeds`, every row runs once per RANSAC seed (`vslam run --seed S`, runs under WORK/runs/seedS/) and the
+table, suite.csv and the summary hold each row's mean over the seeds (per seed: suite_seedS.md / .csv): the seeds
+alone move the geometric mean by about 1.5 % and single rows by up to 17 % (README), so a default is judged on the
+mean over seeds 0-3.
 """
 
 from __future__ import annotations
@@ -295,11 +300,13 @@ class PeerRunner:
         return Path(res["poses"]), float(res["median_ms"]), None
 
 
-def run_row(row: Row, work: Path, config: Path | None, peers: PeerRunner | None) -> dict:
-    """Prepare the row's sequence, run vslam on it (and the peers when asked); the row's result dict."""
+def run_row(row: Row, work: Path, config: Path | None, peers: PeerRunner | None, seed: int | None = None) -> dict:
+    """Prepare the row's sequence, run vslam on it (with `--seed seed` when given; the peers when asked); the row's
+    result dict."""
     t0 = time.perf_counter()
     res: dict = {"row": row.name, "kind": row.kind, "static": row.static, "notes": []}
-    out = work / "runs" / row.name.replace("/", "_")
+    runs = work / "runs" if seed is None else work / "runs" / f"seed{seed}"
+    out = runs / row.name.replace("/", "_")
     try:
         seq_dir, gt = row.prepare()
     except Exception as e:  # noqa: BLE001 - a row that cannot be made is reported, the suite goes on
@@ -313,6 +320,8 @@ def run_row(row: Row, work: Path, config: Path | None, peers: PeerRunner | None)
         cmd += ["--gt", str(gt)]
     if config is not None:
         cmd += ["--config", str(config)]
+    if seed is not None:
+        cmd += ["--seed", str(seed)]
     with open(out / "vslam.log", "w") as f:
         f.write(" ".join(cmd) + "\n")
         f.flush()
@@ -476,6 +485,25 @@ def table_markdown(rows: list[dict], live_peers: bool) -> list[str]:
     return lines
 
 
+def mean_over_seeds(per_seed: list[list[dict]]) -> list[dict]:
+    """Per row (the seeds' result lists in one row order), the mean of every numeric CSV column over the seeds
+    that gave it, the first seed's text columns, every seed's errors; the targets re-checked on the means."""
+    out = []
+    for versions in zip(*per_seed):
+        m = dict(versions[0])
+        for k in CSV_FIELDS:
+            vals = [_num(v.get(k)) for v in versions]
+            vals = [x for x in vals if x is not None]
+            if vals and not isinstance(versions[0].get(k), (bool, str)):
+                m[k] = float(np.mean(vals))
+        errors = [v["error"] for v in versions if v.get("error")]
+        m["error"] = "; ".join(errors) if errors else None
+        m["notes"] = [n for v in versions for n in v.get("notes", [])]
+        m["fails"] = ";".join(row_failures(m))
+        out.append(m)
+    return out
+
+
 def write_csv(path: Path, rows: list[dict]) -> None:
     """The rows as CSV (SI units: m, ms; empty where not applicable)."""
     with open(path, "w", newline="") as f:
@@ -576,6 +604,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="folder for suite.md and suite.csv (default the work dir)")
     p.add_argument("--peers", action="store_true",
                    help="also run LIBVISO2 and ORB-SLAM3 (../shared/peers/run.sh) on every real row's view")
+    p.add_argument("--seeds", type=int, nargs="+", metavar="S",
+                   help="run every row once per RANSAC seed (`vslam run --seed S`): per-seed tables "
+                        "(suite_seedS.md/.csv) and suite.md/.csv with each row's mean over the seeds, which is what "
+                        "--compare then judges (a change of about 1 %% is within one seed's noise)")
     p.add_argument("--list", action="store_true", help="list the rows (after --rows) and exit")
     p.add_argument("--compare", nargs=2, type=Path, metavar=("OLD.csv", "NEW.csv"),
                    help="print per-row deltas and both summaries of two suite CSVs, run nothing")
@@ -627,19 +659,21 @@ def main(argv: list[str] | None = None) -> int:
             print(msg, flush=True)
 
     t0 = time.perf_counter()
-    results: dict[str, dict] = {}
+    seeds: list[int | None] = list(args.seeds) if args.seeds else [None]
+    results: dict[tuple[str, int | None], dict] = {}
     with ThreadPoolExecutor(max_workers=args.jobs) as pool:
-        futures = {pool.submit(run_row, r, work, config, peers): r for r in rows}
+        futures = {pool.submit(run_row, r, work, config, peers, sd): (r, sd) for sd in seeds for r in rows}
         for done, fut in enumerate(as_completed(futures), 1):
-            row = futures[fut]
+            row, sd = futures[fut]
             try:
                 res = fut.result()
             except Exception as e:  # noqa: BLE001
                 res = {"row": row.name, "kind": row.kind, "static": row.static, "error": f"crashed: {e}",
                        "notes": []}
                 res["fails"] = ";".join(row_failures(res))
-            results[row.name] = res
-            msg = f"[{done}/{len(rows)}] {row.name}: APE SE(3) {_ape(res, 'ape_se3_m')}"
+            results[(row.name, sd)] = res
+            name = row.name if sd is None else f"{row.name} (seed {sd})"
+            msg = f"[{done}/{len(futures)}] {name}: APE SE(3) {_ape(res, 'ape_se3_m')}"
             msg += f", {res['wall_s']:.0f} s" if "wall_s" in res else ""
             if res.get("error"):
                 msg += f" - {res['error']}"
@@ -647,12 +681,16 @@ def main(argv: list[str] | None = None) -> int:
                 msg += f"\n    {note}"
             log(msg)
     elapsed = time.perf_counter() - t0
-    ordered = [results[r.name] for r in rows]
+    per_seed = [[results[(r.name, sd)] for r in rows] for sd in seeds]
+    ordered = per_seed[0] if args.seeds is None else mean_over_seeds(per_seed)
     load1 = os.getloadavg()
+    over = "" if args.seeds is None else (
+        f"; every row once per RANSAC seed {', '.join(map(str, seeds))} (`--seed`), each figure below the mean over "
+        "the seeds (per seed: suite_seedS.md / .csv)")
     header = [
         f"# vslam benchmark suite ({started:%Y-%m-%d %H:%M} UTC, commit {commit})",
         "",
-        f"`vslam run` with {('--config ' + str(config)) if config else 'the default config'}; {len(rows)} rows "
+        f"`vslam run` with {('--config ' + str(config)) if config else 'the default config'}; {len(rows)} rows{over} "
         f"in {elapsed / 60:.1f} min with --jobs {args.jobs}; load average {load0[0]:.2f} at the start, "
         f"{load1[0]:.2f} at the end (1 min). ms/frame is the run's median (timing.json) and only meaningful with "
         "--jobs 1 on a quiet machine. APE is translation RMSE after SE(3) / Sim(3) Umeyama alignment; path ratio = "
@@ -669,6 +707,15 @@ def main(argv: list[str] | None = None) -> int:
         header[-2] += f" vslam/ source digest {digest0}, unchanged during the run."
     summary = summarize(ordered)
     lines = header + table_markdown(ordered, args.peers) + [""] + format_summary(summary)
+    if args.seeds is not None:
+        lines += ["", "Per seed:"]
+        for sd, seed_rows in zip(seeds, per_seed):
+            s_seed = summarize(seed_rows)
+            lines += [f"- seed {sd}: " + "; ".join(x.lstrip("- ") for x in format_summary(s_seed)[:2])]
+            (out_dir / f"suite_seed{sd}.md").write_text(
+                "\n".join(header[:1] + [f"seed {sd}", ""] + table_markdown(seed_rows, args.peers) + [""]
+                          + format_summary(s_seed)) + "\n")
+            write_csv(out_dir / f"suite_seed{sd}.csv", seed_rows)
     notes = [f"- {r['row']}: {n}" for r in ordered for n in r.get("notes", [])]
     notes += [f"- {r['row']}: {r['error']}" for r in ordered if r.get("error")]
     if notes:
