@@ -42,6 +42,7 @@ def test_seed_zero_is_opencvs_own_call():
     np.testing.assert_array_equal(np.flatnonzero(inl), np.sort(idx.ravel()))
     np.testing.assert_array_equal(ransac_order(5, 0), np.arange(5))
     np.testing.assert_array_equal(ransac_order(5, (0, 0)), np.arange(5))
+    assert sorted(ransac_order(7, (-3, 2)).tolist()) == list(range(7))  # a negative seed is a seed too
 
 
 def test_seeds_change_the_samples_and_inliers_map_back():

@@ -41,7 +41,8 @@ def ransac_order(n: int, seed: int | Sequence[int]) -> np.ndarray:
     sequence is chosen through the correspondences' order."""
     if np.all(np.asarray(seed) == 0):
         return np.arange(n)
-    return np.random.default_rng(np.atleast_1d(np.asarray(seed, dtype=np.int64)).tolist()).permutation(n)
+    entropy = [int(x) % (1 << 63) for x in np.atleast_1d(np.asarray(seed, dtype=np.int64))]  # negative seeds too
+    return np.random.default_rng(entropy).permutation(n)
 
 
 def pnp_ransac(
