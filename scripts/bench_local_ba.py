@@ -113,7 +113,8 @@ def compare_window(problem, camera, iterations: int, min_gain: float, repeats: i
 
 def main(argv: list[str] | None = None) -> int:
     """Record the windows, solve each with both solvers, print the table (and write --json)."""
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sequence", nargs="?", default=str(DEFAULT_SEQ), help="stereo clip (default KITTI raw 0001)")
     ap.add_argument("--frames", type=int, default=108, help="front-end frames to record windows from (default 108)")
     ap.add_argument("--windows", type=int, default=12, help="windows compared, evenly spread (default 12)")

@@ -60,7 +60,8 @@ def _factor_graph(prob: BundleProblem, camera: StereoCamera, use: np.ndarray, po
             noise = gtsam.noiseModel.Robust.Create(huber_stereo, gtsam.noiseModel.Gaussian.Covariance(cov))
             graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(u_l, u_r, v), noise, X(k), L(p), cal_stereo))
         else:
-            noise = gtsam.noiseModel.Robust.Create(huber_mono, gtsam.noiseModel.Isotropic.Sigma(2, float(prob.sigma[o])))
+            sigma = float(prob.sigma[o])
+            noise = gtsam.noiseModel.Robust.Create(huber_mono, gtsam.noiseModel.Isotropic.Sigma(2, sigma))
             graph.add(gtsam.GenericProjectionFactorCal3_S2(np.array([u_l, v]), noise, X(k), L(p), cal_mono))
     values = gtsam.Values()
     for k in range(len(poses)):
