@@ -47,10 +47,10 @@ def default_clips() -> list[tuple[Path, Path | None]]:
     return clips
 
 
-def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
-    """Run the front-end over `clip` (first n_frames; 0 = all) and solve every offset window with free and with
-    ground-truth poses; returns {clip, frames, windows: [{frames, points, delta_free, sigma_free, delta_gt,
-    sigma_gt, reduced_chi2_gt, mean_disparity}], weighted means}."""
+def recording_front_end(clip: Path, gt: Path | None, n_frames: int = 0):
+    """The clip (first n_frames; 0 = all), its frame count, its ground-truth poses T_w_c (n, 4, 4) and a default
+    front-end whose disparity-offset windows run along the whole clip and are recorded
+    (`vo.mapping.offset.recorded`)."""
     seq = clip_views.open_clip(clip, gt)
     n = len(seq) if n_frames <= 0 else min(n_frames, len(seq))
     G = clip_views._ground_truth_poses(seq, np.arange(n))
@@ -60,8 +60,16 @@ def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
     dp = cfg.frontend.disparity_offset
     dp.max_windows, dp.converged_sigma_px = 10**6, 0.0  # windows along the whole clip
     vo = StereoOdometry(seq.camera, cfg.frontend)
+    vo.mapping.offset.recorded = []
+    return seq, n, G, vo
+
+
+def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
+    """Run the front-end over `clip` (first n_frames; 0 = all) and solve every offset window with free and with
+    ground-truth poses; returns {clip, frames, windows: [{frames, points, delta_free, sigma_free, delta_gt,
+    sigma_gt, reduced_chi2_gt, mean_disparity}], weighted means}."""
+    seq, n, G, vo = recording_front_end(clip, gt, n_frames)
     offset = vo.mapping.offset
-    offset.recorded = []
     try:
         for i in range(n):
             f = seq[i]
@@ -97,16 +105,7 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     the ground-truth poses give (disparity_error_given_poses); per disparity band: observations, mean and median
     error (px), the depth error it makes (%), and a fit error = a + b d over all of them. `align_rows`: the right
     images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames)."""
-    seq = clip_views.open_clip(clip, gt)
-    n = len(seq) if n_frames <= 0 else min(n_frames, len(seq))
-    G = clip_views._ground_truth_poses(seq, np.arange(n))
-    if G is None:
-        raise SystemExit(f"{clip}: no ground truth for its frames (give --gt FILE)")
-    cfg = Config()
-    dp = cfg.frontend.disparity_offset
-    dp.max_windows, dp.converged_sigma_px = 10**6, 0.0
-    vo = StereoOdometry(seq.camera, cfg.frontend)
-    vo.mapping.offset.recorded = []
+    seq, n, G, vo = recording_front_end(clip, gt, n_frames)
     fit = None
     if align_rows:
         import bench_row_alignment
@@ -130,7 +129,7 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     ok = np.abs(e) < 2.0  # stereo mismatches
     d, e, s, uv = d[ok], e[ok], s[ok], uv[ok]
     # Each error weighs by its whole variance: the prediction's plus the model's disparity noise.
-    w = 1.0 / (s**2 + cfg.frontend.stereo.disparity_sigma_px**2)
+    w = 1.0 / (s**2 + vo.params.stereo.disparity_sigma_px**2)
     bands = []
     for lo, hi in zip(DISPARITY_BANDS[:-1], DISPARITY_BANDS[1:]):
         m = (d >= lo) & (d < hi)

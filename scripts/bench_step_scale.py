@@ -39,6 +39,18 @@ TABLE_HEADER = ("| inliers | points/frame | frames | step - full solve, mean / m
                 "step vs GT, mean / median (%) |")
 
 
+def inlier_measurements(t, vo: StereoOdometry, params: FrontendParams) -> tuple[np.ndarray, ...]:
+    """The tracked frame t's inlier observations as refine_pose takes them: measurements (M, 3) px (u_l, v, u_r),
+    stereo flags (M,), keypoint sigmas (M,) px, the map points' covariances (M, 3, 3) m^2, their camera-frame
+    positions at t's pose (M, 3) m, and the features' octaves (M,)."""
+    pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
+    meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
+    stereo = t.depth.valid[fi] & ~t.depth.far[fi]
+    sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
+    Tc = se3_inverse(t.pose)
+    pc = pts.pos[ids] @ Tc[:3, :3].T + Tc[:3, 3]
+    return meas, stereo, sigma, pts.covariance(ids), pc, t.features.octave[fi]
+
 def apply_overrides(params: FrontendParams, items: list[str]) -> FrontendParams:
     """FrontendParams with `section.name=value` overrides (value parsed as the field's type)."""
     for kv in items:
@@ -66,14 +78,9 @@ def step_scale_classes(view: Path, params: FrontendParams, min_points: int = 30)
             prev = vo.log.keyframes[-1] if vo.log.keyframes else None
             t = vo.tracker.track(i, fr.left, fr.right, vo.mapping.local_map(), None)
             if t.status == "ok" and prev is not None and i >= 2:
-                pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
-                meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
-                stereo = t.depth.valid[fi] & ~t.depth.far[fi]
-                sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
-                cov = pts.covariance(ids)
-                Tc = se3_inverse(t.pose)
-                z = pts.pos[ids] @ Tc[2, :3] + Tc[2, 3]
-                octave = t.features.octave[fi]
+                pts, ids = vo.points, t.inlier_ids
+                meas, stereo, sigma, cov, pc, octave = inlier_measurements(t, vo, params)
+                z = pc[:, 2]
                 classes = {"all": np.ones(len(ids), bool), "near (z < far)": z < far_z, "far (z >= far)": z >= far_z,
                            "far, octave 0": (z >= far_z) & (octave == 0),
                            "far, octave >= 1": (z >= far_z) & (octave >= 1),
@@ -155,15 +162,9 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
             t = vo.tracker.track(i, fr.left, right, vo.mapping.local_map(), None)
             row = None
             if t.status == "ok" and prev is not None:
-                pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
-                meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
-                stereo = t.depth.valid[fi] & ~t.depth.far[fi]
-                sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
-                cov = pts.covariance(ids)
-                Tc = se3_inverse(t.pose)
-                pc = pts.pos[ids] @ Tc[:3, :3].T + Tc[:3, 3]
+                pts, ids = vo.points, t.inlier_ids
+                meas, stereo, sigma, cov, pc, octave = inlier_measurements(t, vo, params)
                 z, dist = pc[:, 2], np.linalg.norm(pc, axis=1)
-                octave = t.features.octave[fi]
                 # The octave the point is predicted at from its reference (creation) octave and distance.
                 pred = pts.octave[ids] + np.log(pts.ref_distance[ids] / np.maximum(dist, 1e-6)) / log_s
                 dz = octave - np.round(pred).astype(int)
