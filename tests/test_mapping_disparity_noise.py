@@ -3,12 +3,14 @@ fitted to several stereo views, against Monte-Carlo oracles with a known noise."
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_exp, se3_inverse
-from vslam.mapping.disparity_noise import (DisparityNoise, debias_points_along_rays, disparity_residuals,
-                                           noise_variance_from_residuals)
+from vslam.mapping.disparity_noise import (DisparityNoise, debias_points_along_rays, debiased_bundle_points,
+                                           disparity_residuals, noise_variance_from_residuals)
 from vslam.mapping.local_ba import BundleProblem, solve_bundle
 
 CAM = StereoCamera(718.856, 718.856, 607.19, 185.22, 0.537, 1241, 376)
@@ -189,3 +191,19 @@ def test_bundle_points_debiased_by_their_covariance_are_unbiased():
     after, _ = rel_bias(debias_points_along_rays(res.points, cov, centre, 1.0))
     assert before > 0.6 * expected and before > 4 * noise, (before, expected, noise)
     assert abs(after) < 0.25 * expected + 3 * noise, (after, expected, noise)
+
+
+def test_bundle_points_without_information_stay_and_warn_nothing():
+    # A BA point whose observations all became outliers has a zero information matrix: it is not moved, the others
+    # move towards the camera centre by k var_r / r, and nothing is printed (the demo used to show a RuntimeWarning).
+    pos = np.array([[0.0, 0.0, 20.0], [1.0, 0.0, 30.0]])
+    info = np.zeros((2, 3, 3))
+    info[1] = np.diag([100.0, 100.0, 4.0])  # sigma_z 0.5 m along (almost) the ray
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = debiased_bundle_points(pos, info, np.zeros(3), k=2.0)
+    np.testing.assert_array_equal(out[0], pos[0])
+    r = np.linalg.norm(pos[1])
+    u = pos[1] / r
+    var_r = u @ np.linalg.inv(info[1]) @ u
+    np.testing.assert_allclose(out[1], pos[1] - u * 2.0 * var_r / r, rtol=1e-12)

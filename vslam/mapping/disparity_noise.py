@@ -16,6 +16,7 @@ from collections import deque
 
 import numpy as np
 
+from vslam.geometry.batched_3x3 import inverse_sym_3x3
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 
@@ -87,3 +88,15 @@ def debias_points_along_rays(pos: np.ndarray, cov: np.ndarray, centre: np.ndarra
     shift = k * np.clip(var_r, 0.0, None) / np.maximum(r, 1e-9)
     shift = np.where(np.isfinite(shift), np.minimum(shift, max_shift * r), 0.0)
     return pos - u * shift[:, None]
+
+
+def debiased_bundle_points(pos: np.ndarray, point_info: np.ndarray, centre: np.ndarray, k: float,
+                           noise_ratio2: float = 1.0) -> np.ndarray:
+    """A windowed BA's points (N, 3) m moved by debias_points_along_rays, their covariance the inverse of the BA's
+    point information (N, 3, 3) 1/m^2 times noise_ratio2 (the measured over the modelled disparity variance); a
+    point without information (all its observations outliers) stays where it is."""
+    # Its information is singular, so its covariance is not finite: expected, not a fault, so no warning.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        moved = debias_points_along_rays(pos, inverse_sym_3x3(point_info) * noise_ratio2, centre, k)
+    ok = np.all(np.isfinite(moved), axis=1)
+    return np.where(ok[:, None], moved, pos)

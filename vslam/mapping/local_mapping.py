@@ -11,12 +11,11 @@ from typing import Callable
 import numpy as np
 
 from vslam.geometry.camera import StereoCamera
-from vslam.geometry.batched_3x3 import inverse_sym_3x3
 from vslam.geometry.se3 import se3_inverse
 from vslam.mapping.bundle_jobs import BundleJob, apply_bundle, prepare_bundle
 from vslam.mapping.bundle_worker import BundleWorker
 from vslam.mapping.covisibility import Covisibility
-from vslam.mapping.disparity_noise import DisparityNoise, debias_points_along_rays
+from vslam.mapping.disparity_noise import DisparityNoise, debiased_bundle_points
 from vslam.mapping.disparity_offset import DisparityOffset
 from vslam.mapping.keyframes import compact_map, insert_keyframe, need_keyframe
 from vslam.mapping.local_ba import BundleResult, solve_bundle
@@ -232,10 +231,7 @@ class LocalMapping:
             if mp.point_depth_debias_measured:
                 ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
             centre = res.poses[len(job.window) - 1][:3, 3]
-            cov = inverse_sym_3x3(res.point_info) * ratio2
-            moved = debias_points_along_rays(res.points, cov, centre, mp.ba_point_debias)
-            ok = np.all(np.isfinite(moved), axis=1)
-            res.points[ok] = moved[ok]
+            res.points[:] = debiased_bundle_points(res.points, res.point_info, centre, mp.ba_point_debias, ratio2)
         apply_bundle(job, res, self.points)
 
     def close(self) -> None:
