@@ -95,8 +95,7 @@ def debiased_bundle_points(pos: np.ndarray, point_info: np.ndarray, centre: np.n
     """A windowed BA's points (N, 3) m moved by debias_points_along_rays, their covariance the inverse of the BA's
     point information (N, 3, 3) 1/m^2 times noise_ratio2 (the measured over the modelled disparity variance); a
     point without information (all its observations outliers) stays where it is."""
-    # Its information is singular, so its covariance is not finite: expected, not a fault, so no warning.
+    # Its information is singular, so its covariance is not finite (expected, not a fault: no warning), and
+    # debias_points_along_rays gives a non-finite shift no effect.
     with np.errstate(divide="ignore", invalid="ignore"):
-        moved = debias_points_along_rays(pos, inverse_sym_3x3(point_info) * noise_ratio2, centre, k)
-    ok = np.all(np.isfinite(moved), axis=1)
-    return np.where(ok[:, None], moved, pos)
+        return debias_points_along_rays(pos, inverse_sym_3x3(point_info) * noise_ratio2, centre, k)

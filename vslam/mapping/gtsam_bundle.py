@@ -15,6 +15,7 @@ Fixed keyframes are `NonlinearEqualityPose3` constraints. After each round the o
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,8 +80,6 @@ def solve_bundle_gtsam(prob: BundleProblem, camera: StereoCamera, iterations: in
     """solve_bundle's window (poses T_w_c, world points in metres, pixel measurements) solved by GTSAM's
     Levenberg-Marquardt: up to `iterations` per round, stopping once the cost falls by less than the fraction
     `min_gain`; observations above the 95 % chi2 quantile are dropped after each round."""
-    import time
-
     import gtsam
 
     if prob.offset is not None:

@@ -51,9 +51,8 @@ def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibilit
 def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendParams,
               sigma_px: float | None = None) -> np.ndarray:
     """Disparities (N,) px with map.point_depth_debias k sigma^2 / d added (sigma: the measured disparity sigma
-    `sigma_px` when given, else the model's disparity sigma, times the features' octave scale (N,) unless
-    map.point_depth_debias_octave is off), so fx b / d is
-    not biased far by the disparity noise."""
+    `sigma_px` when given, else the model's disparity sigma, times the features' octave scale (N,) when
+    map.point_depth_debias_octave is on), so fx b / d is not biased far by the disparity noise."""
     k = params.map.point_depth_debias
     if k <= 0.0:
         return disparity
@@ -62,7 +61,7 @@ def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendP
     elif params.map.point_depth_debias_octave:
         s = params.stereo.disparity_sigma_px * octave_scale
     else:
-        s = np.full(len(disparity), params.stereo.disparity_sigma_px)
+        s = params.stereo.disparity_sigma_px
     return disparity + k * s * s / np.maximum(disparity, 1e-6)
 
 
