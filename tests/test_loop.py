@@ -10,6 +10,7 @@ from vslam.errors import VslamError
 from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
+from vslam.loop.database import DENSE_MAX_WORDS
 from vslam.loop.hamming import NO_MATCH, cluster_bit_counts, descend, group_best_two, nearest, pairwise_hamming
 from vslam.loop.verification import (
     KeyframeFeatures, match_descriptors, pnp_ransac_iterations, two_view_problem, verify_relative_pose,
@@ -125,11 +126,13 @@ def test_flat_vocabulary_assigns_the_nearest_word():
     np.testing.assert_array_equal(dist[np.arange(len(d)), voc.words(d)], dist.min(axis=1))
 
 
-def test_database_scores_equal_dbow2_l1_formula():
+@pytest.mark.parametrize("dense", [True, False])
+def test_database_scores_equal_dbow2_l1_formula(dense):
     rng = np.random.default_rng(2)
     sets = _descriptor_sets(rng, n_sets=8)
     voc = BinaryVocabulary.train(sets, branching=8, depth=2, seed=0)
-    db = BowDatabase(voc.size)
+    db = BowDatabase(voc.size, dense=dense)
+    assert db.dense == dense
     dense = []
     for d in sets:
         ids, w = voc.bow(d)
@@ -142,6 +145,40 @@ def test_database_scores_equal_dbow2_l1_formula():
     np.testing.assert_allclose(db.scores(q_ids, q_w), ref, atol=1e-6)
     np.testing.assert_allclose(db.scores(q_ids, q_w, rows=5), ref[:5], atol=1e-6)
     assert abs(ref[3] - 1.0) < 1e-12 and ref.min() < 0.5
+
+
+def test_database_layouts_give_identical_scores_past_the_table_growth():
+    # The dense word-major table (small vocabularies) and the entry list (large ones) add the same terms in the
+    # same order; 150 rows grow the table's capacity (64) twice. Oracle for both: 1 - 0.5 |q - d|_1.
+    rng = np.random.default_rng(5)
+    n_words = 300
+    dense, sparse = BowDatabase(n_words), BowDatabase(n_words, dense=False)
+    assert dense.dense and not sparse.dense and BowDatabase(DENSE_MAX_WORDS + 1).dense is False
+    vectors = []
+    for _ in range(150):
+        k = int(rng.integers(1, n_words))
+        ids = np.sort(rng.choice(n_words, k, replace=False))
+        w = rng.random(k)
+        w /= w.sum()
+        dense.add(ids, w)
+        sparse.add(ids, w)
+        v = np.zeros(n_words)
+        v[ids] = np.float32(w)
+        vectors.append(v)
+    for _ in range(5):
+        k = int(rng.integers(1, n_words))
+        q_ids = np.sort(rng.choice(n_words, k, replace=False))
+        q_w = rng.random(k)
+        q_w /= q_w.sum()
+        q = np.zeros(n_words)
+        q[q_ids] = np.float32(q_w)
+        ref = np.array([np.minimum(q, v).sum() for v in vectors])
+        for rows in (None, 77, 1):
+            a, b = dense.scores(q_ids, q_w, rows=rows), sparse.scores(q_ids, q_w, rows=rows)
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_allclose(a, ref[: len(a)], atol=1e-6)
+        np.testing.assert_allclose(1.0 - 0.5 * np.abs(q / q.sum() - vectors[9] / vectors[9].sum()).sum(),
+                                   dense.scores(q_ids, q_w)[9], atol=1e-5)
 
 
 def test_grouped_matching_equals_brute_force_in_one_group_and_finds_true_pairs():
