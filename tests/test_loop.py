@@ -11,7 +11,7 @@ from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.database import DENSE_MAX_WORDS
-from vslam.loop.hamming import NO_MATCH, cluster_bit_counts, descend, group_best_two, nearest, pairwise_hamming
+from vslam.loop.hamming import NO_MATCH, FeatureGroups, cluster_bit_counts, descend, group_best_two, nearest, pairwise_hamming
 from vslam.loop.verification import (
     KeyframeFeatures, match_descriptors, pnp_ransac_iterations, two_view_problem, verify_relative_pose,
 )
@@ -51,6 +51,9 @@ def test_compiled_hamming_passes_equal_the_bit_count_definitions():
     np.testing.assert_array_equal(dist, D.min(axis=1))
     gq, gt = rng.integers(0, 4, 300), rng.integers(0, 5, 9)  # group 4 has no query, some queries may lack train
     best, d1, d2 = group_best_two(a, gq, c, gt)
+    # The per-keyframe index gives the same answers (query groups 0-3, train groups 0-4, index built for 6 labels)
+    for got, want in zip(group_best_two(a, FeatureGroups.of(gq, 6), c, FeatureGroups.of(gt, 6)), (best, d1, d2)):
+        np.testing.assert_array_equal(got, want)
     for i in range(len(a)):
         cand = np.flatnonzero(gt == gq[i])
         if len(cand) == 0:

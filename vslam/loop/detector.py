@@ -9,6 +9,7 @@ import numpy as np
 from vslam.errors import VslamError
 from vslam.geometry.camera import StereoCamera
 from vslam.loop.database import BowDatabase
+from vslam.loop.hamming import FeatureGroups
 from vslam.loop.verification import KeyframeFeatures, verify_relative_pose
 from vslam.loop.vocabulary import BinaryVocabulary
 
@@ -81,7 +82,8 @@ class LoopDetector:
         self._keyframes: list[KeyframeFeatures] = []
         self._db: BowDatabase | None = None if self.vocabulary is None else BowDatabase(self.vocabulary.size)
         self._ids: set[int] = set()
-        self._groups: list[np.ndarray] = []  # vocabulary node of each feature at match_level, per keyframe
+        self._id_of_pos = np.zeros(64, np.int64)  # keyframe id of each position (grown by doubling)
+        self._groups: list[FeatureGroups] = []  # vocabulary node of each feature at match_level, per keyframe
         # Per keyframe: ids of the keyframes it is already connected to through shared map points (sorted): a loop
         # to them (or their candidate_gap neighbours) would add nothing, so they are not candidates.
         self._connected: list[np.ndarray] = []
@@ -101,6 +103,9 @@ class LoopDetector:
         the training set returns the loops among all buffered keyframes.
         """
         kf = self._validated(kf_id, keypoints_uv, descriptors, points_c)
+        if len(self._keyframes) == len(self._id_of_pos):
+            self._id_of_pos = np.resize(self._id_of_pos, 2 * len(self._id_of_pos))
+        self._id_of_pos[len(self._keyframes)] = kf.kf_id
         self._keyframes.append(kf)
         self._ids.add(kf.kf_id)
         self._connected.append(np.sort(np.asarray(connected if connected is not None else [], np.int64)))
@@ -152,6 +157,7 @@ class LoopDetector:
         cfg = self.config
         query = self._keyframes[pos]
         word_of_feature, group = self.vocabulary.assign(query.descriptors, cfg.match_level)
+        group = FeatureGroups.of(group, len(self.vocabulary.children))
         self._groups.append(group)
         words, weights = self.vocabulary.bow_from_words(word_of_feature)
         scores = self._db.scores(words, weights, rows=pos)
@@ -164,7 +170,7 @@ class LoopDetector:
         eta = scores[:n_cand] / reference
         conn = self._connected[pos]
         if len(conn):
-            cand_ids = np.array([k.kf_id for k in self._keyframes[:n_cand]], np.int64)
+            cand_ids = self._id_of_pos[:n_cand]
             k = np.searchsorted(conn, cand_ids)
             lo = conn[np.clip(k - 1, 0, len(conn) - 1)]
             hi = conn[np.clip(k, 0, len(conn) - 1)]

@@ -5,6 +5,8 @@ four uint64 words (the 256-bit distance is the front-end's stereo_matching.hammi
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 
@@ -116,15 +118,43 @@ def _group_best_two_kernel(order_t: np.ndarray, lo: np.ndarray, cnt: np.ndarray,
     return best_t, d1, d2
 
 
-def group_best_two(desc_query: np.ndarray, groups_query: np.ndarray, desc_train: np.ndarray,
-                   groups_train: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class FeatureGroups:
+    """Group labels (N,) of one keyframe's features (vocabulary nodes, labels in [0, n_labels)) with the features
+    sorted by label (stable) and each label's first position and count in that order: built once per keyframe,
+    so that every match against it finds a query's group by two lookups."""
+
+    labels: np.ndarray
+    order: np.ndarray
+    start: np.ndarray
+    count: np.ndarray
+
+    @staticmethod
+    def of(labels: np.ndarray, n_labels: int) -> "FeatureGroups":
+        """The index of labels (N,) int in [0, n_labels)."""
+        labels = np.asarray(labels, np.int64)
+        count = np.bincount(labels, minlength=n_labels).astype(np.int64)
+        return FeatureGroups(labels, np.argsort(labels, kind="stable").astype(np.int64), np.cumsum(count) - count,
+                             count)
+
+
+def group_best_two(desc_query: np.ndarray, groups_query: np.ndarray | FeatureGroups, desc_train: np.ndarray,
+                   groups_train: np.ndarray | FeatureGroups) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each query descriptor (N, 32), among the train descriptors (M, 32) of its own group label: the nearest
     train index (-1 if the group has none; the lowest index on ties), its distance and the second smallest
-    distance (bits; NO_MATCH when missing)."""
-    order_t = np.argsort(groups_train, kind="stable")
-    g_sorted = np.asarray(groups_train)[order_t]
-    lo = np.searchsorted(g_sorted, groups_query, "left")
-    cnt = np.searchsorted(g_sorted, groups_query, "right") - lo
+    distance (bits; NO_MATCH when missing). Labels as arrays, or as FeatureGroups built once per keyframe."""
+    gq = groups_query.labels if isinstance(groups_query, FeatureGroups) else np.asarray(groups_query, np.int64)
+    if isinstance(groups_train, FeatureGroups):
+        order_t = groups_train.order
+        inside = (gq >= 0) & (gq < len(groups_train.count))
+        g = np.where(inside, gq, 0)
+        lo = np.where(inside, groups_train.start[g], 0)
+        cnt = np.where(inside, groups_train.count[g], 0)
+    else:
+        order_t = np.argsort(groups_train, kind="stable")
+        g_sorted = np.asarray(groups_train)[order_t]
+        lo = np.searchsorted(g_sorted, gq, "left")
+        cnt = np.searchsorted(g_sorted, gq, "right") - lo
     return _group_best_two_kernel(order_t.astype(np.int64), lo.astype(np.int64), cnt.astype(np.int64),
                                   descriptor_words(desc_query), descriptor_words(desc_train))
 

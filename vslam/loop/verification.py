@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from vslam.loop.hamming import NO_MATCH, group_best_two
+from vslam.loop.hamming import NO_MATCH, FeatureGroups, group_best_two
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import make_pose, se3_inverse
 from vslam.mapping.local_ba import BundleProblem, observation_chi2, pose_information, solve_bundle
@@ -65,8 +65,8 @@ def match_descriptors(
     desc_train: np.ndarray,
     ratio: float,
     max_distance: int,
-    groups_query: np.ndarray | None = None,
-    groups_train: np.ndarray | None = None,
+    groups_query: np.ndarray | FeatureGroups | None = None,
+    groups_train: np.ndarray | FeatureGroups | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (query (M,), train (M,)) of one-to-one Hamming matches passing Lowe's ratio test.
 
@@ -174,7 +174,7 @@ def verify_relative_pose(
     max_translation_std: float = 0.15,
     ransac_iterations: int = 300,
     seed: int = 0,
-    groups: tuple[np.ndarray, np.ndarray] | None = None,
+    groups: tuple[np.ndarray | FeatureGroups, np.ndarray | FeatureGroups] | None = None,
 ) -> RelativePose | None:
     """Relative pose T_ij (query j -> candidate i camera) if the candidate is geometrically consistent, else None.
 
