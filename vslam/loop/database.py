@@ -3,7 +3,7 @@
 Two layouts, by vocabulary size. A small vocabulary (at most DENSE_MAX_WORDS words, as the one learnt at the start
 of a run: 10^3 words) is hit by most of its words in every keyframe, so the rows are kept as one word-major dense
 table (n_words, keyframes) float32: a query reads only its own words' rows of it, contiguously, in one compiled
-pass (at 4500 keyframes 0.8 ms against 34 ms for the entry list; scripts/bench_loop_db.py). A large vocabulary
+pass (at 4500 keyframes 0.8 ms against 34 ms for the entry list; scripts/bench_map_growth.py). A large vocabulary
 keeps the entry list (word id, weight, row) per stored word, as a dense table would hold mostly zeros. Both give
 the same scores, bit for bit."""
 

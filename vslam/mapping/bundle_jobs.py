@@ -121,12 +121,13 @@ def fixed_observers(log: KeyframeLog, points: MapPoints, window: list[Keyframe],
 def apply_bundle(job: BundleJob, res: BundleResult, points: MapPoints) -> None:
     """Write the adjusted keyframe poses and points back and drop outlier observations."""
     pts = points
-    sl = slice(0, pts.n)
     # Points only one window keyframe has seen are not in the adjustment (they need two views): they move rigidly
-    # with it, so they stay where its new pose and its stereo measurement put them.
-    first = pts.first_kf[sl]
-    lo, hi = min(kf.id for kf in job.window), max(kf.id for kf in job.window)
-    single = np.flatnonzero(pts.alive[sl] & (first == pts.last_kf[sl]) & (first >= lo) & (first <= hi))
+    # with it, so they stay where its new pose and its stereo measurement put them. Points are appended in keyframe
+    # order (first_kf ascends with the id), so the window's own points are one id range, found without a scan of
+    # the whole map.
+    a, b = pts.id_range(min(kf.id for kf in job.window), max(kf.id for kf in job.window))
+    first = pts.first_kf[:b]
+    single = a + np.flatnonzero(pts.alive[a:b] & (first[a:b] == pts.last_kf[a:b]))
     for slot, kf in enumerate(job.window):
         C = res.poses[slot] @ se3_inverse(kf.pose)
         own = single[first[single] == kf.id]

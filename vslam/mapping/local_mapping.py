@@ -117,7 +117,7 @@ class LocalMapping:
             timer.lap("ba")
         # Map bookkeeping: found counters, keyframe decision, new points, culling.
         inl_ids, depth = t.inlier_ids, t.depth
-        self.points.n_found[inl_ids] += 1
+        self.points.count_found(inl_ids)
         self.frames_since_kf += 1
         close = depth.valid & ~depth.far
         n_close_tracked = int(close[t.inlier_feat].sum())

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from vslam.geometry.batched_3x3 import inverse_sym_3x3
+from vslam.geometry.int_sets import unique_ints
 from vslam.tracking.features import Features
 from vslam.tracking.stereo_matching import StereoDepth
 from vslam.geometry.camera import StereoCamera
@@ -117,6 +118,20 @@ class MapPoints:
         self.kf_obs = np.full((capacity, self.OBSERVERS), -1, np.int32)
         self.far = np.zeros(capacity, bool)
         self.alive = np.zeros(capacity, bool)
+        # Points whose counters changed since the last cull (count_visible, count_found, observe): with the points
+        # whose age crossed a threshold, the only ones whose cull verdict can have changed.
+        self.touched = np.zeros(capacity, bool)
+        self._culled: tuple[int, float, int] | None = None  # (newest keyframe, ratio, after) of the last cull
+        # Per keyframe id: the ids of the points whose kf_obs got that keyframe (chunks, joined and renumbered at
+        # compact): a superset of the points listing it now, so a query of a few keyframes reads their own points,
+        # not every point of the map (which grows with the distance driven).
+        self._written: list[list[np.ndarray]] = []
+
+    def _note_observers(self, ids: np.ndarray, kf_id: int) -> None:
+        """Remember that kf_obs of points `ids` got keyframe kf_id."""
+        while len(self._written) <= kf_id:
+            self._written.append([])
+        self._written[kf_id].append(np.array(ids, np.int64))
 
     def _grow(self, extra: int) -> None:
         need = self.n + extra
@@ -154,6 +169,7 @@ class MapPoints:
         self.far[ids] = far
         self.alive[ids] = True
         self.n += m
+        self._note_observers(ids, kf_id)
         return ids
 
     def fuse(self, ids: np.ndarray, pos: np.ndarray, cov: np.ndarray) -> None:
@@ -175,24 +191,51 @@ class MapPoints:
                 value[: len(kept)] = value[kept]
         self.alive[len(kept) : self.n] = False
         self.n = len(kept)
+        for chunks in self._written:
+            if chunks:
+                ids = new_id[np.concatenate(chunks)]
+                chunks[:] = [ids[ids >= 0]]
         return new_id
 
     def covariance(self, ids: np.ndarray) -> np.ndarray:
         """Position covariances (M, 3, 3) in m^2 of points `ids`."""
         return inverse_sym_3x3(self.info[ids])
 
+    def id_range(self, kf_lo: int, kf_hi: int) -> tuple[int, int]:
+        """[a, b): the ids of the points first made by keyframes kf_lo..kf_hi (points are appended in keyframe order,
+        so first_kf ascends with the id), by bisection, not a scan of the map."""
+        first = self.first_kf[: self.n]
+        key = first.dtype.type  # (a key of another dtype would make numpy convert the whole array first)
+        return int(np.searchsorted(first, key(kf_lo), "left")), int(np.searchsorted(first, key(kf_hi), "right"))
+
+    def count_visible(self, ids: np.ndarray) -> None:
+        """Count one more frame in whose view points `ids` (unique) were (the culling's denominator)."""
+        self.n_visible[ids] += 1
+        self.touched[ids] = True
+
+    def count_found(self, ids: np.ndarray) -> None:
+        """Count one more frame that matched points `ids` (unique) (the culling's numerator)."""
+        self.n_found[ids] += 1
+        self.touched[ids] = True
+
     def observe(self, ids: np.ndarray, kf_id: int) -> None:
         """Record that keyframe `kf_id` observes points `ids` (unique): observation count, last keyframe, observers."""
         self.kf_obs[ids, self.n_obs[ids] % self.OBSERVERS] = kf_id
         self.n_obs[ids] += 1
+        self.touched[ids] = True
         self.last_kf[ids] = kf_id
+        self._note_observers(ids, kf_id)
 
     def observed_by(self, kf_ids: np.ndarray, n_keyframes: int) -> np.ndarray:
         """Ids of live points that one of keyframes `kf_ids` observed (among their last OBSERVERS observers)."""
         lut = np.zeros(n_keyframes + 1, bool)  # the last slot stands for -1 (no observer)
         lut[kf_ids] = True
-        sl = slice(0, self.n)
-        return np.flatnonzero(self.alive[sl] & lut[self.kf_obs[sl]].any(axis=1))
+        chunks = [c for k in unique_ints(np.asarray(kf_ids, np.int64)) if 0 <= k < len(self._written)
+                  for c in self._written[k]]
+        if not chunks:
+            return np.zeros(0, np.int64)
+        cand = unique_ints(np.concatenate(chunks))  # ascending, as a scan of the whole map gives them
+        return cand[self.alive[cand] & lut[self.kf_obs[cand]].any(axis=1)]
 
     def observer_counts(self, ids: np.ndarray, n_keyframes: int) -> np.ndarray:
         """Per keyframe (n_keyframes,), how many of points `ids` it observed: the covisibility of a frame."""
@@ -206,12 +249,27 @@ class MapPoints:
 
     def cull(self, newest_kf: int, min_found_ratio: float, after_keyframes: int) -> int:
         """Kill points found in too few of the frames that should have seen them, or seen by a single keyframe
-        long enough ago; returns how many were culled."""
-        sl = slice(0, self.n)
-        ratio = self.n_found[sl] / np.maximum(self.n_visible[sl], 1)
-        old = newest_kf - self.first_kf[sl] >= after_keyframes
-        bad = self.alive[sl] & old & ((ratio < min_found_ratio) | (self.n_obs[sl] < 2) & (newest_kf - self.first_kf[sl] >= 2 * after_keyframes))
-        self.alive[sl] &= ~bad
+        long enough ago; returns how many were culled.
+
+        A point's verdict changes only when its counters change or its age (newest_kf - first_kf) reaches
+        after_keyframes or twice that; so after the first cull only the touched points and those whose age crossed
+        a threshold since the last cull are judged (first_kf ascends with the id: each age is one id range), with
+        the verdicts of judging every point."""
+        key = (float(min_found_ratio), int(after_keyframes))
+        if self._culled is None or self._culled[1:] != key or newest_kf <= self._culled[0]:
+            idx = np.arange(self.n)
+        else:
+            last = self._culled[0]
+            ranges = [np.arange(*self.id_range(last - a + 1, newest_kf - a))
+                      for a in (after_keyframes, 2 * after_keyframes)]
+            idx = unique_ints(np.concatenate([np.flatnonzero(self.touched[: self.n])] + ranges))
+        age = newest_kf - self.first_kf[idx]
+        ratio = self.n_found[idx] / np.maximum(self.n_visible[idx], 1)
+        bad = self.alive[idx] & (age >= after_keyframes) & (
+            (ratio < min_found_ratio) | (self.n_obs[idx] < 2) & (age >= 2 * after_keyframes))
+        self.alive[idx[bad]] = False
+        self.touched[: self.n] = False
+        self._culled = (int(newest_kf), *key)
         return int(bad.sum())
 
 

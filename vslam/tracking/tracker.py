@@ -260,7 +260,7 @@ class Tracker:
         proj = project_points(pts.pos[local], T_pred, self.camera, pts.ref_distance[local], pts.octave[local],
                               fp.scale_factor, fp.n_levels)
         vis = local[proj.in_view]
-        pts.n_visible[vis] += 1
+        pts.count_visible(vis)
         uv, octv = proj.uv[proj.in_view], proj.octave[proj.in_view]
         rows, fi = match_by_projection(uv, octv, pts.desc[vis], pts.angle[vis], feats, tp.search_radius,
                                        self.scales, tp)
