@@ -131,7 +131,7 @@ class MapPoints:
         """Remember that kf_obs of points `ids` got keyframe kf_id."""
         while len(self._written) <= kf_id:
             self._written.append([])
-        self._written[kf_id].append(np.array(ids, np.int64))
+        self._written[kf_id].append(np.array(ids, np.int32))  # (ids stay below 2^31: 16 GB of points)
 
     def _grow(self, extra: int) -> None:
         need = self.n + extra
@@ -194,7 +194,7 @@ class MapPoints:
         for chunks in self._written:
             if chunks:
                 ids = new_id[np.concatenate(chunks)]
-                chunks[:] = [ids[ids >= 0]]
+                chunks[:] = [ids[ids >= 0].astype(np.int32)]
         return new_id
 
     def covariance(self, ids: np.ndarray) -> np.ndarray:
@@ -234,7 +234,7 @@ class MapPoints:
                   for c in self._written[k]]
         if not chunks:
             return np.zeros(0, np.int64)
-        cand = unique_ints(np.concatenate(chunks))  # ascending, as a scan of the whole map gives them
+        cand = unique_ints(np.concatenate(chunks)).astype(np.int64)  # ascending, as a scan of the map gives them
         return cand[self.alive[cand] & lut[self.kf_obs[cand]].any(axis=1)]
 
     def observer_counts(self, ids: np.ndarray, n_keyframes: int) -> np.ndarray:
