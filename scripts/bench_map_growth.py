@@ -171,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=108, help="images whose BoW vectors fill the database")
     ap.add_argument("--rows", type=int, nargs="+", default=[100, 1000, 4541, 10000], help="keyframes stored")
     ap.add_argument("--queries", type=int, default=20, help="queries timed per row count")
-    ap.add_argument("--points-per-keyframe", type=int, default=220, help="new map points per keyframe (part 1)")
+    ap.add_argument("--points-per-keyframe", type=int, default=170,
+                    help="new map points per keyframe (part 1; 170 leaves ~165 alive, as on raw 0001)")
     a = ap.parse_args(argv)
     map_part(a.rows, a.points_per_keyframe)
     print()
