@@ -77,7 +77,7 @@ def compare_window(problem, camera, iterations: int, min_gain: float, repeats: i
     """Both solvers on one window from its recorded start: times (ms) and agreement."""
     from vslam.geometry.se3 import se3_inverse, se3_log
     from vslam.mapping.gtsam_bundle import solve_bundle_gtsam
-    from vslam.mapping.local_ba import _cost, observation_chi2, solve_bundle
+    from vslam.mapping.local_ba import huber_cost, observation_chi2, solve_bundle
     from vslam.tracking.motion import CHI2_MONO, CHI2_STEREO
 
     wall, cpu = [], []
@@ -95,7 +95,7 @@ def compare_window(problem, camera, iterations: int, min_gain: float, repeats: i
 
     def cost(poses, points, inliers) -> float:
         """local_ba's Huber cost of a solution over its inliers."""
-        return _cost(observation_chi2(problem, camera, poses, points)[0], delta2, inliers)
+        return huber_cost(observation_chi2(problem, camera, poses, points)[0], delta2, inliers)
 
     return {
         "observations": int(len(problem.kf)), "points": int(len(problem.points)), "free_keyframes": int(len(free)),

@@ -66,7 +66,7 @@ def _robust_weights(chi2: np.ndarray, delta: np.ndarray) -> np.ndarray:
     return np.where(e > delta, delta / np.maximum(e, 1e-12), 1.0)
 
 
-def _cost(chi2: np.ndarray, delta2: np.ndarray, inl: np.ndarray) -> float:
+def huber_cost(chi2: np.ndarray, delta2: np.ndarray, inl: np.ndarray) -> float:
     """Huber cost of the inlier observations from chi2 values (O,) and squared thresholds delta2 (O,)."""
     rho = np.where(chi2 <= delta2, chi2, 2.0 * np.sqrt(delta2 * chi2) - delta2)
     return float(np.sum(rho[inl]))
@@ -188,7 +188,7 @@ def solve_bundle(
     T_c_w = se3_inverse(poses)
     X, rw, chi2 = bundle_residuals(T_c_w, kf, points, pt, meas, W, camera, offset)
     R_c_w = T_c_w[:, :3, :3]
-    cost_before = _cost(chi2, delta2, inl) + prior_terms(offset)[2]
+    cost_before = huber_cost(chi2, delta2, inl) + prior_terms(offset)[2]
     cost = cost_before
     for _rnd in range(rounds):
         for _ in range(iterations):
@@ -221,7 +221,7 @@ def solve_bundle(
                 # Trial steps need only the residuals; Jacobians are evaluated once a step is accepted.
                 T_c_w = se3_inverse(new_poses)
                 X_new, rw_new, chi2_new = bundle_residuals(T_c_w, kf, new_points, pt, meas, W, camera, new_offset)
-                new_cost = _cost(chi2_new, delta2, inl) + prior_terms(new_offset)[2]
+                new_cost = huber_cost(chi2_new, delta2, inl) + prior_terms(new_offset)[2]
                 if new_cost < cost:
                     converged = cost - new_cost < min_gain * cost
                     poses, points, offset, chi2, cost = new_poses, new_points, new_offset, chi2_new, new_cost
@@ -235,7 +235,7 @@ def solve_bundle(
         new_inl = chi2 <= delta2
         changed = bool(np.any(new_inl != inl))
         inl = new_inl
-        cost = _cost(chi2, delta2, inl) + prior_terms(offset)[2]
+        cost = huber_cost(chi2, delta2, inl) + prior_terms(offset)[2]
         if not changed:
             break
     Hpp = bundle_normal_equations(X, rw, W, R_c_w, kf, free_slot, pt, inl, P, False, camera)[3]

@@ -144,7 +144,6 @@ class Tracker:
         self.pose = np.eye(4)  # last T_w_c
         self.velocity = np.eye(4)  # T_{k-1}^-1 T_k of the last step
         self.n_lost = 0
-        self._ransac_seed: int | tuple[int, int] = 0  # this frame's RANSAC seed (motion.ransac_order)
         self._restart_motion = False  # the last frame was found by the descriptor fallback: no velocity from it
         # Extraction workers (the right image of the frame being tracked, both images of the next pair) and one
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
@@ -200,10 +199,10 @@ class Tracker:
         T_pred = self.pose @ self.velocity
         # Seeded per frame: each frame's RANSAC is reproducible whatever ran before it in the process; seed 0 gives
         # OpenCV's own sample sequence (motion.ransac_order).
-        self._ransac_seed = 0 if self.params.seed == 0 else (int(self.params.seed), int(index))
+        seed = 0 if self.params.seed == 0 else (int(self.params.seed), int(index))
         ids, feat_idx, search, predicted = self._associate(T_pred, feats, local_map, timer)
         n_matches = len(ids)
-        est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer)
+        est, depth = self._estimate_motion(T_pred, ids, feat_idx, feats, local_map.points, fut_depth, timer, seed)
         tp = self.params.tracking
         n_inl = 0 if est is None else int(est.inliers.sum())
         if (tp.descriptor_fallback and search != "brute"
@@ -215,7 +214,7 @@ class Tracker:
             rows, fi_b = match_brute_force(local_map.points.desc[local_map.ids], feats, tp)
             timer.lap("track")
             est_b, depth = self._estimate_motion(T_pred, local_map.ids[rows], fi_b, feats, local_map.points,
-                                                 fut_depth, timer)
+                                                 fut_depth, timer, seed)
             if est_b is not None and int(est_b.inliers.sum()) > n_inl:
                 est, ids, feat_idx, search, n_matches = est_b, local_map.ids[rows], fi_b, "brute", len(rows)
                 # The step to this frame is not a velocity to extrapolate (a jump back to a mapped place, a
@@ -293,13 +292,13 @@ class Tracker:
 
     def _estimate_motion(
         self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, pts: Any, fut_depth: Future,
-        timer: StageTimer,
+        timer: StageTimer, seed: int | tuple[int, int] = 0,
     ) -> tuple[PoseEstimate | None, StereoDepth]:
-        """PnP RANSAC on the matches, then (with the stereo depths, awaited here) the robust stereo refinement;
-        the estimate is None when RANSAC fails."""
+        """PnP RANSAC on the matches (its sample order drawn from `seed`, motion.ransac_order), then (with the
+        stereo depths, awaited here) the robust stereo refinement; the estimate is None when RANSAC fails."""
         mp = self.params.motion
         pos = pts.pos[ids]
-        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp, self._ransac_seed)
+        T0, inl = pnp_ransac(pos, feats.uv[fi], self.camera, T_pred, mp, seed)
         timer.lap("ransac")
         depth = fut_depth.result()
         timer.lap("stereo")
