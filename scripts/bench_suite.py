@@ -69,6 +69,7 @@ CSV_FIELDS = [
     "libviso2_stored_ape_m", "orbslam3_stored_ape_m",
     "libviso2_ape_m", "libviso2_ms", "orbslam3_ape_m", "orbslam3_ms", "fails", "error",
 ]
+TEXT_FIELDS = {"row", "kind", "static", "fails", "error"}  # the CSV columns that are no figure to average
 
 
 @dataclass
@@ -486,15 +487,18 @@ def table_markdown(rows: list[dict], live_peers: bool) -> list[str]:
 
 
 def mean_over_seeds(per_seed: list[list[dict]]) -> list[dict]:
-    """Per row (the seeds' result lists in one row order), the mean of every numeric CSV column over the seeds
-    that gave it, the first seed's text columns, every seed's errors; the targets re-checked on the means."""
+    """Per row (the seeds' result lists in one row order: run_row's dicts, or rows read back by read_csv), the mean
+    of every numeric CSV column over the seeds that gave it, the first seed's text columns, every seed's errors;
+    the targets re-checked on the means."""
     out = []
     for versions in zip(*per_seed):
         m = dict(versions[0])
         for k in CSV_FIELDS:
+            if k in TEXT_FIELDS:
+                continue
             vals = [_num(v.get(k)) for v in versions]
             vals = [x for x in vals if x is not None]
-            if vals and not isinstance(versions[0].get(k), (bool, str)):
+            if vals:
                 m[k] = float(np.mean(vals))
         errors = [v["error"] for v in versions if v.get("error")]
         m["error"] = "; ".join(errors) if errors else None

@@ -36,3 +36,14 @@ def test_a_failed_seed_is_reported():
     (m,) = bench_suite.mean_over_seeds([[row(0.046, 0.045, 0.999, 104)], [row(None, None, None, 0, "exited 1")]])
     assert m["ape_se3_m"] == pytest.approx(0.046)  # the seeds that gave a figure
     assert m["error"] == "exited 1" and m["fails"] == "run failed"
+
+
+def test_mean_over_seeds_of_rows_read_back_from_csv(tmp_path):
+    # Per-seed tables read back with read_csv hold strings: they are averaged all the same.
+    paths = []
+    for k, (ape, ratio) in enumerate(((0.046, 0.999), (0.056, 1.001))):
+        paths.append(tmp_path / f"suite_seed{k}.csv")
+        bench_suite.write_csv(paths[-1], [row(ape, 0.045, ratio, 104 + 2 * k)])
+    (m,) = bench_suite.mean_over_seeds([bench_suite.read_csv(p) for p in paths])
+    assert m["ape_se3_m"] == pytest.approx(0.051) and m["keyframes"] == pytest.approx(105)
+    assert m["row"] == "raw0001" and m["static"] == "False" and m["fails"] == "APE>0.05m"
