@@ -100,11 +100,14 @@ def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
 DISPARITY_BANDS = (1.0, 5.0, 9.0, 13.0, 18.0, 27.0, 39.0, np.inf)  # px; 18 px ~ 40 baselines (the far flag)
 
 
-def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, align_rows: bool = False) -> dict:
+def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, align_rows: bool = False,
+                            poses: str = "gt") -> dict:
     """The front-end over `clip`, every offset window's stereo observations against the disparities its pixels and
     the ground-truth poses give (disparity_error_given_poses); per disparity band: observations, mean and median
     error (px), the depth error it makes (%), and a fit error = a + b d over all of them. `align_rows`: the right
-    images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames)."""
+    images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames). `poses`
+    "estimated": the run's own final keyframe poses instead of the ground truth (no ground truth used: a scale
+    error of the run reads as b d, which the across-the-image fit then carries as a term of its own)."""
     seq, n, G, vo = recording_front_end(clip, gt, n_frames)
     fit = None
     if align_rows:
@@ -121,7 +124,11 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
             vo.process(f.index, f.left, right)
     finally:
         vo.close()
-    parts = [disparity_error_given_poses(prob, G[frames], seq.camera) for frames, prob in vo.mapping.offset.recorded]
+    if poses == "estimated":
+        by_frame = {kf.frame_index: kf.pose for kf in vo.log.keyframes}
+        G = np.array([by_frame.get(i, np.full((4, 4), np.nan)) for i in range(n)])
+    parts = [disparity_error_given_poses(prob, G[frames], seq.camera) for frames, prob in vo.mapping.offset.recorded
+             if np.isfinite(G[frames]).all()]
     d = np.concatenate([p["d_true"] for p in parts])
     e = np.concatenate([p["error"] for p in parts])
     s = np.concatenate([p["sigma"] for p in parts])
@@ -147,6 +154,18 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     # left one, about cx; a constant offset cannot express it), and the mean error per third of the width.
     A = np.column_stack([np.ones(len(d)), uv[:, 0] - cam.cx, uv[:, 1] - cam.cy]) * np.sqrt(w)[:, None]
     across = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    # The same with a term in d (a scale error of the poses makes an error proportional to d), so that the column
+    # term is read apart from the poses' scale.
+    A = np.column_stack([np.ones(len(d)), d, uv[:, 0] - cam.cx, uv[:, 1] - cam.cy]) * np.sqrt(w)[:, None]
+    across_d = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    # Bands and columns together (one mean per disparity band + slopes across u and down v): whether the bands'
+    # shape is the column term seen through where the bands lie in the image, or a term of its own.
+    edges = np.array(DISPARITY_BANDS)
+    band = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, len(edges) - 2)
+    used = np.unique(band)
+    A = np.column_stack([(band == b).astype(float) for b in used] + [uv[:, 0] - cam.cx, uv[:, 1] - cam.cy])
+    joint = np.linalg.lstsq(A * np.sqrt(w)[:, None], e * np.sqrt(w), rcond=None)[0]
+    joint_bands = {f"{edges[b]:g}-{edges[b + 1]:g}": float(v) for b, v in zip(used, joint[:len(used)])}
     thirds = []
     for k in range(3):
         m = (uv[:, 0] >= k * cam.width / 3) & (uv[:, 0] < (k + 1) * cam.width / 3)
@@ -154,13 +173,17 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     return {"clip": str(clip), "frames": n, "windows": len(parts), "bands": bands,
             "fit_offset_px": float(coef[0]), "fit_per_px": float(coef[1]),
             "across_offset_px": float(across[0]), "across_per_u": float(across[1]), "across_per_v": float(across[2]),
+            "across_d_offset_px": float(across_d[0]), "across_d_per_d": float(across_d[1]),
+            "across_d_per_u": float(across_d[2]), "across_d_per_v": float(across_d[3]), "poses": poses,
+            "joint_bands": joint_bands, "joint_per_u": float(joint[-2]), "joint_per_v": float(joint[-1]),
             "thirds": thirds}
 
 
 def print_bands(r: dict) -> None:
     """The per-band table of disparity_error_by_band."""
+    src = "ground-truth" if r.get("poses", "gt") == "gt" else "the run's own estimated"
     print(f"\n{r['clip']} ({r['frames']} frames, {r['windows']} windows): measured - true disparity, the truth "
-          "from pixels and ground-truth poses")
+          f"from pixels and {src} poses")
     print("| true disparity (px) | observations | weighted mean ± s.e. (px) | median (px) | depth error (%) |")
     print("|---|---|---|---|---|")
     for b in r["bands"]:
@@ -170,6 +193,11 @@ def print_bands(r: dict) -> None:
     print(f"across the image: error = {r['across_offset_px']:+.4f} px + {r['across_per_u'] * 1e3:+.3f}e-3 x (u - cx) "
           f"+ {r['across_per_v'] * 1e3:+.3f}e-3 x (v - cy); per third of the width (left, middle, right): "
           + ", ".join(f"{t['mean']:+.3f} px ({t['n']})" for t in r["thirds"]))
+    print(f"with a term in d: error = {r['across_d_offset_px']:+.4f} px + {r['across_d_per_d'] * 1e3:+.2f}e-3 x d "
+          f"+ {r['across_d_per_u'] * 1e3:+.3f}e-3 x (u - cx) + {r['across_d_per_v'] * 1e3:+.3f}e-3 x (v - cy) "
+          f"(poses: {r['poses']})")
+    print("bands and columns fitted together: " + ", ".join(f"{k} px {v:+.3f}" for k, v in r["joint_bands"].items())
+          + f"; {r['joint_per_u'] * 1e3:+.3f}e-3 x (u - cx), {r['joint_per_v'] * 1e3:+.3f}e-3 x (v - cy)")
 
 
 def print_report(r: dict) -> None:
@@ -195,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--by-disparity", action="store_true",
                     help="instead: measured minus true disparity per disparity band, the truth from the points' "
                          "pixels and the ground-truth poses (no disparity)")
+    ap.add_argument("--poses", choices=("gt", "estimated"), default="gt",
+                    help="with --by-disparity: the poses the truth is triangulated at (estimated: the run's own final "
+                         "keyframe poses, no ground truth)")
     ap.add_argument("--align-rows", action="store_true",
                     help="with --by-disparity: line the right images up with the left ones first")
     args = ap.parse_args(argv)
@@ -204,7 +235,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for clip, gt in clips:
         if args.by_disparity:
-            r = disparity_error_by_band(clip, gt, args.frames, args.align_rows)
+            r = disparity_error_by_band(clip, gt, args.frames, args.align_rows, args.poses)
             print_bands(r)
             results.append(r)
             continue

@@ -229,6 +229,133 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
     return {"stages": stages, "classes": out, "per_kf": per_kf}
 
 
+def _rotation_mdeg(T: np.ndarray) -> float:
+    """Rotation angle (millidegrees) of a 4x4 pose."""
+    c = np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return float(np.degrees(np.arccos(c)) * 1e3)
+
+
+def _step_error(T_a: np.ndarray, T_b: np.ndarray, R_a: np.ndarray, R_b: np.ndarray) -> tuple[float, float, float]:
+    """Step T_a^-1 T_b against the reference step R_a^-1 R_b: length difference (mm), the translation error
+    across the reference's direction (mm) and the rotation error (mdeg)."""
+    s, r = se3_inverse(T_a) @ T_b, se3_inverse(R_a) @ R_b
+    ts, tr = s[:3, 3], r[:3, 3]
+    n = np.linalg.norm(tr)
+    along = float((np.linalg.norm(ts) - n) * 1e3)
+    across = float(np.linalg.norm(ts - tr * (ts @ tr) / max(n * n, 1e-12)) * 1e3)
+    return along, across, _rotation_mdeg(se3_inverse(r) @ s)
+
+
+def reference_poses(view: Path, ref_file: Path, n: int) -> np.ndarray:
+    """Poses T_w_c (n, 4, 4) of a reference trajectory (KITTI file of a run on the view's source clip, e.g. the
+    every-frame run) at the view's frames (view.json's "frames"; the file's first n rows when there is none),
+    re-based on the view's first frame: a ground-truth-free yardstick for a sub-sampled view."""
+    a = np.loadtxt(ref_file).reshape(-1, 3, 4)
+    T = np.tile(np.eye(4), (len(a), 1, 1))
+    T[:, :3] = a
+    meta = view / "view.json"
+    frames = np.arange(n)
+    if meta.is_file():
+        import json
+        frames = np.asarray(json.loads(meta.read_text())["frames"])
+    if len(frames) != n or frames.max() >= len(T):
+        raise SystemExit(f"{ref_file}: {len(T)} poses do not cover the view's {n} frames")
+    T = T[frames]
+    return np.linalg.inv(T[0]) @ T
+
+
+def per_frame(view: Path, params: FrontendParams, gt_file: Path | None = None, ref_file: Path | None = None,
+              min_points: int = 15) -> dict:
+    """Frame by frame on `view`: the motion model's prediction, the tracked step and the final step (after every
+    BA; keyframes only), each from the previous frame against the ground truth's step (and a reference trajectory's,
+    `ref_file`): length error and across-track error (mm), rotation error (mdeg); the matches, inliers by depth band
+    (z < 10 m, 10 m - far, far - 2 far, >= 2 far), the search that found them, the local map's size, the keyframe
+    decision and the step re-solved on near (z < far) and on far inliers alone. Returns {"rows": [...],
+    "summary": {...}}."""
+    seq = clip_views.open_clip(view, gt_file)
+    if seq.ground_truth is None or len(seq.ground_truth.poses) != len(seq):
+        raise SystemExit(f"{view}: needs ground truth for every frame")
+    gt, cam = seq.ground_truth.poses, seq.camera
+    gt = np.linalg.inv(gt[0]) @ gt
+    ref = None if ref_file is None else reference_poses(view, ref_file, len(seq))
+    vo = StereoOdometry(cam, params)
+    far_z = params.stereo.far_baselines * cam.baseline
+    rows: list[dict] = []
+    prev_pose = None
+    try:
+        for i in tqdm(range(len(seq)), desc=view.name, unit="frame", file=sys.stderr, leave=False):
+            fr = seq[i]
+            lm = vo.mapping.local_map()
+            T_pred = vo.tracker.pose @ vo.tracker.velocity
+            t = vo.tracker.track(i, fr.left, fr.right, lm, None)
+            row: dict = {"frame": i, "status": t.status, "search": t.search, "matches": int(t.n_matches),
+                         "inliers": int(t.n_inliers), "local_map": int(len(lm.ids))}
+            if t.status == "ok" and prev_pose is not None:
+                meas, stereo, sigma, cov, pc, octave = inlier_measurements(t, vo, params)
+                z = pc[:, 2]
+                bands = {"z<10": z < 10, "10-far": (z >= 10) & (z < far_z), "far-2far": (z >= far_z) & (z < 2 * far_z),
+                         ">=2far": z >= 2 * far_z}
+                row.update({k: int(m.sum()) for k, m in bands.items()})
+                for key, T in (("pred", T_pred), ("tracked", t.pose)):
+                    row[key + "_gt"] = _step_error(prev_pose, T, gt[i - 1], gt[i])
+                    if ref is not None:
+                        row[key + "_ref"] = _step_error(prev_pose, T, ref[i - 1], ref[i])
+                pts, ids = vo.points, t.inlier_ids
+                for name, m in (("near", z < far_z), ("far", z >= far_z)):
+                    if m.sum() < min_points:
+                        continue
+                    est = refine_pose(t.pose, pts.pos[ids][m], meas[m], stereo[m], sigma[m],
+                                      params.stereo.disparity_sigma_px, cam, params.motion, cov[m])
+                    row[name + "_only_gt"] = _step_error(prev_pose, est.pose, gt[i - 1], gt[i])
+                    if ref is not None:
+                        row[name + "_only_ref"] = _step_error(prev_pose, est.pose, ref[i - 1], ref[i])
+            res = vo.mapping.process(t)
+            vo.tracker.follow(res.motion)
+            row["keyframe"] = bool(res.is_keyframe)
+            prev_pose = res.pose.copy()
+            rows.append(row)
+    finally:
+        vo.close()
+    kf_pose = {kf.frame_index: kf.pose for kf in vo.log.keyframes}
+    for r in rows[1:]:
+        i = r["frame"]
+        if i in kf_pose and i - 1 in kf_pose:
+            r["final_gt"] = _step_error(kf_pose[i - 1], kf_pose[i], gt[i - 1], gt[i])
+            if ref is not None:
+                r["final_ref"] = _step_error(kf_pose[i - 1], kf_pose[i], ref[i - 1], ref[i])
+    summary: dict = {"frames": len(rows), "keyframes": len(kf_pose)}
+    for key in ("pred", "tracked", "final", "near_only", "far_only"):
+        for against in ("gt", "ref"):
+            vals = np.array([r[f"{key}_{against}"] for r in rows if f"{key}_{against}" in r])
+            if len(vals):
+                summary[f"{key}_{against}"] = {"frames": len(vals), "along_mean_mm": float(vals[:, 0].mean()),
+                                               "along_rms_mm": float(np.sqrt((vals[:, 0] ** 2).mean())),
+                                               "across_rms_mm": float(np.sqrt((vals[:, 1] ** 2).mean())),
+                                               "rot_rms_mdeg": float(np.sqrt((vals[:, 2] ** 2).mean()))}
+    return {"rows": rows, "summary": summary}
+
+
+def print_per_frame(view: Path, res: dict) -> None:
+    """The per-frame table of per_frame and its summary."""
+    against = "ref" if any("tracked_ref" in r for r in res["rows"]) else "gt"
+    print(f"\n{view}: per frame, steps from the previous frame against the {'reference' if against == 'ref' else 'ground truth'}"
+          " (length error mm / across mm / rotation mdeg)")
+    print("| frame | search | matches | inliers | z<10 / 10-far / far-2far / >=2far | kf | predicted | tracked | "
+          "final | near only | far only | tracked vs GT |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    f = lambda e: "–" if e is None else f"{e[0]:+.0f} / {e[1]:.0f} / {e[2]:.0f}"  # noqa: E731
+    for r in res["rows"][1:]:
+        b = " / ".join(str(r.get(k, "–")) for k in ("z<10", "10-far", "far-2far", ">=2far"))
+        print(f"| {r['frame']} | {r['search']} | {r['matches']} | {r['inliers']} | {b} | {'y' if r['keyframe'] else ''} | "
+              + " | ".join(f(r.get(f"{k}_{against}")) for k in ("pred", "tracked", "final", "near_only", "far_only"))
+              + f" | {f(r.get('tracked_gt'))} |")
+    print("summary (mean / RMS length error mm, RMS across mm, RMS rotation mdeg):")
+    for k, v in res["summary"].items():
+        if isinstance(v, dict):
+            print(f"  {k}: {v['frames']} frames, {v['along_mean_mm']:+.1f} / {v['along_rms_mm']:.1f}, "
+                  f"{v['across_rms_mm']:.1f}, {v['rot_rms_mdeg']:.1f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Print the per-class step table of each view; returns the exit status."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -241,8 +368,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gt", type=Path, help="with --stages: ground-truth file for views that carry none")
     ap.add_argument("--right-scale", type=float, default=0.0, metavar="C",
                     help="with --stages: rescale the right images so that column u moves by C (u - cx) px first")
-    ap.add_argument("--json", type=Path, help="with --stages: also write the results (per keyframe too) here")
+    ap.add_argument("--json", type=Path, help="with --stages / --per-frame: also write the results here")
+    ap.add_argument("--per-frame", action="store_true",
+                    help="frame by frame: predicted, tracked and final steps against the ground truth (and --ref), "
+                         "inliers by depth band, the search, keyframes, the step from near / far inliers alone")
+    ap.add_argument("--ref", type=Path, help="with --per-frame: KITTI poses of a run on the view's source clip "
+                                             "(e.g. every frame), compared at the view's frames")
     args = ap.parse_args(argv)
+    if args.per_frame:
+        results = {}
+        for view in args.views:
+            res = per_frame(view, apply_overrides(FrontendParams(), args.set), args.gt, args.ref)
+            results[str(view)] = res
+            print_per_frame(view, res)
+        if args.json:
+            import json
+            args.json.write_text(json.dumps(results, indent=1))
+        return 0
     if args.stages:
         results = {}
         for view in args.views:

@@ -196,7 +196,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "filter.batch_landmarks": _AT_LEAST_ONE,
     "filter.forget_after_frames": _AT_LEAST_ONE,
 }
-_SIGNED = ("frontend.disparity_offset.initial_px",)
+_SIGNED = ("frontend.disparity_offset.initial_px", "frontend.disparity_offset.initial_per_u")
 
 
 def _numbers(obj: Any, where: str = "") -> typing.Iterator[tuple[str, float]]:

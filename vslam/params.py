@@ -204,6 +204,12 @@ class DisparityOffsetParams:
     max_windows: int = 4  # most windows solved (the first adoption and its refinements)
     iterations: int = 8  # Levenberg-Marquardt iterations per outlier round (S2: 8x2 = 15x3 to 3e-4 px, 100 ms)
     rounds: int = 2  # outlier re-classification rounds
+    # The offset's term across the image, d' = d + delta + per_u (u - cx) (issue 11, session 11: raw 0001 reads
+    # -0.57e-3 px per px from its own poses, -0.62e-3 from the ground truth's; S2 and the sample see README).
+    initial_per_u: float = 0.0  # known column term (px per px of u - cx), applied from the first frame
+    estimate_per_u: bool = False  # measure it in every window (pixels triangulated at the window's solved poses,
+    # disparity error fitted as a + b d + per_u (u - cx) + g (v - cy)); adopted under the offset's gates, its
+    # largest correction across the image (|per_u| width / 2) against min_offset_px
 
 
 @dataclass

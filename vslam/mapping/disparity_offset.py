@@ -52,6 +52,9 @@ class OffsetEstimate:
     reduced_chi2: float
     adopted: bool = False
     reason: str = ""
+    per_u: float = 0.0  # the column correction the window measured on top of the applied one (px per px), 0: none
+    per_u_sigma: float = float("inf")
+    per_u_adopted: bool = False
 
 
 @dataclass
@@ -153,6 +156,27 @@ def disparity_error_given_poses(
             "uv": prob.uv[st][keep], "views": views[prob.pt[st]][keep]}
 
 
+def column_term(prob: OffsetProblem, poses: np.ndarray, camera: StereoCamera, sigma_d: float,
+                min_observations: int = 200) -> tuple[float, float]:
+    """The disparity error's term across the image (px per px of u - cx) and its 1-sigma in a window whose keyframe
+    T_w_c are `poses` (its own solved ones: no ground truth): measured minus predicted disparity of its stereo
+    observations (disparity_error_given_poses) fitted as a + b d + per_u (u - cx) + g (v - cy), weights 1 / (the
+    prediction's variance + sigma_d^2), |error| < 2 px; the b d term takes a scale error of the poses, a the
+    constant offset. (nan, inf) with fewer than min_observations."""
+    r = disparity_error_given_poses(prob, poses, camera)
+    e, d, s, uv = r["error"], r["d_true"], r["sigma"], r["uv"]
+    ok = np.abs(e) < 2.0
+    if ok.sum() < min_observations:
+        return float("nan"), float("inf")
+    e, d, uv = e[ok], d[ok], uv[ok]
+    sw = 1.0 / np.sqrt(s[ok] ** 2 + sigma_d**2)
+    A = np.column_stack([np.ones(len(e)), d, uv[:, 0] - camera.cx, uv[:, 1] - camera.cy]) * sw[:, None]
+    coef, *_ = np.linalg.lstsq(A, e * sw, rcond=None)
+    chi2 = float(np.sum((A @ coef - e * sw) ** 2) / max(len(e) - 4, 1))
+    cov = np.linalg.pinv(A.T @ A) * max(chi2, 1.0)
+    return float(coef[2]), float(np.sqrt(max(cov[2, 2], 0.0)))
+
+
 def solve_offset_problem(
     prob: OffsetProblem, camera: StereoCamera, iterations: int = 8, rounds: int = 2
 ) -> OffsetSolution:
@@ -189,6 +213,8 @@ class DisparityOffset:
         self.pixel_sigma = float(pixel_sigma)
         p = self.params
         self.delta = float(p.initial_px) if p.enabled else 0.0  # applied to every disparity now (px)
+        self.per_u = float(p.initial_per_u) if p.enabled else 0.0  # and per_u (u - cx) px on top (px per px)
+        self._per_u_step = 0.0  # column term adopted at the last window, not yet rebased
         self.sigma = np.inf  # 1-sigma of the adopted estimate (inf: none yet)
         self.history: list[OffsetEstimate] = []  # every window solved, adopted or not
         self._window: list[_KeyframeCopy] = []
@@ -210,7 +236,7 @@ class DisparityOffset:
 
     def correct(self, depth: StereoDepth) -> StereoDepth:
         """Stereo depths of a new frame with the current delta applied."""
-        return correct_depth(depth, self.delta, self.camera, self.stereo)
+        return correct_depth(depth, self.delta, self.camera, self.stereo, self.per_u)
 
     def observe(self, kf: Keyframe, tracked: bool = True) -> bool:
         """Add a new keyframe (its stereo corrected by the current delta); solve the window once it is long enough.
@@ -243,10 +269,14 @@ class DisparityOffset:
         self.history.append(est)
         # Every solved window feeds the next one's prior (its posterior is the fused estimate), adopted or not.
         self._fused = (est.delta, est.sigma) if np.isfinite(est.sigma) else self._fused
-        if est.adopted:
+        if est.adopted or est.per_u_adopted:
             self._pending = est
             self._rebase_delta = self.delta
-            self.delta, self.sigma = est.delta, est.sigma
+            if est.adopted:
+                self.delta, self.sigma = est.delta, est.sigma
+            if est.per_u_adopted:
+                self._per_u_step = est.per_u
+                self.per_u += est.per_u
             return True
         return False
 
@@ -320,6 +350,17 @@ class DisparityOffset:
             est.reason = f"|delta| {abs(sol.delta):.3f} px below the dead band"
         else:
             est.adopted = True
+        if p.estimate_per_u and sol.ok:
+            # The column term from the window's own solution (poses as solved, delta as adopted or not: its
+            # constant part goes to the fit's a), inflated as delta's sigma is; the dead band on its largest
+            # correction, at the image's edges.
+            c, c_sigma = column_term(prob, sol.poses, self.camera, self.stereo.disparity_sigma_px)
+            # The correction is minus the error's slope (measured d = true d - correction, as for delta).
+            est.per_u, est.per_u_sigma = (-c, c_sigma * p.sigma_inflation) if np.isfinite(c) else (0.0, np.inf)
+            edge = 0.5 * self.camera.width
+            est.per_u_adopted = bool(np.isfinite(est.per_u_sigma) and est.per_u_sigma * edge <= p.max_sigma_px
+                                     and abs(est.per_u) * edge >= p.min_offset_px
+                                     and abs(est.per_u) >= p.min_significance * est.per_u_sigma)
         return est
 
     def rebase(self, log: KeyframeLog, points: MapPoints) -> None:
@@ -331,26 +372,29 @@ class DisparityOffset:
         if est is None:
             return
         self._pending = None
-        step = self.delta - self._rebase_delta
-        by_id = {kf.id: kf for kf in log.keyframes}
-        last_win = by_id[est.keyframe_ids[-1]]
-        old_last = last_win.pose.copy()
-        for kid, T in zip(est.keyframe_ids, est.poses):
-            by_id[kid].pose = T.copy()
-        # Keyframes after the window (none when rebase follows observe directly) move with its newest one.
-        corr = last_win.pose @ se3_inverse(old_last)
-        for kf in log.keyframes:
-            if kf.id > est.keyframe_ids[-1]:
-                kf.pose = corr @ kf.pose
+        step, step_u = self.delta - self._rebase_delta, self._per_u_step
+        self._per_u_step = 0.0
+        if est.adopted:  # a column term alone keeps the poses (the window was solved without it)
+            by_id = {kf.id: kf for kf in log.keyframes}
+            last_win = by_id[est.keyframe_ids[-1]]
+            old_last = last_win.pose.copy()
+            for kid, T in zip(est.keyframe_ids, est.poses):
+                by_id[kid].pose = T.copy()
+            # Keyframes after the window (none when rebase follows observe directly) move with its newest one.
+            corr = last_win.pose @ se3_inverse(old_last)
+            for kf in log.keyframes:
+                if kf.id > est.keyframe_ids[-1]:
+                    kf.pose = corr @ kf.pose
         far_depth = self.stereo.far_baselines * self.camera.baseline
         for kf in log.keyframes:
             if len(kf.point_ids):
-                kf.stereo = correct_depth(kf.stereo, step, self.camera, self.stereo)
+                kf.stereo = correct_depth(kf.stereo, step, self.camera, self.stereo, step_u)
             elif kf.kept is not None:
-                kf.kept.add_disparity(step, self.camera.bf, far_depth, self.stereo.min_disparity_px)
+                kf.kept.add_disparity(step, self.camera.bf, far_depth, self.stereo.min_disparity_px, step_u,
+                                      self.camera.cx)
         st, sig_d = self.stereo, self.stereo.disparity_sigma_px
         for c in self._solved_window:  # oldest first: newer observations overwrite older ones
-            d = c.disparity + self.delta
+            d = c.disparity + self.delta + step_u * (c.uv[:, 0] - self.camera.cx)
             f = np.flatnonzero((c.point_ids >= 0) & (d >= st.min_disparity_px))
             ids = c.point_ids[f]
             live = (ids < points.n) & points.alive[np.minimum(ids, max(points.n - 1, 0))]
@@ -362,11 +406,12 @@ class DisparityOffset:
             points.pos[ids] = Xc @ R.T + t
             points.info[ids] = inverse_sym_3x3(R @ Cc @ R.T)
             points.far[ids] = Xc[:, 2] > st.far_baselines * self.camera.baseline
-        ids = est.point_ids
-        ok = ids < points.n
-        ids, X = ids[ok], est.points[ok]
-        live = points.alive[ids]
-        points.pos[ids[live]] = X[live]
+        if est.adopted:
+            ids = est.point_ids
+            ok = ids < points.n
+            ids, X = ids[ok], est.points[ok]
+            live = points.alive[ids]
+            points.pos[ids[live]] = X[live]
         self._solved_window = []
 
     def summary(self) -> dict:
@@ -374,12 +419,14 @@ class DisparityOffset:
         return {
             "delta_px": self.delta,
             "sigma_px": None if not np.isfinite(self.sigma) else self.sigma,
+            "per_u": self.per_u,
             "windows": [
                 {"keyframes": [e.keyframe_ids[0], e.keyframe_ids[-1]], "delta_px": e.delta,
                  "sigma_px": e.sigma if np.isfinite(e.sigma) else None, "points": e.n_points,
                  "observations": e.n_observations, "translation_m": e.translation,
                  "disparity_ratio": e.disparity_ratio, "reduced_chi2": e.reduced_chi2, "adopted": e.adopted,
-                 "reason": e.reason}
+                 "reason": e.reason, "per_u": e.per_u, "per_u_sigma": e.per_u_sigma if np.isfinite(e.per_u_sigma)
+                 else None, "per_u_adopted": e.per_u_adopted}
                 for e in self.history
             ],
         }

@@ -80,9 +80,11 @@ class LocalMapping:
     def local_map(self) -> LocalMap:
         """The map-point ids the next frame searches, the point arrays and the disparity offset to apply."""
         if not self.log.keyframes:
-            return LocalMap(self.points, np.zeros(0, np.int64), self.offset.delta, empty=True)
+            return LocalMap(self.points, np.zeros(0, np.int64), self.offset.delta, empty=True,
+                            disparity_per_u=self.offset.per_u)
         W, self._world_correction = self._world_correction, None
-        return LocalMap(self.points, self.covisibility.local_map_ids(), self.offset.delta, world_correction=W)
+        return LocalMap(self.points, self.covisibility.local_map_ids(), self.offset.delta, world_correction=W,
+                        disparity_per_u=self.offset.per_u)
 
     @property
     def reference_keyframe(self) -> Keyframe:

@@ -25,12 +25,13 @@ class KeyframeObservations:
     far: np.ndarray
     octave: np.ndarray
 
-    def add_disparity(self, step: float, bf: float, far_depth: float, min_disparity: float) -> None:
-        """Follow a change of the disparity offset by `step` px as correct_depth does to a keyframe's stereo: right
-        columns move by -step; stereo only where the new disparity >= min_disparity px; far flags from the new
-        depth bf / d against far_depth (m)."""
+    def add_disparity(self, step: float, bf: float, far_depth: float, min_disparity: float, per_u: float = 0.0,
+                      cx: float = 0.0) -> None:
+        """Follow a change of the disparity offset by step + per_u (u - cx) px (u the left column, cx the principal
+        point, px) as correct_depth does to a keyframe's stereo: right columns move by minus that; stereo only where
+        the new disparity >= min_disparity px; far flags from the new depth bf / d against far_depth (m)."""
         s = np.flatnonzero(self.stereo)
-        self.u_right[s] -= step
+        self.u_right[s] -= step + per_u * (self.uv[s, 0] - cx)
         d = self.uv[s, 0] - self.u_right[s]
         self.stereo[s] = d >= min_disparity
         self.far[s] = bf / np.maximum(d, 1e-9) > far_depth

@@ -336,12 +336,16 @@ def depth_from_disparity(
     return StereoDepth(u_right, disparity, depth, sigma, valid, far)
 
 
-def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams) -> StereoDepth:
-    """Stereo depths with `delta` px added to every disparity: u_right' = u_right - delta, z = fx b / d', its sigma,
-    validity (d' >= params.min_disparity_px) and far flag (beyond params.far_baselines) recomputed."""
-    if delta == 0.0 or len(depth.disparity) == 0:
+def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams,
+                  per_u: float = 0.0) -> StereoDepth:
+    """Stereo depths with delta + per_u (u - cx) px added to every disparity (u the left column px, per_u px per px):
+    u_right' = u_right - that, z = fx b / d', its sigma, validity (d' >= params.min_disparity_px) and far flag
+    (beyond params.far_baselines) recomputed."""
+    if (delta == 0.0 and per_u == 0.0) or len(depth.disparity) == 0:
         return depth
-    d = depth.disparity + delta
+    # The left column is u_right + disparity (nan where there is no match: masked below).
+    step = delta if per_u == 0.0 else delta + per_u * (depth.u_right + depth.disparity - camera.cx)
+    d = depth.disparity + step
     valid = depth.valid & (d >= params.min_disparity_px)
-    return depth_from_disparity(np.where(valid, depth.u_right - delta, np.nan), np.where(valid, d, np.nan), camera,
+    return depth_from_disparity(np.where(valid, depth.u_right - step, np.nan), np.where(valid, d, np.nan), camera,
                                 params)

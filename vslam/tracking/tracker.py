@@ -45,13 +45,14 @@ class LocalMap:
     """What tracking reads of the map, handed over by local mapping each frame: the map-point arrays (MapPoints:
     pos, desc, angle, octave, ref_distance, covariance(ids); tracking counts n_visible), the ids to search, and the
     disparity offset (px) the stereo depths are corrected by. `empty`: no keyframe yet, the frame starts the map.
-    `world_correction`: local mapping moved its keyframes and points into the loop-corrected world since the last
+    `disparity_per_u`: the offset's column term (px per px of u - cx). `world_correction`: local mapping moved its keyframes and points into the loop-corrected world since the last
     frame; the last pose follows (T <- W T)."""
 
     points: Any
     ids: np.ndarray
     disparity_offset: float = 0.0
     empty: bool = False
+    disparity_per_u: float = 0.0  # px per px: the offset's term across the image, + per_u (u - cx)
     world_correction: np.ndarray | None = None  # 4x4 W: the map moved by W since the last frame (a loop closed)
 
 
@@ -188,7 +189,7 @@ class Tracker:
             feats = pending.left()
         timer.lap("orb")
         fut_depth = self._submit(self._stereo_pool, self._match_stereo, feats, fut_r, left, right,
-                                 local_map.disparity_offset)
+                                 local_map.disparity_offset, local_map.disparity_per_u)
         none = np.zeros(0, np.int64)
         if local_map.empty:
             depth = fut_depth.result()
@@ -286,10 +287,10 @@ class Tracker:
         return meas, stereo, sigma
 
     def _match_stereo(self, feats: Features, fut_right: Future, left: np.ndarray, right: np.ndarray,
-                      disparity_offset: float) -> StereoDepth:
+                      disparity_offset: float, per_u: float = 0.0) -> StereoDepth:
         """Stereo depths of the left features once the right image's features are ready (worker thread)."""
         depth = match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
-        return correct_depth(depth, disparity_offset, self.camera, self.params.stereo)
+        return correct_depth(depth, disparity_offset, self.camera, self.params.stereo, per_u)
 
     def _estimate_motion(
         self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, pts: Any, fut_depth: Future,
