@@ -133,8 +133,9 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     e = np.concatenate([p["error"] for p in parts])
     s = np.concatenate([p["sigma"] for p in parts])
     uv = np.concatenate([p["uv"] for p in parts])
+    ps = np.concatenate([p["pixel_sigma"] for p in parts])
     ok = np.abs(e) < 2.0  # stereo mismatches
-    d, e, s, uv = d[ok], e[ok], s[ok], uv[ok]
+    d, e, s, uv, ps = d[ok], e[ok], s[ok], uv[ok], ps[ok]
     # Each error weighs by its whole variance: the prediction's plus the model's disparity noise.
     w = 1.0 / (s**2 + vo.params.stereo.disparity_sigma_px**2)
     bands = []
@@ -170,7 +171,23 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     for k in range(3):
         m = (uv[:, 0] >= k * cam.width / 3) & (uv[:, 0] < (k + 1) * cam.width / 3)
         thirds.append({"n": int(m.sum()), "mean": float(np.sum(w[m] * e[m]) / max(w[m].sum(), 1e-12))})
+    # By ORB level (from the observation's pixel sigma) and by the fractional part of the measured disparity
+    # (a sub-pixel step that locks to whole pixels reads + on one side of .5 and - on the other), the error's
+    # weighted mean minus the column fit's prediction (so the column term does not read as either).
+    resid = e - (across[0] + across[1] * (uv[:, 0] - cam.cx) + across[2] * (uv[:, 1] - cam.cy))
+    level = np.rint(np.log(ps / ps.min()) / np.log(vo.params.features.scale_factor)).astype(int)
+    by_level = [{"level": int(k), "n": int((level == k).sum()),
+                 "mean": float(np.sum(w[level == k] * e[level == k]) / w[level == k].sum()),
+                 "resid": float(np.sum(w[level == k] * resid[level == k]) / w[level == k].sum())}
+                for k in np.unique(level) if (level == k).sum() >= 50]
+    frac = np.mod(e + d, 1.0)  # the measured disparity's fractional part
+    by_frac = []
+    for lo in (0.0, 0.25, 0.5, 0.75):
+        m = (frac >= lo) & (frac < lo + 0.25)
+        by_frac.append({"frac": [lo, lo + 0.25], "n": int(m.sum()),
+                        "resid": float(np.sum(w[m] * resid[m]) / max(w[m].sum(), 1e-12))})
     return {"clip": str(clip), "frames": n, "windows": len(parts), "bands": bands,
+            "by_level": by_level, "by_fraction": by_frac,
             "fit_offset_px": float(coef[0]), "fit_per_px": float(coef[1]),
             "across_offset_px": float(across[0]), "across_per_u": float(across[1]), "across_per_v": float(across[2]),
             "across_d_offset_px": float(across_d[0]), "across_d_per_d": float(across_d[1]),
@@ -196,6 +213,10 @@ def print_bands(r: dict) -> None:
     print(f"with a term in d: error = {r['across_d_offset_px']:+.4f} px + {r['across_d_per_d'] * 1e3:+.2f}e-3 x d "
           f"+ {r['across_d_per_u'] * 1e3:+.3f}e-3 x (u - cx) + {r['across_d_per_v'] * 1e3:+.3f}e-3 x (v - cy) "
           f"(poses: {r['poses']})")
+    print("by ORB level (mean / minus the column fit, px): " + ", ".join(
+        f"L{b['level']} {b['mean']:+.3f} / {b['resid']:+.3f} ({b['n']})" for b in r["by_level"]))
+    print("by the measured disparity's fractional part (minus the column fit, px): " + ", ".join(
+        f"{b['frac'][0]:.2f}-{b['frac'][1]:.2f} {b['resid']:+.3f} ({b['n']})" for b in r["by_fraction"]))
     print("bands and columns fitted together: " + ", ".join(f"{k} px {v:+.3f}" for k, v in r["joint_bands"].items())
           + f"; {r['joint_per_u'] * 1e3:+.3f}e-3 x (u - cx), {r['joint_per_v'] * 1e3:+.3f}e-3 x (v - cy)")
 

@@ -32,6 +32,7 @@ import clip_views  # noqa: E402
 from vslam.geometry.se3 import se3_inverse  # noqa: E402
 from vslam.odometry import StereoOdometry  # noqa: E402
 from vslam.params import FrontendParams  # noqa: E402
+from vslam.tracking.association import project_points  # noqa: E402
 from vslam.tracking.motion import refine_pose  # noqa: E402
 
 
@@ -291,11 +292,21 @@ def per_frame(view: Path, params: FrontendParams, gt_file: Path | None = None, r
             row: dict = {"frame": i, "status": t.status, "search": t.search, "matches": int(t.n_matches),
                          "inliers": int(t.n_inliers), "local_map": int(len(lm.ids))}
             if t.status == "ok" and prev_pose is not None:
+                pts_all = vo.points
                 meas, stereo, sigma, cov, pc, octave = inlier_measurements(t, vo, params)
                 z = pc[:, 2]
                 bands = {"z<10": z < 10, "10-far": (z >= 10) & (z < far_z), "far-2far": (z >= far_z) & (z < 2 * far_z),
                          ">=2far": z >= 2 * far_z}
                 row.update({k: int(m.sum()) for k, m in bands.items()})
+                # The local map at the tracked pose: points in view by depth band (how many of them tracking found).
+                fp = params.features
+                proj = project_points(pts_all.pos[lm.ids], t.pose, cam, pts_all.ref_distance[lm.ids],
+                                      pts_all.octave[lm.ids], fp.scale_factor, fp.n_levels)
+                Tc = se3_inverse(t.pose)
+                zv = (pts_all.pos[lm.ids] @ Tc[:3, :3].T + Tc[:3, 3])[proj.in_view, 2]
+                row.update({"in_view_" + k: int(m.sum()) for k, m in (
+                    ("z<10", zv < 10), ("10-far", (zv >= 10) & (zv < far_z)),
+                    ("far-2far", (zv >= far_z) & (zv < 2 * far_z)), (">=2far", zv >= 2 * far_z))})
                 for key, T in (("pred", T_pred), ("tracked", t.pose)):
                     row[key + "_gt"] = _step_error(prev_pose, T, gt[i - 1], gt[i])
                     if ref is not None:
@@ -324,6 +335,11 @@ def per_frame(view: Path, params: FrontendParams, gt_file: Path | None = None, r
             if ref is not None:
                 r["final_ref"] = _step_error(kf_pose[i - 1], kf_pose[i], ref[i - 1], ref[i])
     summary: dict = {"frames": len(rows), "keyframes": len(kf_pose)}
+    for k in ("z<10", "10-far", "far-2far", ">=2far"):
+        have = [r for r in rows if k in r]
+        if have:
+            summary["band " + k] = {"inliers": float(np.mean([r[k] for r in have])),
+                                    "in_view": float(np.mean([r["in_view_" + k] for r in have]))}
     for key in ("pred", "tracked", "final", "near_only", "far_only"):
         for against in ("gt", "ref"):
             vals = np.array([r[f"{key}_{against}"] for r in rows if f"{key}_{against}" in r])
@@ -351,7 +367,9 @@ def print_per_frame(view: Path, res: dict) -> None:
               + f" | {f(r.get('tracked_gt'))} |")
     print("summary (mean / RMS length error mm, RMS across mm, RMS rotation mdeg):")
     for k, v in res["summary"].items():
-        if isinstance(v, dict):
+        if k.startswith("band "):
+            print(f"  {k}: {v['inliers']:.0f} inliers of {v['in_view']:.0f} local-map points in view a frame")
+        elif isinstance(v, dict):
             print(f"  {k}: {v['frames']} frames, {v['along_mean_mm']:+.1f} / {v['along_rms_mm']:.1f}, "
                   f"{v['across_rms_mm']:.1f}, {v['rot_rms_mdeg']:.1f}")
 

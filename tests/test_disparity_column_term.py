@@ -59,3 +59,18 @@ def test_correct_depth_with_a_column_term_and_kept_observations_agree():
     kept.add_disparity(delta, cam.bf, p.far_baselines * cam.baseline, p.min_disparity_px, per_u, cam.cx)
     np.testing.assert_allclose(kept.u_right[:3], out.u_right[:3])
     assert list(kept.far[:3]) == list(out.far[:3])
+
+
+def test_correct_depth_takes_one_delta_per_feature():
+    """A per-feature delta (stereo.disparity_per_level_px times each feature's ORB level) adds to each disparity
+    alone: d' = d + delta_i, u_right' = u_right - delta_i, z = fx b / d'."""
+    cam = KITTI_CAM
+    p = StereoParams(min_disparity_px=0.25, far_baselines=40.0)
+    d = np.array([20.0, 9.0, 12.0])
+    ur = np.array([100.0, 200.0, 300.0])
+    depth = StereoDepth(ur, d, cam.bf / d, np.zeros(3), np.ones(3, bool), np.zeros(3, bool))
+    delta = 0.05 * np.array([0, 2, 6])
+    out = correct_depth(depth, delta, cam, p)
+    np.testing.assert_allclose(out.disparity, d + delta)
+    np.testing.assert_allclose(out.u_right, ur - delta)
+    np.testing.assert_allclose(out.depth, cam.bf / (d + delta))

@@ -196,7 +196,8 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "filter.batch_landmarks": _AT_LEAST_ONE,
     "filter.forget_after_frames": _AT_LEAST_ONE,
 }
-_SIGNED = ("frontend.disparity_offset.initial_px", "frontend.disparity_offset.initial_per_u")
+_SIGNED = ("frontend.disparity_offset.initial_px", "frontend.disparity_offset.initial_per_u",
+           "frontend.stereo.disparity_per_level_px")
 
 
 def _numbers(obj: Any, where: str = "") -> typing.Iterator[tuple[str, float]]:

@@ -130,7 +130,8 @@ def disparity_error_given_poses(
     triangulated from its pixels alone (no disparity) with every keyframe T_w_c held at `poses` (e.g. ground
     truth): for points seen by >= min_views keyframes whose predicted disparity is known to max_pred_sigma_px.
     Returns per kept observation: the predicted (true) disparity px, measured minus predicted px, the prediction's
-    1-sigma px, the left pixel (u, v) and the point's number of views."""
+    1-sigma px, the left pixel (u, v), the point's number of views and the observation's pixel sigma px (its
+    ORB level's)."""
     st = np.flatnonzero(np.isfinite(prob.disparity))
     first = st[np.unique(prob.pt[st], return_index=True)[1]]
     Xc = camera.backproject(prob.uv[first], camera.bf / np.maximum(prob.disparity[first], 0.25))
@@ -153,7 +154,7 @@ def disparity_error_given_poses(
     sd_pred = camera.bf / np.maximum(z, 1e-9) ** 2 * np.sqrt(np.maximum(var_z, 0.0))
     keep = res.inliers[st] & (views[prob.pt[st]] >= min_views) & (z > 0) & (sd_pred < max_pred_sigma_px)
     return {"d_true": d_pred[keep], "error": prob.disparity[st][keep] - d_pred[keep], "sigma": sd_pred[keep],
-            "uv": prob.uv[st][keep], "views": views[prob.pt[st]][keep]}
+            "uv": prob.uv[st][keep], "views": views[prob.pt[st]][keep], "pixel_sigma": prob.sigma[st][keep]}
 
 
 def column_term(prob: OffsetProblem, poses: np.ndarray, camera: StereoCamera, sigma_d: float,

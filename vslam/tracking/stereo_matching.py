@@ -336,12 +336,13 @@ def depth_from_disparity(
     return StereoDepth(u_right, disparity, depth, sigma, valid, far)
 
 
-def correct_depth(depth: StereoDepth, delta: float, camera: StereoCamera, params: StereoParams,
+def correct_depth(depth: StereoDepth, delta: float | np.ndarray, camera: StereoCamera, params: StereoParams,
                   per_u: float = 0.0) -> StereoDepth:
-    """Stereo depths with delta + per_u (u - cx) px added to every disparity (u the left column px, per_u px per px):
+    """Stereo depths with delta (px, one for all or one per feature) + per_u (u - cx) px added to every disparity (u
+    the left column px, per_u px per px):
     u_right' = u_right - that, z = fx b / d', its sigma, validity (d' >= params.min_disparity_px) and far flag
     (beyond params.far_baselines) recomputed."""
-    if (delta == 0.0 and per_u == 0.0) or len(depth.disparity) == 0:
+    if (np.ndim(delta) == 0 and delta == 0.0 and per_u == 0.0) or len(depth.disparity) == 0:
         return depth
     # The left column is u_right + disparity (nan where there is no match: masked below).
     step = delta if per_u == 0.0 else delta + per_u * (depth.u_right + depth.disparity - camera.cx)

@@ -290,7 +290,9 @@ class Tracker:
                       disparity_offset: float, per_u: float = 0.0) -> StereoDepth:
         """Stereo depths of the left features once the right image's features are ready (worker thread)."""
         depth = match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
-        return correct_depth(depth, disparity_offset, self.camera, self.params.stereo, per_u)
+        per_level = self.params.stereo.disparity_per_level_px
+        delta = disparity_offset if per_level == 0.0 else disparity_offset + per_level * feats.octave
+        return correct_depth(depth, delta, self.camera, self.params.stereo, per_u)
 
     def _estimate_motion(
         self, T_pred: np.ndarray, ids: np.ndarray, fi: np.ndarray, feats: Features, pts: Any, fut_depth: Future,
