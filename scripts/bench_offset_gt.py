@@ -47,6 +47,9 @@ def default_clips() -> list[tuple[Path, Path | None]]:
     return clips
 
 
+OVERRIDES: list[str] = []  # --set SECTION.NAME=VALUE of FrontendParams fields, for every front-end made here
+
+
 def recording_front_end(clip: Path, gt: Path | None, n_frames: int = 0):
     """The clip (first n_frames; 0 = all), its frame count, its ground-truth poses T_w_c (n, 4, 4) and a default
     front-end whose disparity-offset windows run along the whole clip and are recorded
@@ -59,6 +62,9 @@ def recording_front_end(clip: Path, gt: Path | None, n_frames: int = 0):
     cfg = Config()
     dp = cfg.frontend.disparity_offset
     dp.max_windows, dp.converged_sigma_px = 10**6, 0.0  # windows along the whole clip
+    if OVERRIDES:
+        import bench_step_scale
+        bench_step_scale.apply_overrides(cfg.frontend, OVERRIDES)
     vo = StereoOdometry(seq.camera, cfg.frontend)
     vo.mapping.offset.recorded = []
     return seq, n, G, vo
@@ -244,12 +250,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--by-disparity", action="store_true",
                     help="instead: measured minus true disparity per disparity band, the truth from the points' "
                          "pixels and the ground-truth poses (no disparity)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=VALUE",
+                    help="override a FrontendParams field, e.g. stereo.disparity_per_level_px=0.05 (repeatable)")
     ap.add_argument("--poses", choices=("gt", "estimated"), default="gt",
                     help="with --by-disparity: the poses the truth is triangulated at (estimated: the run's own final "
                          "keyframe poses, no ground truth)")
     ap.add_argument("--align-rows", action="store_true",
                     help="with --by-disparity: line the right images up with the left ones first")
     args = ap.parse_args(argv)
+    OVERRIDES[:] = args.set
     if args.gt and len(args.clips) != 1:
         ap.error("--gt needs exactly one clip")
     clips = [(Path(c), Path(args.gt) if args.gt else None) for c in args.clips] or default_clips()
