@@ -47,6 +47,9 @@ def default_clips() -> list[tuple[Path, Path | None]]:
     return clips
 
 
+OVERRIDES: list[str] = []  # --set SECTION.NAME=VALUE of FrontendParams fields, for every front-end made here
+
+
 def recording_front_end(clip: Path, gt: Path | None, n_frames: int = 0):
     """The clip (first n_frames; 0 = all), its frame count, its ground-truth poses T_w_c (n, 4, 4) and a default
     front-end whose disparity-offset windows run along the whole clip and are recorded
@@ -59,6 +62,9 @@ def recording_front_end(clip: Path, gt: Path | None, n_frames: int = 0):
     cfg = Config()
     dp = cfg.frontend.disparity_offset
     dp.max_windows, dp.converged_sigma_px = 10**6, 0.0  # windows along the whole clip
+    if OVERRIDES:
+        import bench_step_scale
+        bench_step_scale.apply_overrides(cfg.frontend, OVERRIDES)
     vo = StereoOdometry(seq.camera, cfg.frontend)
     vo.mapping.offset.recorded = []
     return seq, n, G, vo
@@ -100,11 +106,14 @@ def offset_windows(clip: Path, gt: Path | None, n_frames: int = 0) -> dict:
 DISPARITY_BANDS = (1.0, 5.0, 9.0, 13.0, 18.0, 27.0, 39.0, np.inf)  # px; 18 px ~ 40 baselines (the far flag)
 
 
-def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, align_rows: bool = False) -> dict:
+def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, align_rows: bool = False,
+                            poses: str = "gt") -> dict:
     """The front-end over `clip`, every offset window's stereo observations against the disparities its pixels and
     the ground-truth poses give (disparity_error_given_poses); per disparity band: observations, mean and median
     error (px), the depth error it makes (%), and a fit error = a + b d over all of them. `align_rows`: the right
-    images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames)."""
+    images lined up with the left ones first (vslam.calibration.row_alignment, fitted on 12 frames). `poses`
+    "estimated": the run's own final keyframe poses instead of the ground truth (no ground truth used: a scale
+    error of the run reads as b d, which the across-the-image fit then carries as a term of its own)."""
     seq, n, G, vo = recording_front_end(clip, gt, n_frames)
     fit = None
     if align_rows:
@@ -121,13 +130,18 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
             vo.process(f.index, f.left, right)
     finally:
         vo.close()
-    parts = [disparity_error_given_poses(prob, G[frames], seq.camera) for frames, prob in vo.mapping.offset.recorded]
+    if poses == "estimated":
+        by_frame = {kf.frame_index: kf.pose for kf in vo.log.keyframes}
+        G = np.array([by_frame.get(i, np.full((4, 4), np.nan)) for i in range(n)])
+    parts = [disparity_error_given_poses(prob, G[frames], seq.camera) for frames, prob in vo.mapping.offset.recorded
+             if np.isfinite(G[frames]).all()]
     d = np.concatenate([p["d_true"] for p in parts])
     e = np.concatenate([p["error"] for p in parts])
     s = np.concatenate([p["sigma"] for p in parts])
     uv = np.concatenate([p["uv"] for p in parts])
+    ps = np.concatenate([p["pixel_sigma"] for p in parts])
     ok = np.abs(e) < 2.0  # stereo mismatches
-    d, e, s, uv = d[ok], e[ok], s[ok], uv[ok]
+    d, e, s, uv, ps = d[ok], e[ok], s[ok], uv[ok], ps[ok]
     # Each error weighs by its whole variance: the prediction's plus the model's disparity noise.
     w = 1.0 / (s**2 + vo.params.stereo.disparity_sigma_px**2)
     bands = []
@@ -147,20 +161,52 @@ def disparity_error_by_band(clip: Path, gt: Path | None, n_frames: int = 0, alig
     # left one, about cx; a constant offset cannot express it), and the mean error per third of the width.
     A = np.column_stack([np.ones(len(d)), uv[:, 0] - cam.cx, uv[:, 1] - cam.cy]) * np.sqrt(w)[:, None]
     across = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    # The same with a term in d (a scale error of the poses makes an error proportional to d), so that the column
+    # term is read apart from the poses' scale.
+    A = np.column_stack([np.ones(len(d)), d, uv[:, 0] - cam.cx, uv[:, 1] - cam.cy]) * np.sqrt(w)[:, None]
+    across_d = np.linalg.lstsq(A, e * np.sqrt(w), rcond=None)[0]
+    # Bands and columns together (one mean per disparity band + slopes across u and down v): whether the bands'
+    # shape is the column term seen through where the bands lie in the image, or a term of its own.
+    edges = np.array(DISPARITY_BANDS)
+    band = np.clip(np.searchsorted(edges, d, side="right") - 1, 0, len(edges) - 2)
+    used = np.unique(band)
+    A = np.column_stack([(band == b).astype(float) for b in used] + [uv[:, 0] - cam.cx, uv[:, 1] - cam.cy])
+    joint = np.linalg.lstsq(A * np.sqrt(w)[:, None], e * np.sqrt(w), rcond=None)[0]
+    joint_bands = {f"{edges[b]:g}-{edges[b + 1]:g}": float(v) for b, v in zip(used, joint[:len(used)])}
     thirds = []
     for k in range(3):
         m = (uv[:, 0] >= k * cam.width / 3) & (uv[:, 0] < (k + 1) * cam.width / 3)
         thirds.append({"n": int(m.sum()), "mean": float(np.sum(w[m] * e[m]) / max(w[m].sum(), 1e-12))})
+    # By ORB level (from the observation's pixel sigma) and by the fractional part of the measured disparity
+    # (a sub-pixel step that locks to whole pixels reads + on one side of .5 and - on the other), the error's
+    # weighted mean minus the column fit's prediction (so the column term does not read as either).
+    resid = e - (across[0] + across[1] * (uv[:, 0] - cam.cx) + across[2] * (uv[:, 1] - cam.cy))
+    level = np.rint(np.log(ps / ps.min()) / np.log(vo.params.features.scale_factor)).astype(int)
+    by_level = [{"level": int(k), "n": int((level == k).sum()),
+                 "mean": float(np.sum(w[level == k] * e[level == k]) / w[level == k].sum()),
+                 "resid": float(np.sum(w[level == k] * resid[level == k]) / w[level == k].sum())}
+                for k in np.unique(level) if (level == k).sum() >= 50]
+    frac = np.mod(e + d, 1.0)  # the measured disparity's fractional part
+    by_frac = []
+    for lo in (0.0, 0.25, 0.5, 0.75):
+        m = (frac >= lo) & (frac < lo + 0.25)
+        by_frac.append({"frac": [lo, lo + 0.25], "n": int(m.sum()),
+                        "resid": float(np.sum(w[m] * resid[m]) / max(w[m].sum(), 1e-12))})
     return {"clip": str(clip), "frames": n, "windows": len(parts), "bands": bands,
+            "by_level": by_level, "by_fraction": by_frac,
             "fit_offset_px": float(coef[0]), "fit_per_px": float(coef[1]),
             "across_offset_px": float(across[0]), "across_per_u": float(across[1]), "across_per_v": float(across[2]),
+            "across_d_offset_px": float(across_d[0]), "across_d_per_d": float(across_d[1]),
+            "across_d_per_u": float(across_d[2]), "across_d_per_v": float(across_d[3]), "poses": poses,
+            "joint_bands": joint_bands, "joint_per_u": float(joint[-2]), "joint_per_v": float(joint[-1]),
             "thirds": thirds}
 
 
 def print_bands(r: dict) -> None:
     """The per-band table of disparity_error_by_band."""
+    src = "ground-truth" if r.get("poses", "gt") == "gt" else "the run's own estimated"
     print(f"\n{r['clip']} ({r['frames']} frames, {r['windows']} windows): measured - true disparity, the truth "
-          "from pixels and ground-truth poses")
+          f"from pixels and {src} poses")
     print("| true disparity (px) | observations | weighted mean ± s.e. (px) | median (px) | depth error (%) |")
     print("|---|---|---|---|---|")
     for b in r["bands"]:
@@ -170,6 +216,15 @@ def print_bands(r: dict) -> None:
     print(f"across the image: error = {r['across_offset_px']:+.4f} px + {r['across_per_u'] * 1e3:+.3f}e-3 x (u - cx) "
           f"+ {r['across_per_v'] * 1e3:+.3f}e-3 x (v - cy); per third of the width (left, middle, right): "
           + ", ".join(f"{t['mean']:+.3f} px ({t['n']})" for t in r["thirds"]))
+    print(f"with a term in d: error = {r['across_d_offset_px']:+.4f} px + {r['across_d_per_d'] * 1e3:+.2f}e-3 x d "
+          f"+ {r['across_d_per_u'] * 1e3:+.3f}e-3 x (u - cx) + {r['across_d_per_v'] * 1e3:+.3f}e-3 x (v - cy) "
+          f"(poses: {r['poses']})")
+    print("by ORB level (mean / minus the column fit, px): " + ", ".join(
+        f"L{b['level']} {b['mean']:+.3f} / {b['resid']:+.3f} ({b['n']})" for b in r["by_level"]))
+    print("by the measured disparity's fractional part (minus the column fit, px): " + ", ".join(
+        f"{b['frac'][0]:.2f}-{b['frac'][1]:.2f} {b['resid']:+.3f} ({b['n']})" for b in r["by_fraction"]))
+    print("bands and columns fitted together: " + ", ".join(f"{k} px {v:+.3f}" for k, v in r["joint_bands"].items())
+          + f"; {r['joint_per_u'] * 1e3:+.3f}e-3 x (u - cx), {r['joint_per_v'] * 1e3:+.3f}e-3 x (v - cy)")
 
 
 def print_report(r: dict) -> None:
@@ -195,16 +250,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--by-disparity", action="store_true",
                     help="instead: measured minus true disparity per disparity band, the truth from the points' "
                          "pixels and the ground-truth poses (no disparity)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=VALUE",
+                    help="override a FrontendParams field, e.g. stereo.disparity_per_level_px=0.05 (repeatable)")
+    ap.add_argument("--poses", choices=("gt", "estimated"), default="gt",
+                    help="with --by-disparity: the poses the truth is triangulated at (estimated: the run's own final "
+                         "keyframe poses, no ground truth)")
     ap.add_argument("--align-rows", action="store_true",
                     help="with --by-disparity: line the right images up with the left ones first")
     args = ap.parse_args(argv)
+    OVERRIDES[:] = args.set
     if args.gt and len(args.clips) != 1:
         ap.error("--gt needs exactly one clip")
     clips = [(Path(c), Path(args.gt) if args.gt else None) for c in args.clips] or default_clips()
     results = []
     for clip, gt in clips:
         if args.by_disparity:
-            r = disparity_error_by_band(clip, gt, args.frames, args.align_rows)
+            r = disparity_error_by_band(clip, gt, args.frames, args.align_rows, args.poses)
             print_bands(r)
             results.append(r)
             continue
