@@ -354,7 +354,8 @@ def per_frame(view: Path, params: FrontendParams, gt_file: Path | None = None, r
 def print_per_frame(view: Path, res: dict) -> None:
     """The per-frame table of per_frame and its summary."""
     against = "ref" if any("tracked_ref" in r for r in res["rows"]) else "gt"
-    print(f"\n{view}: per frame, steps from the previous frame against the {'reference' if against == 'ref' else 'ground truth'}"
+    name = "reference" if against == "ref" else "ground truth"
+    print(f"\n{view}: per frame, steps from the previous frame against the {name}"
           " (length error mm / across mm / rotation mdeg)")
     print("| frame | search | matches | inliers | z<10 / 10-far / far-2far / >=2far | kf | predicted | tracked | "
           "final | near only | far only | tracked vs GT |")
@@ -362,7 +363,8 @@ def print_per_frame(view: Path, res: dict) -> None:
     f = lambda e: "–" if e is None else f"{e[0]:+.0f} / {e[1]:.0f} / {e[2]:.0f}"  # noqa: E731
     for r in res["rows"][1:]:
         b = " / ".join(str(r.get(k, "–")) for k in ("z<10", "10-far", "far-2far", ">=2far"))
-        print(f"| {r['frame']} | {r['search']} | {r['matches']} | {r['inliers']} | {b} | {'y' if r['keyframe'] else ''} | "
+        kf = "y" if r["keyframe"] else ""
+        print(f"| {r['frame']} | {r['search']} | {r['matches']} | {r['inliers']} | {b} | {kf} | "
               + " | ".join(f(r.get(f"{k}_{against}")) for k in ("pred", "tracked", "final", "near_only", "far_only"))
               + f" | {f(r.get('tracked_gt'))} |")
     print("summary (mean / RMS length error mm, RMS across mm, RMS rotation mdeg):")

@@ -45,8 +45,8 @@ class LocalMap:
     """What tracking reads of the map, handed over by local mapping each frame: the map-point arrays (MapPoints:
     pos, desc, angle, octave, ref_distance, covariance(ids); tracking counts n_visible), the ids to search, and the
     disparity offset (px) the stereo depths are corrected by. `empty`: no keyframe yet, the frame starts the map.
-    `disparity_per_u`: the offset's column term (px per px of u - cx). `world_correction`: local mapping moved its keyframes and points into the loop-corrected world since the last
-    frame; the last pose follows (T <- W T)."""
+    `disparity_per_u`: the offset's column term (px per px of u - cx). `world_correction`: local mapping moved its
+    keyframes and points into the loop-corrected world since the last frame; the last pose follows (T <- W T)."""
 
     points: Any
     ids: np.ndarray
