@@ -60,11 +60,14 @@ def test_observed_by_equals_the_scan_of_every_point():
     n_checked = 0
     for seed in range(3):
         for pts, kf_ids, n_kf, _ in _grown_map(seed, 60):
-            got = pts.observed_by(kf_ids, n_kf)
-            want = _scan_observed_by(pts, kf_ids, n_kf)
-            np.testing.assert_array_equal(got, want)
-            assert got.dtype == np.int64
-            n_checked += len(want)
+            # Several keyframes (their ids marked on the map) and one old keyframe alone (its ids sorted): both
+            # ways give the scan's answer.
+            for ids in (kf_ids, kf_ids[:1]):
+                got = pts.observed_by(ids, n_kf)
+                want = _scan_observed_by(pts, ids, n_kf)
+                np.testing.assert_array_equal(got, want)
+                assert got.dtype == np.int64
+                n_checked += len(want)
     assert n_checked > 1000  # the queries found points (the revisits included)
 
 

@@ -235,7 +235,14 @@ class MapPoints:
                   for c in self._written[k]]
         if not chunks:
             return np.zeros(0, np.int64)
-        cand = unique_ints(np.concatenate(chunks)).astype(np.int64)  # ascending, as a scan of the map gives them
+        ids = np.concatenate(chunks)
+        if 16 * len(ids) < self.n:  # a few keyframes of a large map: sort their ids
+            cand = unique_ints(ids).astype(np.int64)
+        else:  # a small map: mark them (cheaper than the sort while the map is not much larger)
+            mark = np.zeros(self.n, bool)
+            mark[ids] = True
+            cand = np.flatnonzero(mark)
+        # (ascending, as a scan of the whole map gives them)
         return cand[self.alive[cand] & lut[self.kf_obs[cand]].any(axis=1)]
 
     def observer_counts(self, ids: np.ndarray, n_keyframes: int) -> np.ndarray:
