@@ -262,8 +262,9 @@ def seed_summary(cond: Condition, runs: list[tuple[int, dict]]) -> dict:
         means = {m: out["methods"][m][key][0] for m in ref if np.isfinite(out["methods"][m][key][0])}
         best_m = min(means, key=means.__getitem__) if means else None
         v_mean = out["methods"]["vslam"][key][0]
+        ok = best_m is None or (np.isfinite(v_mean) and v_mean <= means[best_m] + 1e-12)
         out["vs_best_mean"][key] = {"vslam": v_mean, "best": means.get(best_m, float("nan")), "best_method": best_m,
-                                    "ok": bool(best_m is None or (np.isfinite(v_mean) and v_mean <= means[best_m] + 1e-12))}
+                                    "ok": bool(ok)}
     return out
 
 

@@ -32,6 +32,7 @@ and whether the scores are bit-identical.
 from __future__ import annotations
 
 import argparse
+import copy
 import sys
 import time
 from pathlib import Path
@@ -81,8 +82,7 @@ def query_ms(db: BowDatabase, queries: list[tuple[np.ndarray, np.ndarray]]) -> t
 
 def table_bytes(db: BowDatabase) -> float:
     """Bytes per stored keyframe of a database's arrays."""
-    arrays = [db._table] if db.dense else [db._words, db._weights, db._rows]
-    return sum(a.nbytes for a in arrays) / max(len(db), 1)
+    return db.nbytes / max(len(db), 1)
 
 
 def scan_observed_by(pts: MapPoints, kf_ids: np.ndarray, n_keyframes: int) -> np.ndarray:
@@ -145,22 +145,19 @@ def map_part(rows: list[int], per_keyframe: int) -> None:
         t_obs = cpu_ms(lambda: pts.observed_by(local, n_kf))
         t_obs_scan = cpu_ms(lambda: scan_observed_by(pts, local, n_kf))
         same = np.array_equal(pts.observed_by(local, n_kf), scan_observed_by(pts, local, n_kf))
-        # The next keyframe's cull, on a copy of the state each time (cull changes the map).
-        alive, touched, culled = pts.alive.copy(), pts.touched.copy(), pts._culled
-        pts.count_visible(np.arange(max(0, pts.n - 3 * per_keyframe), pts.n))
-        touched_next = pts.touched.copy()
-        verdict = scan_cull_verdicts(pts, kf + 1, 0.25, 2)
-
+        # The next keyframe's cull, on copies of the map (cull changes it; the copying is not timed).
+        trial = copy.deepcopy(pts)
+        trial.count_visible(np.arange(max(0, pts.n - 3 * per_keyframe), pts.n))
+        verdict = scan_cull_verdicts(trial, kf + 1, 0.25, 2)
         runs = []
-        for _ in range(5):  # each from the same state (cull changes the map), the restore not timed
-            pts.alive[:], pts.touched[:], pts._culled = alive, touched_next, culled
+        for _ in range(5):
+            m = copy.deepcopy(trial)
             c = time.thread_time()
-            pts.cull(kf + 1, 0.25, 2)
+            m.cull(kf + 1, 0.25, 2)
             runs.append((time.thread_time() - c) * 1e3)
         t_cull = float(np.median(runs))
-        same &= np.array_equal(alive[: pts.n] & ~pts.alive[: pts.n], verdict)
-        t_cull_scan = cpu_ms(lambda: scan_cull_verdicts(pts, kf + 1, 0.25, 2))
-        pts.alive[:], pts.touched[:], pts._culled = alive, touched, culled
+        same &= np.array_equal(trial.alive[: m.n] & ~m.alive[: m.n], verdict)
+        t_cull_scan = cpu_ms(lambda: scan_cull_verdicts(trial, kf + 1, 0.25, 2))
         print(f"{n_kf:9d} {int(pts.alive[: pts.n].sum()):8d} {t_obs:15.2f} {t_obs_scan:8.2f} "
               f"{t_obs_scan / t_obs:6.1f} {t_cull:8.2f} {t_cull_scan:8.2f} {t_cull_scan / t_cull:6.1f}  {same}")
 

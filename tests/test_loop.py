@@ -11,7 +11,8 @@ from vslam.tracking.features import hamming
 from vslam.geometry import StereoCamera, rotation_angle, se3_exp, se3_inverse, se3_log
 from vslam.loop import BinaryVocabulary, BowDatabase, LoopConfig, LoopDetector
 from vslam.loop.database import DENSE_MAX_WORDS
-from vslam.loop.hamming import NO_MATCH, FeatureGroups, cluster_bit_counts, descend, group_best_two, nearest, pairwise_hamming
+from vslam.loop.hamming import (NO_MATCH, FeatureGroups, cluster_bit_counts, descend, group_best_two, nearest,
+                                pairwise_hamming)
 from vslam.loop.verification import (
     KeyframeFeatures, match_descriptors, pnp_ransac_iterations, two_view_problem, verify_relative_pose,
 )

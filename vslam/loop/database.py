@@ -52,6 +52,12 @@ class BowDatabase:
     def __len__(self) -> int:
         return len(self._row_end)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored vectors' arrays (the capacity grown so far)."""
+        arrays = [self._table] if self.dense else [self._words, self._weights, self._rows]
+        return sum(a.nbytes for a in arrays)
+
     def add(self, word_ids: np.ndarray, weights: np.ndarray) -> int:
         """Append one BoW vector (word ids (W,), L1-normalised weights (W,)); returns its row index."""
         n, row = len(word_ids), len(self._row_end)

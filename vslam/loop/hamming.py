@@ -144,19 +144,14 @@ def group_best_two(desc_query: np.ndarray, groups_query: np.ndarray | FeatureGro
     train index (-1 if the group has none; the lowest index on ties), its distance and the second smallest
     distance (bits; NO_MATCH when missing). Labels as arrays, or as FeatureGroups built once per keyframe."""
     gq = groups_query.labels if isinstance(groups_query, FeatureGroups) else np.asarray(groups_query, np.int64)
-    if isinstance(groups_train, FeatureGroups):
-        order_t = groups_train.order
-        inside = (gq >= 0) & (gq < len(groups_train.count))
-        g = np.where(inside, gq, 0)
-        lo = np.where(inside, groups_train.start[g], 0)
-        cnt = np.where(inside, groups_train.count[g], 0)
-    else:
-        order_t = np.argsort(groups_train, kind="stable")
-        g_sorted = np.asarray(groups_train)[order_t]
-        lo = np.searchsorted(g_sorted, gq, "left")
-        cnt = np.searchsorted(g_sorted, gq, "right") - lo
-    return _group_best_two_kernel(order_t.astype(np.int64), lo.astype(np.int64), cnt.astype(np.int64),
-                                  descriptor_words(desc_query), descriptor_words(desc_train))
+    if not isinstance(groups_train, FeatureGroups):
+        labels = np.asarray(groups_train, np.int64)
+        groups_train = FeatureGroups.of(labels, int(labels.max()) + 1 if len(labels) else 0)
+    inside = (gq >= 0) & (gq < len(groups_train.count))  # other labels: no train feature, no candidate
+    lo, cnt = np.zeros(len(gq), np.int64), np.zeros(len(gq), np.int64)
+    lo[inside], cnt[inside] = groups_train.start[gq[inside]], groups_train.count[gq[inside]]
+    return _group_best_two_kernel(groups_train.order, lo, cnt, descriptor_words(desc_query),
+                                  descriptor_words(desc_train))
 
 
 @numba.njit(cache=True, nogil=True)

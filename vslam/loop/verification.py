@@ -190,15 +190,16 @@ def verify_relative_pose(
     gq, gc = (None, None) if groups is None else groups
     qi, ci = match_descriptors(query.descriptors, cand.descriptors, ratio, max_hamming, gq, gc)
     with_3d = cand.has_depth[ci]
-    if with_3d.sum() < max(min_inliers, 6):
+    n_3d = int(with_3d.sum())
+    if n_3d < max(min_inliers, 6):
         return None
     # RANSAC sampling: same input and seed, same pose (motion.ransac_order; seed 0: OpenCV's own sequence)
-    order = ransac_order(int(with_3d.sum()), seed)
+    order = ransac_order(n_3d, seed)
     obj = cand.points_c[ci[with_3d]][order].astype(np.float64)
     img = query.keypoints_uv[qi[with_3d]][order].astype(np.float64)
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         obj, img, K, None,
-        iterationsCount=pnp_ransac_iterations(int(with_3d.sum()), min_inliers, ransac_iterations),
+        iterationsCount=pnp_ransac_iterations(n_3d, min_inliers, ransac_iterations),
         reprojectionError=reprojection_px, confidence=RANSAC_CONFIDENCE, flags=cv2.SOLVEPNP_EPNP,
     )
     if not ok or inl is None or len(inl) < min_inliers:

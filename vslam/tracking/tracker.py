@@ -150,8 +150,8 @@ class Tracker:
         # worker for the stereo matching, so that the frame being tracked never queues behind the next one.
         threads = self.params.tracking.worker_threads
         nice = self.params.tracking.extraction_nice
-        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb", initializer=lower_thread_priority,
-                                        initargs=(nice,)) if threads else None
+        self._pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vslam-orb",
+                                        initializer=lower_thread_priority, initargs=(nice,)) if threads else None
         self._stereo_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vslam-stereo") if threads else None
 
     def extract_ahead(self, left: np.ndarray, right: np.ndarray) -> PendingFeatures | None:
