@@ -29,6 +29,7 @@ from vslam.tracking import tracker as odometry_module  # where tracking calls pn
 from vslam.tracking.features import Features, OrbExtractor
 from vslam.odometry import StereoOdometry
 from vslam.params import FeatureParams, FrontendParams, StereoParams
+from vslam.tracking.block_stereo import coarse_disparity, match_stereo_block
 from vslam.tracking.stereo_matching import match_stereo
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
@@ -132,8 +133,11 @@ def disparity_table(frames: list[Frame], cam: StereoCamera, ex: OrbExtractor, sp
     rec = {k: [] for k in ("oct", "d", "err", "range", "slope")}
     w = sp.subpixel_half_window
     for f in frames:
-        fl, fr = ex.extract(f.left), ex.extract(f.right)
-        s = match_stereo(fl, fr, f.left, f.right, cam, sp, ex.scales)
+        fl = ex.extract(f.left)
+        if sp.method == "block":
+            s = match_stereo_block(fl, coarse_disparity(f.left, f.right, sp), f.left, f.right, cam, sp)
+        else:
+            s = match_stereo(fl, ex.extract(f.right), f.left, f.right, cam, sp, ex.scales)
         q = np.flatnonzero(s.valid)
         u0 = np.rint(fl.uv[q, 0]).astype(int)
         v0 = np.rint(fl.uv[q, 1]).astype(int)
@@ -349,6 +353,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--exact-octave-positions", action="store_true",
                    help="test the proposed features.py change: level-0 positions from the actual level sizes")
     p.add_argument("--no-odometry", action="store_true", help="tables 1-2 only")
+    p.add_argument("--stereo-method", choices=("descriptor", "block"), default="descriptor",
+                   help="frontend.stereo.method for table 1 and the odometry (table 2 matches descriptors)")
     return p.parse_args(argv)
 
 
@@ -361,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rendered {len(frames)} frames {cam.width}x{cam.height} (noise {args.noise}, blur {args.blur}, "
           f"vignetting {args.vignetting}, supersample {args.supersample}) in {time.perf_counter() - t0:.1f} s")
     params = FrontendParams()
+    params.stereo.method = args.stereo_method
     ex = OrbExtractor(params.features)
     if args.exact_octave_positions:
         exact_level0_positions(ex, (cam.height, cam.width))

@@ -123,6 +123,12 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "frontend.stereo.ratio": (0.0, 1.0, True),
     "frontend.stereo.far_baselines": _POSITIVE,
     "frontend.stereo.disparity_sigma_px": _POSITIVE,
+    "frontend.stereo.block_level": (0, 4, False),
+    "frontend.stereo.block_max_disparity_px": (16, None, False),
+    "frontend.stereo.block_size": (5, 255, False),
+    "frontend.stereo.block_uniqueness": (0, 100, False),
+    "frontend.stereo.block_refine_search": _AT_LEAST_ONE,
+    "frontend.stereo.block_distinct_ratio": _SHARE,
     "frontend.tracking.search_radius": _POSITIVE,
     "frontend.tracking.wide_radius": _POSITIVE,
     "frontend.tracking.max_hamming": (0, 256, False),
@@ -231,6 +237,11 @@ def check_config(cfg: Config, source: str = "config") -> None:
     if cfg.filter.init_order not in ("nearest", "central"):
         raise VslamError(f"{source}: setting 'filter.init_order' = {cfg.filter.init_order!r}: choose 'nearest' or "
                          "'central'")
+    sp = cfg.frontend.stereo
+    if sp.method not in ("descriptor", "block"):
+        raise VslamError(f"{source}: setting 'frontend.stereo.method' = {sp.method!r}: choose 'descriptor' or 'block'")
+    if sp.block_size % 2 == 0:
+        raise VslamError(f"{source}: setting 'frontend.stereo.block_size' = {sp.block_size} must be odd")
     fp = cfg.frontend.features
     if fp.fast_threshold_low > fp.fast_threshold:
         raise VslamError(f"{source}: setting 'frontend.features.fast_threshold_low' = {fp.fast_threshold_low} is "

@@ -26,7 +26,21 @@ class FeatureParams:
 
 @dataclass
 class StereoParams:
-    """Row-band descriptor matching between the rectified left and right images, sub-pixel disparity."""
+    """Stereo matching of the rectified left and right images (row-band descriptors or coarse block matching),
+    sub-pixel disparity."""
+
+    method: str = "descriptor"  # 'descriptor': right-image ORB matched along the row band; 'block': no right-image
+    # features, a cv2.StereoBM candidate on a coarse pyramid level (block_*), refined at level 0 as descriptor
+    # matches are (issue 13: the right image's ORB and matching were about a third of the front-end's CPU)
+    block_level: int = 2  # block matching on the image reduced by cv2.pyrDown this many times (2: a quarter)
+    block_max_disparity_px: float = 128.0  # level-0 px searched by block matching (KITTI: depths from 3 m)
+    block_size: int = 9  # cv2.StereoBM's odd block edge, coarse pixels
+    block_uniqueness: int = 10  # cv2.StereoBM's uniqueness ratio, percent
+    block_texture: int = 10  # cv2.StereoBM's texture threshold
+    block_refine_search: int = 6  # +- level-0 px of the SAD refinement around a block-matching candidate
+    block_distinct_ratio: float = 0.0  # > 0: best SAD <= this x the lowest 2+ px away (0: off). On raw 0001 against
+    # SGBM, matches above 0.8 are off by > 3 px 4-14 times as often as those below, yet 0.8 made the seed-0 suite
+    # worse with method 'block' (0.0928 -> 0.1073 m: raw paths read long; README, "Stereo without right features")
 
     row_tolerance: float = 2.0  # +-rows (times the octave scale) a right candidate may sit from the left row
     min_depth: float = 0.3  # metres; gives the largest disparity searched

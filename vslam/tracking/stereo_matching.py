@@ -254,10 +254,12 @@ def _zero_mean_sad(
 
 def subpixel_right_column(
     left_img: np.ndarray, right_img: np.ndarray, u_left: np.ndarray, v: np.ndarray, u_right: np.ndarray,
-    half_window: int, search: int,
+    half_window: int, search: int, distinct_ratio: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refined right columns (N,) px by zero-mean SAD over a (2w+1)^2 level-0 patch and a parabola through the
-    best three offsets; also the left columns the patch was centred on (N,) and a success mask (N,)."""
+    best three offsets; also the left columns the patch was centred on (N,) and a success mask (N,).
+    `distinct_ratio` > 0 also rejects a match whose best SAD is above that share of the lowest one 2 px or more
+    away (a flat cost along the row: a patch without texture across it, or a repeated one)."""
     h, w_img = left_img.shape
     w, L = half_window, search
     ul0 = np.rint(u_left).astype(np.int64)
@@ -282,6 +284,9 @@ def subpixel_right_column(
     with np.errstate(divide="ignore", invalid="ignore"):
         delta = np.where(denom > 0, (s_m - s_p) / denom, 0.0)
     good = interior & (np.abs(delta) <= 1.0)
+    if distinct_ratio > 0.0:
+        away = np.abs(np.arange(n_off)[None, :] - j[:, None]) >= 2
+        good &= s_0 <= distinct_ratio * np.where(away, sad, np.inf).min(axis=1)
     # Matches whose best SAD is far above the typical one are patch-level mismatches.
     if good.any():
         good &= s_0 <= 2.1 * np.median(s_0[good])

@@ -17,6 +17,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
 from vslam.geometry.so3 import project_to_so3
 from vslam.params import FrontendParams
+from vslam.tracking.block_stereo import CoarseDisparity, coarse_disparity, match_stereo_block
 from vslam.tracking.association import Projection, match_brute_force, match_by_projection, project_points
 from vslam.tracking.features import Features, OrbExtractor
 from vslam.tracking.motion import PoseEstimate, pnp_ransac, refine_pose
@@ -83,14 +84,19 @@ def rigid(T: np.ndarray) -> np.ndarray:
     return out
 
 
-class PendingFeatures:
-    """The ORB extraction of one stereo pair, started in the tracker's worker threads before the pair is tracked
-    (`Tracker.extract_ahead`): while frame k is tracked, frame k+1's features are already being extracted."""
+RightStage = Callable[[np.ndarray, np.ndarray], Any]  # (left, right) images -> what stereo matching needs of the right
 
-    def __init__(self, extractor: OrbExtractor, pool: ThreadPoolExecutor, left: np.ndarray, right: np.ndarray):
+
+class PendingFeatures:
+    """The extraction of one stereo pair, started in the tracker's worker threads before the pair is tracked
+    (`Tracker.extract_ahead`): while frame k is tracked, frame k+1's features are already being extracted. The
+    right image's part is `right_stage` (its ORB features, or the coarse block-matching disparities)."""
+
+    def __init__(self, extractor: OrbExtractor, pool: ThreadPoolExecutor, left: np.ndarray, right: np.ndarray,
+                 right_stage: RightStage):
         self._extractor, self._left_image = extractor, left
         self.left_future: Future = pool.submit(extractor.extract, left)
-        self.right_future: Future = pool.submit(extractor.extract, right)
+        self.right_future: Future = pool.submit(right_stage, left, right)
 
     def left(self) -> Features:
         """The left image's features: waited for, or extracted in this thread if no worker has started them."""
@@ -159,7 +165,14 @@ class Tracker:
         (None without worker threads: `track` extracts them)."""
         if self._pool is None:
             return None
-        return PendingFeatures(self.extractor, self._pool, left, right)
+        return PendingFeatures(self.extractor, self._pool, left, right, self._right_stage)
+
+    def _right_stage(self, left: np.ndarray, right: np.ndarray) -> Features | CoarseDisparity:
+        """What stereo matching needs of the right image (uint8): its ORB features (stereo.method 'descriptor') or
+        the pair's coarse block-matching disparities ('block')."""
+        if self.params.stereo.method == "block":
+            return coarse_disparity(left, right, self.params.stereo)
+        return self.extractor.extract(right)
 
     def _submit(self, pool: ThreadPoolExecutor | None, fn: Callable[..., Any], *args: Any) -> Future:
         """fn(*args) in `pool`'s worker, or run now in this thread when there is no pool (a finished Future)."""
@@ -181,7 +194,7 @@ class Tracker:
         # the wait for it), "stereo" the wait for the worker (right extraction and stereo matching beyond what
         # overlapped).
         if pending is None:
-            fut_r = self._submit(self._pool, self.extractor.extract, right)
+            fut_r = self._submit(self._pool, self._right_stage, left, right)
             feats = self.extractor.extract(left)
         else:
             fut_r = pending.right_future
@@ -287,8 +300,12 @@ class Tracker:
 
     def _match_stereo(self, feats: Features, fut_right: Future, left: np.ndarray, right: np.ndarray,
                       disparity_offset: float, per_u: float = 0.0) -> StereoDepth:
-        """Stereo depths of the left features once the right image's features are ready (worker thread)."""
-        depth = match_stereo(feats, fut_right.result(), left, right, self.camera, self.params.stereo, self.scales)
+        """Stereo depths of the left features once the right image's stage is ready (worker thread)."""
+        right_part = fut_right.result()
+        if isinstance(right_part, CoarseDisparity):
+            depth = match_stereo_block(feats, right_part, left, right, self.camera, self.params.stereo)
+        else:
+            depth = match_stereo(feats, right_part, left, right, self.camera, self.params.stereo, self.scales)
         per_level = self.params.stereo.disparity_per_level_px
         delta = disparity_offset if per_level == 0.0 else disparity_offset + per_level * feats.octave
         return correct_depth(depth, delta, self.camera, self.params.stereo, per_u)
