@@ -136,6 +136,7 @@ _RANGES: dict[str, tuple[float | None, float | None, bool]] = {
     "frontend.tracking.orientation_bins": _AT_LEAST_ONE,
     "frontend.tracking.orientation_keep": _AT_LEAST_ONE,
     "frontend.tracking.extraction_nice": (0, 19, False),
+    "frontend.tracking.restart_jump_deg": (0.0, 180.0, False),
     "frontend.motion.ransac_reproj_px": _POSITIVE,
     "frontend.motion.ransac_iterations": _AT_LEAST_ONE,
     "frontend.motion.ransac_confidence": (0.0, 1.0, True),

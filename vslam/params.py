@@ -29,11 +29,16 @@ class StereoParams:
     """Stereo matching of the rectified left and right images (row-band descriptors or coarse block matching),
     sub-pixel disparity."""
 
-    method: str = "descriptor"  # 'descriptor': right-image ORB matched along the row band; 'block': no right-image
-    # features, a cv2.StereoBM candidate on a coarse pyramid level (block_*), refined at level 0 as descriptor
-    # matches are (issue 13: the right image's ORB and matching were about a third of the front-end's CPU)
+    method: str = "block"  # 'block': no right-image features, a cv2.StereoBM candidate on a coarse pyramid level
+    # (block_*) refined at level 0 as descriptor matches are; 'descriptor': right-image ORB matched along the row
+    # band (with map.keyframe_close_tracked / _untracked 100 / 70, its defaults until session 12). Session 12
+    # (issues 11, 13), 4-seed suite means with the keyframe rule below: 0.0871 -> 0.0845 m, worst row s2/every3
+    # 14.78 -> s2/first-half 14.06 mm/m; raw 0001 every 3rd 0.1071 -> 0.0588 m, S2 0.4421 -> 0.4225 m, raw 0001
+    # 0.0492 -> 0.0558 m, the sample 0.0343 -> 0.0378 m; the right image's ORB and matching (18.7 ms CPU a frame
+    # on raw 0001) become 7.0 ms. Block matching alone: seed-0 suite 0.0872 -> 0.0928 m (README)
     block_level: int = 2  # block matching on the image reduced by cv2.pyrDown this many times (2: a quarter)
-    block_max_disparity_px: float = 128.0  # level-0 px searched by block matching (KITTI: depths from 3 m)
+    block_max_disparity_px: float = 128.0  # level-0 px searched by block matching (KITTI: depths from 3 m; the
+    # sample's rig from 1.6 m; nearer scenes: raise it, the block matching's time grows with it)
     block_size: int = 9  # cv2.StereoBM's odd block edge, coarse pixels
     block_uniqueness: int = 10  # cv2.StereoBM's uniqueness ratio, percent
     block_texture: int = 10  # cv2.StereoBM's texture threshold
@@ -96,6 +101,12 @@ class TrackingParams:
     # Session 6 had measured it off: the 10-lap run broke, the chain earlier_pass mends)
     research_shift_px: float = 6.0  # ... i.e. when the estimate moved the projections of the local map by more
     # than this (90th percentile, level-0 px) from the predicted ones, or the narrow search had failed
+    restart_jump_m: float = 3.0  # a frame the descriptor fallback found restarts the motion model from rest only
+    # when its pose lies farther than this from the prediction (or turned more than restart_jump_deg): a jump back
+    # to a mapped place, not a velocity. Until session 12 every such frame restarted it, and a clip whose first
+    # frames need the fallback (S2 with block stereo: 1 m a frame) was then predicted from rest on every frame and
+    # matched by descriptor alone; in seeds 1-3 one such frame went 1 m wrong (S2 APE Sim(3) 0.05 -> 0.35 m)
+    restart_jump_deg: float = 10.0
 
 
 @dataclass
@@ -132,8 +143,11 @@ class MapParams:
     keyframe_tracked_ratio: float = 0.75  # new keyframe when tracked < ratio * well-observed points of the reference
     keyframe_max_frames: int = 10  # ... or after this many frames
     keyframe_min_tracked: int = 50  # ... or when fewer map points are tracked
-    keyframe_close_tracked: int = 100  # ... or fewer close points tracked than this
-    keyframe_close_untracked: int = 70  # ...   while more close points than this could be added
+    keyframe_close_tracked: int = 160  # ... or fewer close points tracked than this
+    keyframe_close_untracked: int = 110  # ...   while more close points than this could be added (ORB-SLAM's 100 /
+    # 70 scaled by 1.6, the stereo depths the block matcher gives against the descriptor matcher: 1.54x on renders,
+    # 1.97x on raw 0001; the only scale tried. With 100 / 70 block matching adds keyframes on 43 of raw 0001's 108
+    # frames, not 105, and the seed-0 suite reads 0.0928 m; with 160 / 110 on 69, and 0.0829 m)
     keyframe_translation: float = 3.0  # ... or moved more than this (m) since the reference keyframe
     keyframe_rotation_deg: float = 10.0  # ... or turned more than this
     max_new_points: int = 1500  # new map points per keyframe (closest first)

@@ -231,9 +231,10 @@ class Tracker:
                                                  fut_depth, timer, seed)
             if est_b is not None and int(est_b.inliers.sum()) > n_inl:
                 est, ids, feat_idx, search, n_matches = est_b, local_map.ids[rows], fi_b, "brute", len(rows)
-                # The step to this frame is not a velocity to extrapolate (a jump back to a mapped place, a
-                # restart): the next frame starts from rest, as the first one does.
-                self._restart_motion = True
+                # A pose far from the prediction is a jump back to a mapped place or a restart, not a velocity
+                # to extrapolate: the next frame then starts from rest, as the first one does. Near it, the step
+                # is the motion the prediction missed (the first frames, a turn, a jump in speed).
+                self._restart_motion = self._is_jump(T_pred, est.pose)
         if est is not None and tp.second_pass_radius > 0:
             est, ids, feat_idx = self._second_pass(est, ids, feat_idx, feats, depth, local_map, timer,
                                                    tp.second_pass_radius)
@@ -249,6 +250,13 @@ class Tracker:
                                 0 if est is None else int(est.inliers.sum()), search, timer)
         return TrackedFrame(index, est.pose, "ok", feats, depth, ids[est.inliers], feat_idx[est.inliers],
                             est.hessian, n_matches, int(est.inliers.sum()), search, timer)
+
+    def _is_jump(self, T_pred: np.ndarray, pose: np.ndarray) -> bool:
+        """Whether T_w_c `pose` lies beyond tracking.restart_jump_m (m) or restart_jump_deg from the prediction."""
+        tp = self.params.tracking
+        rel = se3_inverse(T_pred) @ pose
+        cos = np.clip((np.trace(rel[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        return bool(np.linalg.norm(rel[:3, 3]) > tp.restart_jump_m or np.degrees(np.arccos(cos)) > tp.restart_jump_deg)
 
     def follow(self, update: MotionUpdate | None) -> None:
         """Advance the motion model to the frame's pose after local mapping (None: the map's first frame)."""
