@@ -187,18 +187,19 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
                 fresh, has = _fresh_points(prev, ids, cam)
                 base = None
                 for name, m in classes.items():
-                    for variant in ("map", "fresh"):
+                    for variant in ("map", "fresh", "map, same"):
                         mm = m if variant == "map" else (m & has)
                         if mm.sum() < min_points:
                             continue
-                        P = pts.pos[ids] if variant == "map" else fresh
+                        P = fresh if variant == "fresh" else pts.pos[ids]
                         est = refine_pose(t.pose, P[mm], meas[mm], stereo[mm], sigma[mm],
                                           params.stereo.disparity_sigma_px, cam, params.motion,
-                                          cov[mm] if variant == "map" else None)
+                                          None if variant == "fresh" else cov[mm])
                         step = _step(prev_pose, est.pose)
                         if name == "all" and variant == "map":
                             base = step
-                        key = name if variant == "map" else name + " [prev kf's raw stereo]"
+                        key = {"map": name, "fresh": name + " [prev kf's raw stereo]",
+                               "map, same": name + " [map, the raw-stereo points]"}[variant]
                         cls.setdefault(key, []).append(((step - base) * 1e3, (step / step_gt - 1) * 100,
                                                         int(mm.sum())))
                 row = {"frame": i, "prev_frame": prev.frame_index, "gt": step_gt, "tracked": _step(prev_pose, t.pose),

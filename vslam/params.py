@@ -152,6 +152,13 @@ class MapParams:
     # k' var_r / r (var_r: the BA's point covariance along the ray, scaled to the measured noise when
     # point_depth_debias_measured), the bias of the MLE depth of a point seen by several stereo views; 0: off.
     # Session 10 suite with the two above: k' = 2 0.08721 m / 14.73 mm/m, k' = 1 0.08765 m / 14.74 mm/m
+    depth_posterior: bool = False  # place points at the posterior mean of their disparity among the disparities
+    # the keyframe measures (Tweedie's formula; mapping/disparity_prior.py): a new point takes d + k sigma^2 / d with
+    # each point's k = g - 1 from the slope g of the keyframe's log-disparity density, instead of
+    # point_depth_debias's constant k; fused views enter raw (the creation's shift then shrinks as 1 / views, as
+    # the posterior's does); the windowed BA's points move by -k var_r / r with k read from the newest keyframe's
+    # disparities, instead of ba_point_debias's; sigma is the measured disparity noise (mapping/disparity_noise.py)
+    depth_posterior_bandwidth: float = 0.1  # kernel width of that density estimate, in log disparity
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
     # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost

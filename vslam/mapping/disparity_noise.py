@@ -76,21 +76,22 @@ class DisparityNoise:
             self._recent.append((var, count))
 
 
-def debias_points_along_rays(pos: np.ndarray, cov: np.ndarray, centre: np.ndarray, k: float,
+def debias_points_along_rays(pos: np.ndarray, cov: np.ndarray, centre: np.ndarray, k: float | np.ndarray,
                              max_shift: float = 0.05) -> np.ndarray:
     """Points (N, 3) m moved towards the camera centre (3,) by k var_r / r (r: distance, var_r: the covariance
-    (N, 3, 3) m^2 along the ray), the first-order bias of a distance measured through its inverse; at most
-    max_shift r (the expansion means nothing for a relative depth sigma beyond ~20 %, nor for unbounded ones)."""
+    (N, 3, 3) m^2 along the ray; k one for all or (N,), negative: away), the first-order bias of a distance
+    measured through its inverse; at most max_shift r either way (the expansion means nothing for a relative depth
+    sigma beyond ~20 %, nor for unbounded ones)."""
     ray = pos - centre
     r = np.linalg.norm(ray, axis=1)
     u = ray / np.maximum(r, 1e-9)[:, None]
     var_r = np.einsum("ni,nij,nj->n", u, cov, u)
     shift = k * np.clip(var_r, 0.0, None) / np.maximum(r, 1e-9)
-    shift = np.where(np.isfinite(shift), np.minimum(shift, max_shift * r), 0.0)
+    shift = np.where(np.isfinite(shift), np.clip(shift, -max_shift * r, max_shift * r), 0.0)
     return pos - u * shift[:, None]
 
 
-def debiased_bundle_points(pos: np.ndarray, point_info: np.ndarray, centre: np.ndarray, k: float,
+def debiased_bundle_points(pos: np.ndarray, point_info: np.ndarray, centre: np.ndarray, k: float | np.ndarray,
                            noise_ratio2: float = 1.0) -> np.ndarray:
     """A windowed BA's points (N, 3) m moved by debias_points_along_rays, their covariance the inverse of the BA's
     point information (N, 3, 3) 1/m^2 times noise_ratio2 (the measured over the modelled disparity variance); a

@@ -8,6 +8,7 @@ import numpy as np
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse, se3_log
 from vslam.mapping.covisibility import Covisibility, earlier_pass
+from vslam.mapping.disparity_prior import posterior_debias_factor
 from vslam.mapping.map import Keyframe, KeyframeLog, MapPoints, stereo_point_covariance
 from vslam.params import FrontendParams, MapParams
 from vslam.tracking.features import Features
@@ -49,13 +50,20 @@ def need_keyframe(log: KeyframeLog, points: MapPoints, covisibility: Covisibilit
 
 
 def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendParams,
-              sigma_px: float | None = None) -> np.ndarray:
+              sigma_px: float | None = None, sample: np.ndarray | None = None) -> np.ndarray:
     """Disparities (N,) px with map.point_depth_debias k sigma^2 / d added (sigma: the measured disparity sigma
     `sigma_px` when given, else the model's disparity sigma, times the features' octave scale (N,) when
-    map.point_depth_debias_octave is on), so fx b / d is not biased far by the disparity noise."""
-    k = params.map.point_depth_debias
-    if k <= 0.0:
-        return disparity
+    map.point_depth_debias_octave is on), so fx b / d is not biased far by the disparity noise. With
+    map.depth_posterior, k is each point's Tweedie factor among the keyframe's measured disparities `sample` (the
+    posterior mean of the disparity, mapping/disparity_prior.py); without a sample, none is added."""
+    if params.map.depth_posterior:
+        if sample is None or len(disparity) == 0:
+            return disparity
+        k = posterior_debias_factor(disparity, sample, params.map.depth_posterior_bandwidth)
+    else:
+        k = params.map.point_depth_debias
+        if k <= 0.0:
+            return disparity
     if sigma_px is not None:
         s = sigma_px
     elif params.map.point_depth_debias_octave:
@@ -107,7 +115,8 @@ def insert_keyframe(
     new = np.flatnonzero(depth.valid & (point_ids < 0))
     new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
     if len(new):
-        d = _debiased(depth.disparity[new], octave_scale[new], params, disparity_sigma_px)
+        d = _debiased(depth.disparity[new], octave_scale[new], params, disparity_sigma_px,
+                      depth.disparity[depth.valid])
         Xc, Cc = stereo_point_covariance(camera, feats.uv[new], d, sig_px[new],
                                          np.full(len(new), params.stereo.disparity_sigma_px))
         new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],

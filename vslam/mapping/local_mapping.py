@@ -16,6 +16,7 @@ from vslam.mapping.bundle_jobs import BundleJob, apply_bundle, prepare_bundle
 from vslam.mapping.bundle_worker import BundleWorker
 from vslam.mapping.covisibility import Covisibility
 from vslam.mapping.disparity_noise import DisparityNoise, debiased_bundle_points
+from vslam.mapping.disparity_prior import bundle_posterior_factor
 from vslam.mapping.disparity_offset import DisparityOffset
 from vslam.mapping.keyframes import compact_map, insert_keyframe, need_keyframe
 from vslam.mapping.local_ba import BundleResult, solve_bundle
@@ -150,7 +151,8 @@ class LocalMapping:
 
     def _insert_keyframe(self, t: TrackedFrame, pose: np.ndarray) -> Keyframe:
         """Make frame `t` a keyframe at T_w_c `pose`; compact the map every 50 keyframes."""
-        sigma = self.disparity_noise.sigma_px if self.params.map.point_depth_debias_measured else None
+        mp = self.params.map
+        sigma = self.disparity_noise.sigma_px if mp.point_depth_debias_measured or mp.depth_posterior else None
         kf = insert_keyframe(self.log, self.points, self.camera, self.params, self.scales, t.index, pose,
                              t.features, t.depth, t.inlier_ids, t.inlier_feat, t.hessian, sigma)
         if kf.id % 50 == 49:
@@ -224,11 +226,17 @@ class LocalMapping:
         """Write a bundle adjustment back; measure the disparity noise from its residuals and debias its points'
         depths (map.point_depth_debias_measured, map.ba_point_debias)."""
         mp, p = self.params.map, job.problem
-        if mp.point_depth_debias_measured:
+        if mp.point_depth_debias_measured or mp.depth_posterior:
             use = p.stereo & res.inliers & (np.broadcast_to(p.sigma_d, p.stereo.shape)
                                             <= self.params.stereo.disparity_sigma_px)
             self.disparity_noise.observe(p.kf[use], p.pt[use], p.meas[use], res.poses, res.points, self.camera)
-        if mp.ba_point_debias > 0:
+        if mp.depth_posterior:
+            ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
+            newest = res.poses[len(job.window) - 1]
+            k = bundle_posterior_factor(res.points, newest, job.window[-1].stereo, self.camera,
+                                        mp.depth_posterior_bandwidth)
+            res.points[:] = debiased_bundle_points(res.points, res.point_info, newest[:3, 3], k, ratio2)
+        elif mp.ba_point_debias > 0:
             ratio2 = 1.0
             if mp.point_depth_debias_measured:
                 ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
