@@ -46,10 +46,13 @@ def inlier_measurements(t, vo: StereoOdometry, params: FrontendParams) -> tuple[
     positions at t's pose (M, 3) m, and the features' octaves (M,)."""
     pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
     meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
-    stereo = t.depth.valid[fi] & ~t.depth.far[fi]
     sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
     Tc = se3_inverse(t.pose)
     pc = pts.pos[ids] @ Tc[:3, :3].T + Tc[:3, 3]
+    # As the tracker takes it: far by the measured disparity, or by the point's depth (stereo.far_by_point_depth).
+    far = pc[:, 2] > params.stereo.far_baselines * vo.tracker.camera.baseline if params.stereo.far_by_point_depth \
+        else t.depth.far[fi]
+    stereo = t.depth.valid[fi] & ~far
     return meas, stereo, sigma, pts.covariance(ids), pc, t.features.octave[fi]
 
 def apply_overrides(params: FrontendParams, items: list[str]) -> FrontendParams:

@@ -39,6 +39,10 @@ class StereoParams:
     subpixel_search: int = 4  # +- pixels around the descriptor match
     far_baselines: float = 40.0  # points beyond far_baselines * b are flagged far (rotation only)
     disparity_sigma_px: float = 0.35  # 1-sigma disparity noise at level 0 (grows with the octave scale)
+    far_by_point_depth: bool = False  # a tracked or adjusted observation is far (no disparity in tracking, a
+    # ba_far_disparity_factor wider one in the BA) by its map point's depth in that camera, not by its measured
+    # disparity: the measured rule keeps a disparity near the threshold only when its noise read it large (a
+    # selection on the measurement, biased near; issue 11, session 12)
     disparity_per_level_px: float = 0.0  # added to a feature's disparity per ORB level it was detected at (issue 11,
     # session 11: raw 0001's disparities read -0.05 px per level against its own poses, the renders' 0; off: it
     # shortens raw 0001's path against its ground truth, see README)

@@ -28,10 +28,10 @@ class BundleJob:
     fixed_kfs: list[Keyframe] = field(default_factory=list)  # older observers held fixed (slots after the window)
 
 
-def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, scales: np.ndarray
-                   ) -> BundleJob | None:
+def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, scales: np.ndarray,
+                   baseline: float = 0.0) -> BundleJob | None:
     """The bundle-adjustment problem of the newest keyframes (oldest fixed) and the points seen by at least two
-    of them (None when there are too few)."""
+    of them (None when there are too few); `baseline` (m) for stereo.far_by_point_depth (0: far as measured)."""
     mp, pts = params.map, points
     window = log.keyframes[-mp.ba_keyframes:]
     kf_slot, pid, feat = [], [], []
@@ -83,6 +83,11 @@ def prepare_bundle(log: KeyframeLog, points: MapPoints, params: FrontendParams, 
         stereo[sel] = o.stereo[i]
         far[sel] = o.far[i]
         sigma[sel] = params.motion.pixel_sigma * scales[o.octave[i]]
+    if params.stereo.far_by_point_depth and baseline > 0:
+        # Far by the point's own depth in each observing keyframe, not by the measured disparity.
+        poses = np.stack([kf.pose for kf in window] + [kf.pose for kf in fixed_kfs])[kf_slot]
+        z = np.einsum("nj,nj->n", points.pos[pid] - poses[:, :3, 3], poses[:, :3, 2])
+        far = z > params.stereo.far_baselines * baseline
     # Far points' disparities enter with a wider sigma (or not at all, as in tracking, with a factor of 0).
     sigma_d = np.full(len(pid), params.stereo.disparity_sigma_px)
     if mp.ba_far_disparity_factor > 0:

@@ -132,7 +132,7 @@ class LocalMapping:
             mapp = self.params.map
             if mapp.ba_keyframes >= 2 and res.status == "ok" and len(self.log.keyframes) % max(1, mapp.ba_every) == 0:
                 timer.lap("map")
-                job = prepare_bundle(self.log, self.points, self.params, self.scales)
+                job = prepare_bundle(self.log, self.points, self.params, self.scales, self.camera.baseline)
                 if job is not None and self._ba_pool is not None:
                     self._ba_pending = (job, self._ba_pool.submit(self._run_bundle, job))
                 elif job is not None:

@@ -350,3 +350,12 @@ def correct_depth(depth: StereoDepth, delta: float | np.ndarray, camera: StereoC
     valid = depth.valid & (d >= params.min_disparity_px)
     return depth_from_disparity(np.where(valid, depth.u_right - step, np.nan), np.where(valid, d, np.nan), camera,
                                 params)
+
+
+def point_is_far(pos: np.ndarray, T_w_c: np.ndarray, camera: StereoCamera, params: StereoParams) -> np.ndarray:
+    """Far flags (M,) of world points pos (M, 3) m by their own depth in the camera T_w_c (beyond
+    params.far_baselines baselines), not by a measured disparity: the stereo.far_by_point_depth rule. A flag taken
+    from the measurement keeps a point's disparity only when its noise read it large, near the threshold a
+    disparity biased high (tests/test_tracking_far_selection.py)."""
+    z = (pos - T_w_c[:3, 3]) @ T_w_c[:3, 2]
+    return z > params.far_baselines * camera.baseline

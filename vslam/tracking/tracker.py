@@ -20,7 +20,7 @@ from vslam.params import FrontendParams
 from vslam.tracking.association import Projection, match_brute_force, match_by_projection, project_points
 from vslam.tracking.features import Features, OrbExtractor
 from vslam.tracking.motion import PoseEstimate, pnp_ransac, refine_pose
-from vslam.tracking.stereo_matching import StereoDepth, correct_depth, match_stereo
+from vslam.tracking.stereo_matching import StereoDepth, correct_depth, match_stereo, point_is_far
 
 # Per-frame stages: tracking times the first five, local mapping "map" and "ba" (the windowed bundle adjustment).
 STAGES = ("orb", "stereo", "track", "ransac", "refine", "map", "ba")
@@ -277,11 +277,16 @@ class Tracker:
         return vis[rows], fi, search, proj
 
     # ---------------------------------------------------------------- motion
-    def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Stereo measurements (M, 3), stereo flags (M,) and pixel sigmas (M,) of features `fi`."""
+    def _measurements(self, feats: Features, depth: StereoDepth, fi: np.ndarray, pos: np.ndarray | None = None,
+                      pose: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+        """Stereo measurements (M, 3), stereo flags (M,) and pixel sigmas (M,) of features `fi` (matched to map
+        points at world positions `pos` (M, 3) m, seen from T_w_c `pose`, for stereo.far_by_point_depth)."""
         meas = np.column_stack([feats.uv[fi], depth.u_right[fi]])
         # Far points constrain the rotation only: their disparity (u_right) is not used.
-        stereo = depth.valid[fi] & ~depth.far[fi]
+        if self.params.stereo.far_by_point_depth and pos is not None and pose is not None:
+            stereo = depth.valid[fi] & ~point_is_far(pos, pose, self.camera, self.params.stereo)
+        else:
+            stereo = depth.valid[fi] & ~depth.far[fi]
         sigma = self.params.motion.pixel_sigma * self.scales[feats.octave[fi]]
         return meas, stereo, sigma
 
@@ -308,7 +313,7 @@ class Tracker:
         if T0 is None or inl.sum() < mp.min_inliers:
             timer.lap("refine")
             return None, depth
-        meas, stereo, sigma = self._measurements(feats, depth, fi)
+        meas, stereo, sigma = self._measurements(feats, depth, fi, pos, T0)
         est = refine_pose(T0, pos, meas, stereo, sigma, self.params.stereo.disparity_sigma_px, self.camera, mp,
                           pts.covariance(ids), inl)
         timer.lap("refine")
@@ -340,7 +345,7 @@ class Tracker:
         if len(rows) < mp.min_inliers:
             return est, ids, fi
         ids2, fi2 = vis[rows], f2
-        meas, stereo, sigma = self._measurements(feats, depth, fi2)
+        meas, stereo, sigma = self._measurements(feats, depth, fi2, pts.pos[ids2], est.pose)
         est2 = refine_pose(est.pose, pts.pos[ids2], meas, stereo, sigma, self.params.stereo.disparity_sigma_px,
                            self.camera, mp, pts.covariance(ids2))
         timer.lap("refine")
