@@ -21,9 +21,10 @@ def _scene(rng: np.random.Generator, n: int = 1500) -> np.ndarray:
     return CAM.backproject(np.column_stack([u, v]), z)
 
 
-def _steps(rule: str, trials: int = 12, sigma_d: float = 0.5) -> np.ndarray:
+def _steps(rule: str, trials: int = 12, sigma_d: float = 0.5, z_range: tuple[float, float] = (10.0, 60.0)
+           ) -> np.ndarray:
     """Estimated / true step length per trial with the far flag taken from the measured disparity ('measured') or
-    from the map point's depth ('point')."""
+    from the map point's depth ('point'), solved on the points at true depths in z_range (m)."""
     rng = np.random.default_rng(4)
     sp, mp = StereoParams(), MotionParams()
     out = []
@@ -33,7 +34,7 @@ def _steps(rule: str, trials: int = 12, sigma_d: float = 0.5) -> np.ndarray:
         T[2, 3] = 1.0  # 1 m forward
         pc = pts - T[:3, 3]
         uvr = CAM.project_stereo(pc)
-        keep = (uvr[:, 0] > 0) & (uvr[:, 0] < CAM.width) & (pc[:, 2] > 1)
+        keep = (uvr[:, 0] > 0) & (uvr[:, 0] < CAM.width) & (pc[:, 2] >= z_range[0]) & (pc[:, 2] < z_range[1])
         pts, pc, uvr = pts[keep], pc[keep], uvr[keep]
         uv = uvr[:, :2] + rng.normal(0.0, 0.5, (len(pc), 2))
         d = uvr[:, 0] - uvr[:, 2] + rng.normal(0.0, sigma_d, len(pc))
@@ -61,9 +62,12 @@ def test_measured_far_flag_keeps_over_read_disparities():
     assert abs((d - d_true)[by_point].mean()) < 0.03
 
 
-def test_point_depth_rule_reads_the_step_right_where_the_measured_rule_reads_it_long():
-    """The step solved with exact map points and noisy current disparities: with the measured far flag the
-    over-read disparities near 21.6 m pull it long; with the point's depth it is within 0.15 % of the truth."""
-    measured, point = _steps("measured"), _steps("point")
-    assert abs(point.mean() - 1.0) < 0.0015, point
-    assert measured.mean() - 1.0 > 2 * abs(point.mean() - 1.0), (measured, point)
+def test_the_threshold_selection_does_not_reach_the_step():
+    """The step solved with exact map points and noisy current disparities (0.5 px) reads within 0.15 % of the
+    truth under either rule, over the whole 10-60 m scene and on the points at 18-30 m that straddle the threshold
+    alone: the over-read disparities the measured rule keeps are too few, and too weak beside the pixels, to move
+    it (session 12's answer to the selection hypothesis; raw 0001's depth bands move by < 0.1 point with it)."""
+    for z_range in ((10.0, 60.0), (18.0, 30.0)):
+        for rule in ("measured", "point"):
+            steps = _steps(rule, z_range=z_range)
+            assert abs(steps.mean() - 1.0) < 0.0015, (z_range, rule, steps)

@@ -162,7 +162,8 @@ class MapParams:
     # point_depth_debias's constant k; fused views enter raw (the creation's shift then shrinks as 1 / views, as
     # the posterior's does); the windowed BA's points move by -k var_r / r with k read from the newest keyframe's
     # disparities, instead of ba_point_debias's; sigma is the measured disparity noise (mapping/disparity_noise.py)
-    depth_posterior_bandwidth: float = 0.1  # kernel width of that density estimate, in log disparity
+    depth_posterior_bandwidth: float = 0.25  # kernel width of that density estimate, in log disparity (over the
+    # newest ba_keyframes keyframes' disparities, ~3600 on KITTI; 0.1 over one keyframe's ~900 left k +-4 noisy)
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
     # (4 instead of 5: BA median 37-41 -> 28-30 ms/frame in bench_frontend on KITTI raw 0001, APE 0.0645 -> 0.068 m,
     # S2 0.688 -> 0.694 m, sample 0.052 -> 0.053 m; 3 is ~16 ms but S2 0.739 m, raw 0.074 m. Fewer keyframes cost

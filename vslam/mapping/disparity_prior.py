@@ -22,7 +22,7 @@ from vslam.geometry.camera import StereoCamera
 from vslam.tracking.stereo_matching import StereoDepth
 
 
-def log_density_slope(d_query: np.ndarray, d_sample: np.ndarray, bandwidth: float = 0.1,
+def log_density_slope(d_query: np.ndarray, d_sample: np.ndarray, bandwidth: float = 0.25,
                       leave_one_out: bool = False) -> np.ndarray:
     """(d/du) log p_u at u = log d_query (N,) for the density p_u of u = log d over the positive disparities
     d_sample (M,) px, a Gaussian kernel estimate of width `bandwidth` in log d; leave_one_out: d_query is d_sample
@@ -45,7 +45,7 @@ def log_density_slope(d_query: np.ndarray, d_sample: np.ndarray, bandwidth: floa
     return out
 
 
-def posterior_debias_factor(d_query: np.ndarray, d_sample: np.ndarray, bandwidth: float = 0.1,
+def posterior_debias_factor(d_query: np.ndarray, d_sample: np.ndarray, bandwidth: float = 0.25,
                             leave_one_out: bool = False, k_limits: tuple[float, float] = (-4.0, 4.0)) -> np.ndarray:
     """k (N,) such that d + k sigma^2 / d is the posterior mean of the disparity d_query (N,) px among the measured
     disparities d_sample (M,) px (Tweedie in log d: k = g - 1, g the log density's slope in log d), clipped to
@@ -54,11 +54,12 @@ def posterior_debias_factor(d_query: np.ndarray, d_sample: np.ndarray, bandwidth
     return np.clip(g - 1.0, *k_limits)
 
 
-def bundle_posterior_factor(points: np.ndarray, T_w_c: np.ndarray, stereo: StereoDepth, camera: StereoCamera,
-                            bandwidth: float = 0.1) -> np.ndarray:
+def bundle_posterior_factor(points: np.ndarray, T_w_c: np.ndarray, stereos: list[StereoDepth],
+                            camera: StereoCamera, bandwidth: float = 0.25) -> np.ndarray:
     """k (N,) of a windowed BA's world points (N, 3) m for debias_points_along_rays: the Tweedie factor of each
-    point's disparity fx b / z at the keyframe T_w_c (its newest) among that keyframe's measured disparities."""
+    point's disparity fx b / z at the keyframe T_w_c (its newest) among the window keyframes' measured disparities
+    (`stereos`)."""
     z = (points - T_w_c[:3, 3]) @ T_w_c[:3, 2]
     d = camera.bf / np.maximum(z, 1e-6)
-    k = posterior_debias_factor(d, stereo.disparity[stereo.valid], bandwidth)
+    k = posterior_debias_factor(d, np.concatenate([s.disparity[s.valid] for s in stereos]), bandwidth)
     return np.where(z > 0, k, 0.0)

@@ -73,6 +73,15 @@ def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendP
     return disparity + k * s * s / np.maximum(disparity, 1e-6)
 
 
+def recent_disparities(log: KeyframeLog, depth: StereoDepth, n: int) -> np.ndarray:
+    """The measured disparities (px) of `depth` (a new keyframe's) and of the newest n - 1 keyframes of `log` that
+    still hold theirs: the sample of the scene's disparity density (map.depth_posterior)."""
+    parts = [depth.disparity[depth.valid]]
+    for kf in log.keyframes[-max(0, n - 1):] if n > 1 else []:
+        parts.append(kf.stereo.disparity[kf.stereo.valid])
+    return np.concatenate(parts)
+
+
 def insert_keyframe(
     log: KeyframeLog, points: MapPoints, camera: StereoCamera, params: FrontendParams, scales: np.ndarray,
     index: int, pose: np.ndarray, feats: Features, depth: StereoDepth, ids: np.ndarray, fi: np.ndarray,
@@ -116,7 +125,7 @@ def insert_keyframe(
     new = new[np.argsort(depth.depth[new], kind="stable")][: mp.max_new_points]
     if len(new):
         d = _debiased(depth.disparity[new], octave_scale[new], params, disparity_sigma_px,
-                      depth.disparity[depth.valid])
+                      recent_disparities(log, depth, mp.ba_keyframes) if mp.depth_posterior else None)
         Xc, Cc = stereo_point_covariance(camera, feats.uv[new], d, sig_px[new],
                                          np.full(len(new), params.stereo.disparity_sigma_px))
         new_ids = pts.add(Xc @ R.T + t, R @ Cc @ R.T, feats.desc[new], feats.angle[new], feats.octave[new],

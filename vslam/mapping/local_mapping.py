@@ -233,7 +233,7 @@ class LocalMapping:
         if mp.depth_posterior:
             ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
             newest = res.poses[len(job.window) - 1]
-            k = bundle_posterior_factor(res.points, newest, job.window[-1].stereo, self.camera,
+            k = bundle_posterior_factor(res.points, newest, [kf.stereo for kf in job.window], self.camera,
                                         mp.depth_posterior_bandwidth)
             res.points[:] = debiased_bundle_points(res.points, res.point_info, newest[:3, 3], k, ratio2)
         elif mp.ba_point_debias > 0:
