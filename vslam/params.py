@@ -39,6 +39,9 @@ class StereoParams:
     subpixel_search: int = 4  # +- pixels around the descriptor match
     far_baselines: float = 40.0  # points beyond far_baselines * b are flagged far (rotation only)
     disparity_sigma_px: float = 0.35  # 1-sigma disparity noise at level 0 (grows with the octave scale)
+    edge_check_px: float = 0.0  # > 0: a stereo match is dropped when the left and right halves of its SAD patch,
+    # matched alone, disagree by more than this (px): the patch straddles an occluding edge and reads the
+    # foreground's disparity for a background point (issue 11, session 12; stereo_matching.straddles_depth_edge)
     far_by_point_depth: bool = False  # a tracked or adjusted observation is far (no disparity in tracking, a
     # ba_far_disparity_factor wider one in the BA) by its map point's depth in that camera, not by its measured
     # disparity: the measured rule keeps a disparity near the threshold only when its noise read it large (a

@@ -70,7 +70,12 @@ def _debiased(disparity: np.ndarray, octave_scale: np.ndarray, params: FrontendP
         s = params.stereo.disparity_sigma_px * octave_scale
     else:
         s = params.stereo.disparity_sigma_px
-    return disparity + k * s * s / np.maximum(disparity, 1e-6)
+    step = k * s * s / np.maximum(disparity, 1e-6)
+    if params.map.depth_posterior:
+        # The expansion holds for sigma << d; a disparity within a few sigma of 0 has no depth to speak of, and an
+        # unbounded step would make it negative.
+        step = np.clip(step, -0.25 * disparity, 0.25 * disparity)
+    return disparity + step
 
 
 def recent_disparities(log: KeyframeLog, depth: StereoDepth, n: int) -> np.ndarray:

@@ -252,12 +252,56 @@ def _zero_mean_sad(
     return sad
 
 
+def _parabola_offsets(sad: np.ndarray, L: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per row of SADs (N, 2L+1): the best offset's index (clipped to the interior), the parabola's sub-pixel step
+    (px), whether the minimum is interior with |step| <= 1, and the best SAD."""
+    n_off = 2 * L + 1
+    j = np.argmin(sad, axis=1)
+    interior = (j > 0) & (j < n_off - 1)
+    jc = np.clip(j, 1, n_off - 2)
+    r = np.arange(len(sad))
+    s_m, s_0, s_p = sad[r, jc - 1], sad[r, jc], sad[r, jc + 1]
+    denom = 2.0 * (s_m + s_p - 2.0 * s_0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(denom > 0, (s_m - s_p) / denom, 0.0)
+    return jc, delta, interior & (np.abs(delta) <= 1.0), s_0
+
+
+def straddles_depth_edge(left_img: np.ndarray, right_img: np.ndarray, v0: np.ndarray, ul0: np.ndarray,
+                         ur0: np.ndarray, half_window: int, search: int, edge_px: float) -> np.ndarray:
+    """Whether the (2w+1)^2 patch at integer pixels (ul0, v0) (N,) straddles a depth edge: its left and right
+    halves (square sub-patches of half width w // 2, centred w - w // 2 px either side) matched alone against the
+    right image around ur0 give sub-pixel disparities more than edge_px apart (N,). A window over an occluding
+    edge reads the foreground's disparity for a background point (foreground fattening): far points at such edges
+    read +0.08 px at 5-10 px and +0.28 px below 5 px on the renders, measured against their exact depth."""
+    h, w_img = left_img.shape
+    hw = max(1, half_window // 2)
+    sh = half_window - hw
+    L = search
+    out = np.zeros(len(v0), bool)
+    inside = ((v0 - hw >= 0) & (v0 + hw < h) & (ul0 - sh - hw >= 0) & (ul0 + sh + hw < w_img)
+              & (ur0 - sh - hw - L >= 0) & (ur0 + sh + hw + L < w_img))
+    idx = np.flatnonzero(inside)
+    if len(idx) == 0:
+        return out
+    d = []
+    valid = np.ones(len(idx), bool)
+    for shift in (-sh, sh):
+        sad = _zero_mean_sad(left_img, right_img, v0[idx], ul0[idx] + shift, ur0[idx] + shift, hw, L)
+        jc, delta, good, _ = _parabola_offsets(sad, L)
+        d.append((jc - L) + delta)
+        valid &= good
+    out[idx] = valid & (np.abs(d[0] - d[1]) > edge_px)
+    return out
+
+
 def subpixel_right_column(
     left_img: np.ndarray, right_img: np.ndarray, u_left: np.ndarray, v: np.ndarray, u_right: np.ndarray,
-    half_window: int, search: int,
+    half_window: int, search: int, edge_px: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refined right columns (N,) px by zero-mean SAD over a (2w+1)^2 level-0 patch and a parabola through the
-    best three offsets; also the left columns the patch was centred on (N,) and a success mask (N,)."""
+    best three offsets; also the left columns the patch was centred on (N,) and a success mask (N,) (edge_px > 0:
+    patches whose halves disagree by more than that are no success, straddles_depth_edge)."""
     h, w_img = left_img.shape
     w, L = half_window, search
     ul0 = np.rint(u_left).astype(np.int64)
@@ -286,6 +330,9 @@ def subpixel_right_column(
     if good.any():
         good &= s_0 <= 2.1 * np.median(s_0[good])
     refined[idx] = ur0[idx] + (jc - L) + delta
+    if edge_px > 0 and good.any():
+        g = np.flatnonzero(good)
+        good[g] &= ~straddles_depth_edge(left_img, right_img, v0[idx[g]], ul0[idx[g]], ur0[idx[g]], w, L, edge_px)
     ok[idx] = good
     return refined, ul0.astype(np.float64), ok
 
@@ -310,7 +357,7 @@ def match_stereo(
     q, t = q[keep], t[keep]
     ur, ul0, good = subpixel_right_column(
         left_img, right_img, left.uv[q, 0], left.uv[q, 1], right.uv[t, 0],
-        params.subpixel_half_window, params.subpixel_search,
+        params.subpixel_half_window, params.subpixel_search, params.edge_check_px,
     )
     disp = ul0 - ur
     good &= (disp >= params.min_disparity_px) & (disp <= max_d)
