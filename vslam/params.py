@@ -41,11 +41,15 @@ class StereoParams:
     disparity_sigma_px: float = 0.35  # 1-sigma disparity noise at level 0 (grows with the octave scale)
     edge_check_px: float = 0.0  # > 0: a stereo match is dropped when the left and right halves of its SAD patch,
     # matched alone, disagree by more than this (px): the patch straddles an occluding edge and reads the
-    # foreground's disparity for a background point (issue 11, session 12; stereo_matching.straddles_depth_edge)
+    # foreground's disparity for a background point (issue 11, session 12; stereo_matching.straddles_depth_edge).
+    # Renders: new far points at an edge read +0.28 px (< 5 px) / +0.08 px (5-10 px); on raw 0001 the check drops
+    # real matches (0.5: inliers 904 -> 724 a frame) and the far points read shorter; suite: see README; off
     far_by_point_depth: bool = False  # a tracked or adjusted observation is far (no disparity in tracking, a
     # ba_far_disparity_factor wider one in the BA) by its map point's depth in that camera, not by its measured
     # disparity: the measured rule keeps a disparity near the threshold only when its noise read it large (a
-    # selection on the measurement, biased near; issue 11, session 12)
+    # selection on the measurement, +0.11 px at 19-25 m with 0.5 px noise; issue 11, session 12). It does not
+    # reach the step (tests/test_tracking_far_selection.py); suite seed 0: 0.0872 -> 0.0891 m, worst row 14.73 ->
+    # 14.86 mm/m, every 2nd / 3rd frame +19.5 / +20.4 %; off
     disparity_per_level_px: float = 0.0  # added to a feature's disparity per ORB level it was detected at (issue 11,
     # session 11: raw 0001's disparities read -0.05 px per level against its own poses, the renders' 0; off: it
     # shortens raw 0001's path against its ground truth, see README)
@@ -164,7 +168,11 @@ class MapParams:
     # each point's k = g - 1 from the slope g of the keyframe's log-disparity density, instead of
     # point_depth_debias's constant k; fused views enter raw (the creation's shift then shrinks as 1 / views, as
     # the posterior's does); the windowed BA's points move by -k var_r / r with k read from the newest keyframe's
-    # disparities, instead of ba_point_debias's; sigma is the measured disparity noise (mapping/disparity_noise.py)
+    # disparities, instead of ba_point_debias's; sigma is the measured disparity noise (mapping/disparity_noise.py).
+    # Renders: the map's points within 0.2 % beyond 43 m at the end (defaults: 1.3-3.4 % near); raw 0001 every 3rd
+    # frame: the far points' step -1.11 -> -0.08 %, but the mid-range points' disparities read short on real images
+    # and every real path gets longer: suite seed 0 0.0872 -> 0.0886 m, worst row s2/every3 14.73 -> 15.24 mm/m,
+    # S2 +3.3 %, raw 0001 every 3rd +11.3 % (README, "Why the map places far points too near"); off
     depth_posterior_bandwidth: float = 0.25  # kernel width of that density estimate, in log disparity (over the
     # newest ba_keyframes keyframes' disparities, ~3600 on KITTI; 0.1 over one keyframe's ~900 left k +-4 noisy)
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
