@@ -93,8 +93,9 @@ def render_long_block(cam, seed: int, half_x: float, loop_frames: int, n: int, n
 
 def band_rows(z_true: np.ndarray, z_placed: np.ndarray, bf: float, edges: list[float],
               gross_px: float = 2.0) -> list[dict]:
-    """Per true-depth band [edges[k], edges[k+1]) m, disparity errors beyond gross_px px left out: points, mean placed / true - 1 (%), mean disparity error
-    bf (1/z^ - 1/z) (px) and the regression factor sum(rho rho^) / sum(rho^2)."""
+    """Per true-depth band [edges[k], edges[k+1]) m, disparity errors beyond gross_px px left out: points, mean
+    placed / true - 1 (%), mean disparity error bf (1/z^ - 1/z) (px) and the regression factor
+    sum(rho rho^) / sum(rho^2)."""
     out = []
     ok = np.isfinite(z_true) & np.isfinite(z_placed) & (z_placed > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -128,6 +129,10 @@ def run(frames: list[bench_stereo.Frame], cam, params: FrontendParams, step: int
             if len(vo.log.keyframes) == kf_before:
                 continue
             kf = vo.log.keyframes[-1]
+            remap = vo.mapping.last_remap  # the map was compacted at this keyframe: point ids renumbered
+            if remap is not None:
+                truth = {int(remap[p]): v for p, v in truth.items() if p < len(remap) and remap[p] >= 0}
+                n_before = int(remap[:n_before].max(initial=-1)) + 1
             # New points: the keyframe's features that got ids beyond the old count.
             new_f = np.flatnonzero(kf.point_ids >= n_before)
             z_true = creation_truth(frames[i], kf.features.uv[new_f], cam.bf)
