@@ -169,10 +169,10 @@ class MapParams:
     # point_depth_debias's constant k; fused views enter raw (the creation's shift then shrinks as 1 / views, as
     # the posterior's does); the windowed BA's points move by -k var_r / r with k read from the newest keyframe's
     # disparities, instead of ba_point_debias's; sigma is the measured disparity noise (mapping/disparity_noise.py).
-    # Renders: the map's points within 0.2 % beyond 43 m at the end (defaults: 1.3-3.4 % near); raw 0001 every 3rd
+    # Renders at their own noise: points at 43-86 m -0.19 % at the end (defaults: -1.54 %); raw 0001 every 3rd
     # frame: the far points' step -1.11 -> -0.08 %, but the mid-range points' disparities read short on real images
-    # and every real path gets longer: suite seed 0 0.0872 -> 0.0886 m, worst row s2/every3 14.73 -> 15.24 mm/m,
-    # S2 +3.3 %, raw 0001 every 3rd +11.3 % (README, "Why the map places far points too near"); off
+    # and every real path gets longer: suite, mean over seeds 0-3, 0.0871 -> 0.0890 m, worst row s2/every3 14.78 ->
+    # 15.20 mm/m, S2 +5.0 %, raw 0001 every 3rd +11.1 % (README, "Why the map places far points too near"); off
     depth_posterior_bandwidth: float = 0.25  # kernel width of that density estimate, in log disparity (over the
     # newest ba_keyframes keyframes' disparities, ~3600 on KITTI; 0.1 over one keyframe's ~900 left k +-4 noisy)
     ba_keyframes: int = 4  # windowed bundle adjustment over the newest N keyframes at each keyframe; 0 = off
