@@ -46,10 +46,13 @@ def inlier_measurements(t, vo: StereoOdometry, params: FrontendParams) -> tuple[
     positions at t's pose (M, 3) m, and the features' octaves (M,)."""
     pts, ids, fi = vo.points, t.inlier_ids, t.inlier_feat
     meas = np.column_stack([t.features.uv[fi], t.depth.u_right[fi]])
-    stereo = t.depth.valid[fi] & ~t.depth.far[fi]
     sigma = params.motion.pixel_sigma * vo.tracker.scales[t.features.octave[fi]]
     Tc = se3_inverse(t.pose)
     pc = pts.pos[ids] @ Tc[:3, :3].T + Tc[:3, 3]
+    # As the tracker takes it: far by the measured disparity, or by the point's depth (stereo.far_by_point_depth).
+    far = pc[:, 2] > params.stereo.far_baselines * vo.tracker.camera.baseline if params.stereo.far_by_point_depth \
+        else t.depth.far[fi]
+    stereo = t.depth.valid[fi] & ~far
     return meas, stereo, sigma, pts.covariance(ids), pc, t.features.octave[fi]
 
 def apply_overrides(params: FrontendParams, items: list[str]) -> FrontendParams:
@@ -187,18 +190,19 @@ def stage_scales(view: Path, params: FrontendParams, skip: int = 3, min_points: 
                 fresh, has = _fresh_points(prev, ids, cam)
                 base = None
                 for name, m in classes.items():
-                    for variant in ("map", "fresh"):
+                    for variant in ("map", "fresh", "map, same"):
                         mm = m if variant == "map" else (m & has)
                         if mm.sum() < min_points:
                             continue
-                        P = pts.pos[ids] if variant == "map" else fresh
+                        P = fresh if variant == "fresh" else pts.pos[ids]
                         est = refine_pose(t.pose, P[mm], meas[mm], stereo[mm], sigma[mm],
                                           params.stereo.disparity_sigma_px, cam, params.motion,
-                                          cov[mm] if variant == "map" else None)
+                                          None if variant == "fresh" else cov[mm])
                         step = _step(prev_pose, est.pose)
                         if name == "all" and variant == "map":
                             base = step
-                        key = name if variant == "map" else name + " [prev kf's raw stereo]"
+                        key = {"map": name, "fresh": name + " [prev kf's raw stereo]",
+                               "map, same": name + " [map, the raw-stereo points]"}[variant]
                         cls.setdefault(key, []).append(((step - base) * 1e3, (step / step_gt - 1) * 100,
                                                         int(mm.sum())))
                 row = {"frame": i, "prev_frame": prev.frame_index, "gt": step_gt, "tracked": _step(prev_pose, t.pose),

@@ -97,7 +97,8 @@ def match_stereo_block(
     q = np.flatnonzero(np.isfinite(cand))
     ur, ul0, good = subpixel_right_column(
         left_img, right_img, left.uv[q, 0], left.uv[q, 1], cand[q],
-        params.subpixel_half_window, params.block_refine_search, params.block_distinct_ratio,
+        params.subpixel_half_window, params.block_refine_search, distinct_ratio=params.block_distinct_ratio,
+        edge_px=params.edge_check_px,
     )
     disp = ul0 - ur
     good &= (disp >= params.min_disparity_px) & (disp <= max_d)
