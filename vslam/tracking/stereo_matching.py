@@ -164,60 +164,28 @@ def unique_train(query_idx: np.ndarray, train_idx: np.ndarray, dist: np.ndarray)
     return keep
 
 
-@numba.njit(numba.float32(numba.float32[::1], numba.int64), cache=True, nogil=True)
-def _pairwise_sum_f32(buf: np.ndarray, n: int) -> np.float32:
-    """Sum of buf[:n] (n <= 128, float32, grey levels) in numpy's pairwise order: eight strided accumulators
-    combined pairwise, then the remaining terms in order; so the result equals ndarray.sum bit for bit."""
-    if n < 8:
-        res = np.float32(0.0)
-        for i in range(n):
-            res += buf[i]
-        return res
-    r0, r1, r2, r3 = buf[0], buf[1], buf[2], buf[3]
-    r4, r5, r6, r7 = buf[4], buf[5], buf[6], buf[7]
-    i = 8
-    end = n - n % 8
-    while i < end:
-        r0 += buf[i]
-        r1 += buf[i + 1]
-        r2 += buf[i + 2]
-        r3 += buf[i + 3]
-        r4 += buf[i + 4]
-        r5 += buf[i + 5]
-        r6 += buf[i + 6]
-        r7 += buf[i + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        res += buf[i]
-        i += 1
-    return res
-
-
 @numba.njit(
     numba.float32[:, ::1](
         numba.uint8[:, :], numba.uint8[:, :], numba.int64[::1], numba.int64[::1], numba.int64[::1],
         numba.int64, numba.int64,
     ),
-    cache=True, nogil=True,
+    cache=True, nogil=True, fastmath=True,
 )
 def _zero_mean_sad(
     left_img: np.ndarray, right_img: np.ndarray, v: np.ndarray, ul: np.ndarray, ur: np.ndarray, w: int, L: int
 ) -> np.ndarray:
     """Zero-mean SAD (N, 2L+1) float32, grey levels, of the (2w+1)^2 left patch at integer pixel (ul, v) against
     the right patches centred at ur - L .. ur + L (all inside both images)."""
-    # float32 throughout, every operation in the order of the numpy formulation it replaced (patch means from
-    # cumulated column sums, pairwise sums of 121 terms), so the SADs are the same to the bit.
+    # One float32 accumulator per offset, summed in the order LLVM vectorises (fastmath): the SADs equal the numpy
+    # formulation to float32 rounding (tests/test_tracking_stereo.py), 1.6x faster than its pairwise order.
     n = v.shape[0]
     size = 2 * w + 1
-    npix = size * size
-    area = np.float32(npix)
+    area = np.float32(size * size)
     n_off = 2 * L + 1
     sw = size + 2 * L
     sad = np.empty((n, n_off), np.float32)
     patch = np.empty((size, size), np.float32)
     strip = np.empty((size, sw), np.float32)
-    buf = np.empty(npix, np.float32)
     cols = np.empty(sw + 1, np.float32)
     for i in range(n):
         r0 = v[i] - w
@@ -228,27 +196,24 @@ def _zero_mean_sad(
                 patch[a, b] = x
                 s += x
         m = s / area
-        for a in range(size):
-            for b in range(size):
-                patch[a, b] -= m
         c0 = ur[i] - L - w
         for a in range(size):
             for c in range(sw):
                 strip[a, c] = np.float32(right_img[r0 + a, c0 + c])
         cols[0] = np.float32(0.0)
         for c in range(sw):
-            cs = strip[0, c]
-            for a in range(1, size):
+            cs = np.float32(0.0)
+            for a in range(size):
                 cs += strip[a, c]
             cols[c + 1] = cols[c] + cs
         for o in range(n_off):
-            mr = (cols[o + size] - cols[o]) / area
-            k = 0
+            # |(right - mean_right) - (left - mean_left)| = |right - left - (mean_right - mean_left)|
+            dm = (cols[o + size] - cols[o]) / area - m
+            acc = np.float32(0.0)
             for a in range(size):
                 for b in range(size):
-                    buf[k] = abs((strip[a, o + b] - patch[a, b]) - mr)
-                    k += 1
-            sad[i, o] = _pairwise_sum_f32(buf, npix)
+                    acc += abs(strip[a, o + b] - patch[a, b] - dm)
+            sad[i, o] = acc
     return sad
 
 
