@@ -7,17 +7,15 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import data_path
 from vslam.config import load_config
 from vslam.errors import VslamError
-from vslam.geometry.camera import StereoCamera
 from vslam.params import FeatureParams, StereoParams
 from vslam.tracking.block_stereo import (
     bm_disparities, candidate_right_columns, coarse_disparity, coarse_levels, match_stereo_block,
 )
 from vslam.tracking.features import OrbExtractor
 from vslam.tracking.stereo_matching import match_stereo, subpixel_right_column
-from test_tracking_stereo import CAM, _shifted, _texture
+from test_tracking_stereo import CAM, _shifted, _texture, assert_agrees_with_sgbm, kitti_pair
 
 BLOCK = StereoParams(method="block")
 
@@ -48,13 +46,19 @@ def test_block_candidates_find_a_known_shift(d):
     assert np.mean(np.abs((uv[found, 0] - cand[found]) - d) <= BLOCK.block_refine_search) > 0.99
 
 
-def test_block_matching_sub_pixel_disparity_equals_the_descriptor_path():
-    left = _texture(5)
-    d = 24.3
+def _plane_pair(seed: int, d: float, n_features: int):
+    """A textured fronto-parallel plane at disparity d px: left and right images, the extractor, the left
+    features and their block-matching depths."""
+    left = _texture(seed)
     right = _shifted(left, d)
-    ex = OrbExtractor(FeatureParams(n_features=1000))
+    ex = OrbExtractor(FeatureParams(n_features=n_features))
     fl = ex.extract(left)
-    s = match_stereo_block(fl, coarse_disparity(left, right, BLOCK), left, right, CAM, BLOCK)
+    return left, right, ex, fl, match_stereo_block(fl, coarse_disparity(left, right, BLOCK), left, right, CAM, BLOCK)
+
+
+def test_block_matching_sub_pixel_disparity_equals_the_descriptor_path():
+    d = 24.3
+    left, right, ex, fl, s = _plane_pair(5, d, 1000)
     ref = match_stereo(fl, ex.extract(right), left, right, CAM, StereoParams(), ex.scales)
     assert s.valid.sum() >= 0.95 * ref.valid.sum()
     np.testing.assert_allclose(np.median(s.disparity[s.valid]), d, atol=0.06)
@@ -69,12 +73,8 @@ def test_block_matching_sub_pixel_disparity_equals_the_descriptor_path():
 
 def test_features_at_the_left_border_get_a_depth():
     # StereoBM leaves its first numDisparities coarse columns unmatched; the replicated margin gives them a match.
-    left = _texture(8)
     d = 10.0
-    right = _shifted(left, d)
-    ex = OrbExtractor(FeatureParams(n_features=1500))
-    fl = ex.extract(left)
-    s = match_stereo_block(fl, coarse_disparity(left, right, BLOCK), left, right, CAM, BLOCK)
+    _, _, _, fl, s = _plane_pair(8, d, 1500)
     near_left = (fl.uv[:, 0] > d + 30) & (fl.uv[:, 0] < BLOCK.block_max_disparity_px)
     assert near_left.sum() > 20
     assert s.valid[near_left].mean() > 0.8
@@ -82,23 +82,13 @@ def test_features_at_the_left_border_get_a_depth():
 
 
 def test_block_method_on_kitti_agrees_with_sgbm():
-    root = data_path("kitti_raw", "2011_09_26", "2011_09_26_drive_0001_sync")
-    left = cv2.imread(str(root / "image_00" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
-    right = cv2.imread(str(root / "image_01" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
-    cam = StereoCamera(721.5377, 721.5377, 609.5593, 172.854, 0.5372, left.shape[1], left.shape[0])
+    left, right, cam = kitti_pair()
     ex = OrbExtractor(FeatureParams())
     fl = ex.extract(left)
     s = match_stereo_block(fl, coarse_disparity(left, right, BLOCK), left, right, cam, BLOCK)
     ref = match_stereo(fl, ex.extract(right), left, right, cam, StereoParams(), ex.scales)
     assert s.valid.sum() > ref.valid.sum()
-    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=200, P2=800, uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_HH)
-    D = sgbm.compute(left, right).astype(np.float32) / 16.0
-    uv = np.rint(fl.uv[s.valid]).astype(int)
-    ref_d = D[uv[:, 1], uv[:, 0]]
-    m = ref_d > 0
-    err = s.disparity[s.valid][m] - ref_d[m]
-    assert np.median(np.abs(err)) < 0.3
-    assert np.mean(np.abs(err) > 2.0) < 0.05
+    assert_agrees_with_sgbm(left, right, fl.uv[s.valid], s.disparity[s.valid])
 
 
 def test_block_settings_are_checked():

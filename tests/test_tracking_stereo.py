@@ -131,23 +131,34 @@ def test_far_points_are_flagged():
     assert np.all(np.isinf(s.depth[~s.valid])) and np.all(np.isnan(s.u_right[~s.valid]))
 
 
-def test_kitti_disparities_agree_with_sgbm():
+def kitti_pair() -> tuple[np.ndarray, np.ndarray, StereoCamera]:
+    """KITTI raw 0001's first rectified pair (uint8) and its rig; skips without the shared data."""
     root = data_path("kitti_raw", "2011_09_26", "2011_09_26_drive_0001_sync")
     left = cv2.imread(str(root / "image_00" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
     right = cv2.imread(str(root / "image_01" / "data" / "0000000000.png"), cv2.IMREAD_GRAYSCALE)
-    cam = StereoCamera(721.5377, 721.5377, 609.5593, 172.854, 0.5372, left.shape[1], left.shape[0])
+    return left, right, StereoCamera(721.5377, 721.5377, 609.5593, 172.854, 0.5372, left.shape[1], left.shape[0])
+
+
+def assert_agrees_with_sgbm(left: np.ndarray, right: np.ndarray, uv: np.ndarray, disparity: np.ndarray) -> None:
+    """Disparities (N,) px at left positions uv (N, 2) against OpenCV's SGBM where it has one: median |error| <
+    0.3 px, fewer than 5 % beyond 2 px."""
+    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=200, P2=800, uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_HH)
+    D = sgbm.compute(left, right).astype(np.float32) / 16.0
+    px = np.rint(uv).astype(int)
+    ref = D[px[:, 1], px[:, 0]]
+    m = ref > 0
+    err = disparity[m] - ref[m]
+    assert np.median(np.abs(err)) < 0.3
+    assert np.mean(np.abs(err) > 2.0) < 0.05
+
+
+def test_kitti_disparities_agree_with_sgbm():
+    left, right, cam = kitti_pair()
     ex = OrbExtractor(FeatureParams())
     fl, fr = ex.extract(left), ex.extract(right)
     s = match_stereo(fl, fr, left, right, cam, StereoParams(), ex.scales)
     assert s.valid.sum() > 600
-    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=200, P2=800, uniquenessRatio=10, mode=cv2.STEREO_SGBM_MODE_HH)
-    D = sgbm.compute(left, right).astype(np.float32) / 16.0
-    uv = np.rint(fl.uv[s.valid]).astype(int)
-    ref = D[uv[:, 1], uv[:, 0]]
-    m = ref > 0
-    err = s.disparity[s.valid][m] - ref[m]
-    assert np.median(np.abs(err)) < 0.3
-    assert np.mean(np.abs(err) > 2.0) < 0.05
+    assert_agrees_with_sgbm(left, right, fl.uv[s.valid], s.disparity[s.valid])
 
 
 def test_packed_key_order_equals_lexsort():
