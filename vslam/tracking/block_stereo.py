@@ -16,7 +16,7 @@ import numpy as np
 from vslam.geometry.camera import StereoCamera
 from vslam.params import StereoParams
 from vslam.tracking.features import Features
-from vslam.tracking.stereo_matching import StereoDepth, depth_from_disparity, subpixel_right_column
+from vslam.tracking.stereo_matching import StereoDepth, depth_from_disparity, refined_depth, subpixel_right_column
 
 # cv2.StereoBM's disparities are fixed point with 4 fractional bits; an unmatched pixel reads (min - 1) * 16.
 _BM_SCALE = 16.0
@@ -87,11 +87,8 @@ def match_stereo_block(
     """Depth of each left feature from the coarse block-matching candidate refined at level 0 (SAD over
     +-params.block_refine_search px, parabola), as match_stereo's descriptor candidates are; a match must also be
     distinct along the row (params.block_distinct_ratio), the check the descriptors' ratio test made."""
-    n = len(left)
-    u_right = np.full(n, np.nan)
-    disparity = np.full(n, np.nan)
-    if n == 0:
-        return depth_from_disparity(u_right, disparity, camera, params)
+    if len(left) == 0:
+        return depth_from_disparity(np.zeros(0), np.zeros(0), camera, params)
     max_d = params.max_disparity_px or camera.bf / params.min_depth
     cand = candidate_right_columns(coarse, left.uv)
     q = np.flatnonzero(np.isfinite(cand))
@@ -100,9 +97,4 @@ def match_stereo_block(
         params.subpixel_half_window, params.block_refine_search, distinct_ratio=params.block_distinct_ratio,
         edge_px=params.edge_check_px,
     )
-    disp = ul0 - ur
-    good &= (disp >= params.min_disparity_px) & (disp <= max_d)
-    q = q[good]
-    disparity[q] = disp[good]
-    u_right[q] = left.uv[q, 0] - disp[good]
-    return depth_from_disparity(u_right, disparity, camera, params)
+    return refined_depth(left.uv[:, 0], q, ul0, ur, good, max_d, camera, params)

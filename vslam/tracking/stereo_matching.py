@@ -303,11 +303,8 @@ def match_stereo(
     camera: StereoCamera, params: StereoParams, scales: np.ndarray,
 ) -> StereoDepth:
     """Depth of each left feature from its right-image match along the (rectified) row band."""
-    n = len(left)
-    u_right = np.full(n, np.nan)
-    disparity = np.full(n, np.nan)
-    if n == 0 or len(right) == 0:
-        return depth_from_disparity(u_right, disparity, camera, params)
+    if len(left) == 0 or len(right) == 0:
+        return depth_from_disparity(np.full(len(left), np.nan), np.full(len(left), np.nan), camera, params)
     max_d = params.max_disparity_px or camera.bf / params.min_depth
     best_t, best, second = band_best_two(
         left, right, params.row_tolerance * scales[left.octave], max_d, params.max_octave_gap
@@ -320,12 +317,22 @@ def match_stereo(
         left_img, right_img, left.uv[q, 0], left.uv[q, 1], right.uv[t, 0],
         params.subpixel_half_window, params.subpixel_search, edge_px=params.edge_check_px,
     )
+    return refined_depth(left.uv[:, 0], q, ul0, ur, good, max_d, camera, params)
+
+
+def refined_depth(u_left: np.ndarray, q: np.ndarray, ul0: np.ndarray, ur: np.ndarray, good: np.ndarray,
+                  max_d: float, camera: StereoCamera, params: StereoParams) -> StereoDepth:
+    """StereoDepth of the N features at left columns u_left (N,) px from the refinement of features q: the left
+    patch columns ul0, right columns ur (px) and success `good` (each len(q)); a disparity outside
+    [params.min_disparity_px, max_d] px is no match."""
+    u_right = np.full(len(u_left), np.nan)
+    disparity = np.full(len(u_left), np.nan)
     disp = ul0 - ur
-    good &= (disp >= params.min_disparity_px) & (disp <= max_d)
+    good = good & (disp >= params.min_disparity_px) & (disp <= max_d)
     q = q[good]
     disparity[q] = disp[good]
     # The measurement keeps the disparity; the right column is expressed at the keypoint's own left column.
-    u_right[q] = left.uv[q, 0] - disp[good]
+    u_right[q] = u_left[q] - disp[good]
     return depth_from_disparity(u_right, disparity, camera, params)
 
 
