@@ -145,7 +145,10 @@ class MapParams:
     reuse_map: bool = True  # keep every live map point and choose the local map by covisibility, so a revisited
     # place is tracked against its old points (False: the local map is the points seen by the last N keyframes
     # and older points are dropped)
-    redundant_translation: float = 1.0  # m: no keyframe where a covisible keyframe of an earlier pass lies this
+    redundant_translation: float = 1.5  # m: no keyframe where a covisible keyframe of an earlier pass lies this
+    # close (session 12: 1.0 when every KITTI frame was a keyframe, ~1 m apart; block stereo puts raw 0001's 1.5 m
+    # apart, and with 1.0 the 10-lap run added 433 keyframes after lap 1 and grew 256 -> 401 MB; with 1.5 none and
+    # 253 -> 256 MB; the 4-seed suite is identical to the digit in all 21 rows)
     redundant_rotation_deg: float = 5.0  # ... close and turned less than this (map reuse: keyframes grow with area)
     revisit_keyframe_rule: bool = False  # on a revisit, judge the keyframe rule (tracked share, motion) against
     # the nearest covisible keyframe of the earlier pass instead of the newest keyframe
