@@ -83,3 +83,34 @@ def test_turn_at_every_second_frame_keeps_its_steps():
     step_true = np.linalg.norm(np.diff(true, axis=0), axis=1)
     assert np.all(np.abs(step_est / step_true - 1.0) < 0.2), np.round(step_est / step_true, 3)
     assert np.linalg.norm(est[-1] - true[-1]) < 1.5
+
+
+def _searches(params: FrontendParams, n: int = 10) -> tuple[list[str], float]:
+    """S2's first n frames tracked in order: which search found each frame's pose, and the largest position error
+    against the ground truth in the first frame's coordinates, per metre of the true path."""
+    seq = open_sequence(S2)
+    gt = np.loadtxt(S2_GT).reshape(-1, 3, 4)
+    vo = StereoOdometry(seq.camera, params)
+    try:
+        res = [vo.process(i, seq[i].left, seq[i].right) for i in range(n)]
+    finally:
+        vo.close()
+    T0 = np.linalg.inv(np.vstack([gt[0], [0, 0, 0, 1]]))
+    err = max(np.linalg.norm(r.pose[:3, 3] - (T0 @ np.append(gt[i][:, 3], 1.0))[:3]) for i, r in enumerate(res))
+    path = float(np.sum(np.linalg.norm(np.diff(gt[:n, :, 3], axis=0), axis=1)))
+    return [r.search for r in res[1:]], float(err) / path
+
+
+@pytest.mark.skipif(not S2.exists(), reason=f"shared KITTI odometry clip S2 absent ({S2})")
+def test_a_fallback_frame_near_the_prediction_keeps_the_motion_model():
+    """S2 (1 m a frame) from a standing start: the second frame is found by the descriptor fallback, 1 m from the
+    prediction at rest. That step is a velocity, not a jump (tracking.restart_jump_m 3 m), so the next frames are
+    predicted from it and found by projection; restarting from rest after every fallback frame (restart_jump_m 0,
+    the rule before session 12) leaves every later frame to the fallback too."""
+    p = FrontendParams()
+    searches, err = _searches(p)
+    assert searches[0] == "brute" and "brute" not in searches[1:]
+    assert err < 0.05  # S2's stereo reads its path ~3 % long against its ground truth (README)
+    always = dataclasses.replace(p, tracking=dataclasses.replace(p.tracking, restart_jump_m=0.0))
+    searches_old, _ = _searches(always)
+    assert searches_old.count("brute") == len(searches_old)
