@@ -226,22 +226,17 @@ class LocalMapping:
         """Write a bundle adjustment back; measure the disparity noise from its residuals and debias its points'
         depths (map.point_depth_debias_measured, map.ba_point_debias)."""
         mp, p = self.params.map, job.problem
-        if mp.point_depth_debias_measured or mp.depth_posterior:
+        measured = mp.point_depth_debias_measured or mp.depth_posterior
+        if measured:
             use = p.stereo & res.inliers & (np.broadcast_to(p.sigma_d, p.stereo.shape)
                                             <= self.params.stereo.disparity_sigma_px)
             self.disparity_noise.observe(p.kf[use], p.pt[use], p.meas[use], res.poses, res.points, self.camera)
-        if mp.depth_posterior:
-            ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
+        if mp.depth_posterior or mp.ba_point_debias > 0:
+            ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2 if measured else 1.0
             newest = res.poses[len(job.window) - 1]
-            k = bundle_posterior_factor(res.points, newest, [kf.stereo for kf in job.window], self.camera,
-                                        mp.depth_posterior_bandwidth)
+            k = (bundle_posterior_factor(res.points, newest, [kf.stereo for kf in job.window], self.camera,
+                                         mp.depth_posterior_bandwidth) if mp.depth_posterior else mp.ba_point_debias)
             res.points[:] = debiased_bundle_points(res.points, res.point_info, newest[:3, 3], k, ratio2)
-        elif mp.ba_point_debias > 0:
-            ratio2 = 1.0
-            if mp.point_depth_debias_measured:
-                ratio2 = (self.disparity_noise.sigma_px / self.params.stereo.disparity_sigma_px) ** 2
-            centre = res.poses[len(job.window) - 1][:3, 3]
-            res.points[:] = debiased_bundle_points(res.points, res.point_info, centre, mp.ba_point_debias, ratio2)
         apply_bundle(job, res, self.points)
 
     def close(self) -> None:

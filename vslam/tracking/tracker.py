@@ -15,7 +15,7 @@ import numpy as np
 
 from vslam.geometry.camera import StereoCamera
 from vslam.geometry.se3 import se3_inverse
-from vslam.geometry.so3 import project_to_so3
+from vslam.geometry.so3 import project_to_so3, rotation_angle
 from vslam.params import FrontendParams
 from vslam.tracking.block_stereo import CoarseDisparity, coarse_disparity, match_stereo_block
 from vslam.tracking.association import Projection, match_brute_force, match_by_projection, project_points
@@ -255,8 +255,8 @@ class Tracker:
         """Whether T_w_c `pose` lies beyond tracking.restart_jump_m (m) or restart_jump_deg from the prediction."""
         tp = self.params.tracking
         rel = se3_inverse(T_pred) @ pose
-        cos = np.clip((np.trace(rel[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        return bool(np.linalg.norm(rel[:3, 3]) > tp.restart_jump_m or np.degrees(np.arccos(cos)) > tp.restart_jump_deg)
+        return bool(np.linalg.norm(rel[:3, 3]) > tp.restart_jump_m
+                    or np.degrees(rotation_angle(rel[:3, :3])) > tp.restart_jump_deg)
 
     def follow(self, update: MotionUpdate | None) -> None:
         """Advance the motion model to the frame's pose after local mapping (None: the map's first frame)."""
